@@ -1,0 +1,21 @@
+"""Every user-facing choice, as ``Literal`` types in one place."""
+
+from __future__ import annotations
+
+from typing import Literal
+
+#: Where the network runs. ``"auto"`` picks CUDA when present, else the CPU.
+Device = Literal["auto", "cpu", "cuda"]
+
+#: Neighbour-search back end for particle densities (``"brute"`` is the O(N²) reference).
+NeighborMethod = Literal["open3d", "scipy", "brute"]
+
+#: Pruning rule: ``"occupancy"`` is the paper's summed-volume count of occupied fine
+#: cells, ``"none"`` infers every node that may lie in the band.
+PruneMode = Literal["occupancy", "none"]
+
+#: Network arithmetic during inference. ``"float32"`` is the reference.
+Precision = Literal["float32", "bfloat16"]
+
+#: Mesh file formats the CLI writes.
+MeshFormat = Literal["ply", "obj"]

@@ -1,0 +1,165 @@
+"""Sparse grids of dense 8³ blocks, the storage of every stage.
+
+Features, fine-cell occupancy and the narrow-band SDF all live in a :class:`BlockGrid`:
+a set of dense ``B³`` blocks keyed by integer block coordinates (OpenVDB's leaf size,
+``B = 8``), never one array over the bounding box.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+__all__ = ["BLOCK", "BlockGrid", "pack_keys", "unpack_keys"]
+
+#: Edge of one block in grid points (OpenVDB leaf nodes are 8³ too).
+BLOCK = 8
+
+_BITS = 21
+_OFFSET = 1 << (_BITS - 1)
+_MASK = (1 << _BITS) - 1
+#: Block coordinates must lie in ``[-KEY_LIMIT, KEY_LIMIT)`` on each axis.
+KEY_LIMIT = _OFFSET
+
+
+def pack_keys(coords: np.ndarray) -> np.ndarray:
+    """Pack ``(M, 3) int64`` coordinates in ``[-2²⁰, 2²⁰)`` into ``(M,) int64`` keys.
+
+    The order of keys is the lexicographic order of ``(x, y, z)``.
+    """
+    c = np.asarray(coords, dtype=np.int64) + _OFFSET
+    return (c[:, 0] << (2 * _BITS)) | (c[:, 1] << _BITS) | c[:, 2]
+
+
+def unpack_keys(keys: np.ndarray) -> np.ndarray:
+    """Inverse of :func:`pack_keys`: ``(M,) int64`` → ``(M, 3) int64``."""
+    keys = np.asarray(keys, dtype=np.int64)
+    out = np.empty((keys.shape[0], 3), dtype=np.int64)
+    out[:, 0] = (keys >> (2 * _BITS)) & _MASK
+    out[:, 1] = (keys >> _BITS) & _MASK
+    out[:, 2] = keys & _MASK
+    return out - _OFFSET
+
+
+@dataclass
+class BlockGrid:
+    """A sparse grid: dense ``B³`` blocks at integer block coordinates.
+
+    Attributes
+    ----------
+    keys : (K,) int64, sorted, the packed block coordinates (:func:`pack_keys`).
+    data : (K, B, B, B), the values; grid point ``g`` lives in block ``g // B`` at
+        local index ``g % B``.
+    fill : float, the value of every grid point outside the stored blocks.
+    """
+
+    keys: np.ndarray
+    data: np.ndarray
+    fill: float
+
+    @property
+    def block(self) -> int:
+        return int(self.data.shape[1])
+
+    @property
+    def coords(self) -> np.ndarray:
+        """(K, 3) int64 block coordinates."""
+        return unpack_keys(self.keys)
+
+    def __len__(self) -> int:
+        return int(self.keys.shape[0])
+
+    @property
+    def nbytes(self) -> int:
+        return int(self.data.nbytes + self.keys.nbytes)
+
+    @classmethod
+    def empty(cls, fill: float, dtype: np.dtype | type = np.float32, block: int = BLOCK) -> "BlockGrid":
+        return cls(np.zeros(0, np.int64), np.zeros((0, block, block, block), dtype), fill)
+
+    @classmethod
+    def from_points(
+        cls,
+        indices: np.ndarray,
+        values: np.ndarray,
+        *,
+        fill: float,
+        dtype: np.dtype | type = np.float32,
+        block: int = BLOCK,
+    ) -> "BlockGrid":
+        """Build from grid points ``indices (M, 3) int64`` holding ``values (M,)``.
+
+        Indices must be unique; every other point of a touched block gets ``fill``.
+        """
+        indices = np.asarray(indices, dtype=np.int64)
+        if indices.shape[0] == 0:
+            return cls.empty(fill, dtype, block)
+        bcoords = np.floor_divide(indices, block)
+        local = indices - bcoords * block
+        bkeys = pack_keys(bcoords)
+        keys, inverse = np.unique(bkeys, return_inverse=True)
+        data = np.full((keys.shape[0], block, block, block), fill, dtype=dtype)
+        data[inverse, local[:, 0], local[:, 1], local[:, 2]] = values
+        return cls(keys, data, fill)
+
+    @classmethod
+    def from_blocks(cls, coords: np.ndarray, data: np.ndarray, *, fill: float) -> "BlockGrid":
+        """Build from block coordinates ``(K, 3)`` and their data ``(K, B, B, B)`` (unique coords)."""
+        keys = pack_keys(coords)
+        order = np.argsort(keys, kind="stable")
+        return cls(keys[order], np.ascontiguousarray(data[order]), fill)
+
+    def lookup(self, block_coords: np.ndarray) -> np.ndarray:
+        """Index into :attr:`data` of each block coordinate ``(M, 3)``, ``-1`` where absent."""
+        q = pack_keys(np.asarray(block_coords, dtype=np.int64).reshape(-1, 3))
+        if len(self) == 0:
+            return np.full(q.shape[0], -1, dtype=np.int64)
+        pos = np.searchsorted(self.keys, q)
+        pos_c = np.minimum(pos, len(self) - 1)
+        return np.where(self.keys[pos_c] == q, pos_c, -1)
+
+    def values_at(self, indices: np.ndarray) -> np.ndarray:
+        """Values at grid points ``indices (M, 3) int64`` → ``(M,)`` (``fill`` outside)."""
+        indices = np.asarray(indices, dtype=np.int64).reshape(-1, 3)
+        b = self.block
+        bcoords = np.floor_divide(indices, b)
+        local = indices - bcoords * b
+        idx = self.lookup(bcoords)
+        out = np.full(indices.shape[0], self.fill, dtype=self.data.dtype)
+        hit = idx >= 0
+        out[hit] = self.data[idx[hit], local[hit, 0], local[hit, 1], local[hit, 2]]
+        return out
+
+    def gather_boxes(self, lows: np.ndarray, size: int) -> np.ndarray:
+        """Dense boxes ``[low, low + size)³`` of the grid → ``(T, size, size, size)``.
+
+        Parameters
+        ----------
+        lows : (T, 3) int64, lower corner of each box in grid points.
+        size : int, edge of the boxes.
+        """
+        lows = np.asarray(lows, dtype=np.int64).reshape(-1, 3)
+        b = self.block
+        nb = (size + 2 * b - 2) // b  # blocks per axis that always cover the box
+        b0 = np.floor_divide(lows, b)
+        offs = lows - b0 * b
+        rng = np.arange(nb)
+        rel = np.stack(np.meshgrid(rng, rng, rng, indexing="ij"), axis=-1).reshape(-1, 3)
+        want = (b0[:, None, :] + rel[None, :, :]).reshape(-1, 3)
+        idx = self.lookup(want)
+        padded = np.concatenate([self.data, np.full((1, b, b, b), self.fill, self.data.dtype)], axis=0)
+        blocks = padded[idx].reshape(lows.shape[0], nb, nb, nb, b, b, b)
+        dense = blocks.transpose(0, 1, 4, 2, 5, 3, 6).reshape(lows.shape[0], nb * b, nb * b, nb * b)
+        out = np.empty((lows.shape[0], size, size, size), dtype=self.data.dtype)
+        for t, (ox, oy, oz) in enumerate(offs):
+            out[t] = dense[t, ox : ox + size, oy : oy + size, oz : oz + size]
+        return out
+
+    def bounds_points(self) -> tuple[np.ndarray, np.ndarray]:
+        """Inclusive lower and exclusive upper grid-point corner of the stored blocks."""
+        if len(self) == 0:
+            z = np.zeros(3, np.int64)
+            return z, z
+        c = self.coords
+        return c.min(axis=0) * self.block, (c.max(axis=0) + 1) * self.block

@@ -1,0 +1,142 @@
+"""Stage 3: cell features ``m_c`` (SPEC §3) in sparse blocks.
+
+Everything here works in *cell units*: positions are divided by ``Δx`` and taken
+relative to a world-aligned origin. ``m_c`` is a ratio of two kernel sums, so the
+kernel's ``1/Δx³`` normalisation cancels and the features do not depend on the unit.
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+
+from ._types import NeighborMethod
+from .blocks import BlockGrid, pack_keys, unpack_keys
+from .neighbors import radius_pairs
+
+__all__ = [
+    "KERNEL_RADIUS",
+    "poly6",
+    "particle_density",
+    "cell_features",
+    "cell_features_reference",
+    "feature_block",
+]
+
+#: Kernel support ``R`` in units of Δx (SPEC §3). The network is trained for this value.
+KERNEL_RADIUS = 3.0
+
+# Cell offsets a particle can reach: centres (c + ½) within R of u need
+# c ∈ (u − R − ½, u + R − ½), i.e. 2R = 6 integers from floor(u − R − ½) + 1.
+_REACH = int(2 * KERNEL_RADIUS)
+_STENCIL = np.stack(
+    np.meshgrid(*(np.arange(_REACH),) * 3, indexing="ij"), axis=-1
+).reshape(-1, 3).astype(np.int64)
+
+#: Particles per batch when splatting (bounds the (P, 216) temporaries to ~100 MB).
+_SPLAT_CHUNK = 16_384
+
+
+def poly6(r2: np.ndarray, radius: float = KERNEL_RADIUS) -> np.ndarray:
+    """Poly6 kernel ``W(r, R) = 315/(64 π R⁹) (R² − r²)³`` for ``r < R``, else 0.
+
+    Parameters
+    ----------
+    r2 : array of float64, squared distances ``r²``.
+    radius : float, support ``R`` (same unit as ``r``).
+
+    Returns
+    -------
+    W : array like ``r2``; integrates to 1 over R³.
+    """
+    r2 = np.asarray(r2, dtype=np.float64)
+    R2 = radius * radius
+    c = 315.0 / (64.0 * math.pi * radius**9)
+    d = np.maximum(R2 - r2, 0.0)
+    return c * d * d * d
+
+
+def particle_density(u: np.ndarray, *, method: NeighborMethod = "open3d") -> np.ndarray:
+    """Kernel density ``ρ_p = Σ_q W(|u_p − u_q|, R)`` of each particle, ``q = p`` included.
+
+    Parameters
+    ----------
+    u : (N, 3) float64, particle positions in cell units.
+    method : neighbour-search back end (see :mod:`o3d_fluidsurf.neighbors`).
+
+    Returns
+    -------
+    rho : (N,) float64, in particles per cell³ (≥ W(0) > 0).
+    """
+    rho = np.zeros(u.shape[0], dtype=np.float64)
+    for _, q, _, d2 in radius_pairs(u, KERNEL_RADIUS, method=method):
+        rho += np.bincount(q, weights=poly6(d2), minlength=u.shape[0])
+    return rho
+
+
+def cell_features(u: np.ndarray, inv_rho: np.ndarray) -> BlockGrid:
+    """Splat particles into the sparse feature grid ``m_c = Σ_p W(|x_c − u_p|) / ρ_p``.
+
+    Cell ``c`` has its centre at ``c + ½`` (cell units, relative to the origin that
+    ``u`` is taken from; a stagger is applied by shifting ``u``).
+
+    Parameters
+    ----------
+    u : (N, 3) float64, particle positions in cell units.
+    inv_rho : (N,) float64, ``1 / ρ_p``.
+
+    Returns
+    -------
+    features : BlockGrid of float32 8³ blocks, fill 0; holds every cell within R of a
+        particle (and only blocks touching one).
+    """
+    keys_parts: list[np.ndarray] = []
+    sums_parts: list[np.ndarray] = []
+    base_all = np.floor(u - (KERNEL_RADIUS + 0.5)).astype(np.int64) + 1
+    # Spatially sorted batches touch compact sets of cells, so per-batch sums shrink.
+    order = np.argsort(pack_keys(np.floor_divide(base_all, 8)), kind="stable")
+    for start in range(0, u.shape[0], _SPLAT_CHUNK):
+        sel = order[start : start + _SPLAT_CHUNK]
+        cells = base_all[sel][:, None, :] + _STENCIL[None, :, :]
+        d = (cells + 0.5) - u[sel][:, None, :]
+        w = poly6((d * d).sum(axis=-1)) * inv_rho[sel][:, None]
+        live = w > 0.0
+        k = pack_keys(cells[live])
+        uk, inv = np.unique(k, return_inverse=True)
+        keys_parts.append(uk)
+        sums_parts.append(np.bincount(inv, weights=w[live]))
+    keys = np.concatenate(keys_parts)
+    sums = np.concatenate(sums_parts)
+    uk, inv = np.unique(keys, return_inverse=True)
+    total = np.bincount(inv, weights=sums)
+    return BlockGrid.from_points(unpack_keys(uk), total, fill=0.0, dtype=np.float32)
+
+
+def cell_features_reference(u: np.ndarray, inv_rho: np.ndarray, cells: np.ndarray) -> np.ndarray:
+    """Brute-force ``m_c`` at the given cells — the obviously correct reference.
+
+    Parameters
+    ----------
+    u : (N, 3) float64, particles in cell units; inv_rho : (N,) float64.
+    cells : (M, 3) int64, cell indices.
+
+    Returns
+    -------
+    m : (M,) float64.
+    """
+    centres = np.asarray(cells, dtype=np.float64) + 0.5
+    out = np.zeros(centres.shape[0])
+    for i in range(0, centres.shape[0], 2048):
+        d2 = ((centres[i : i + 2048, None, :] - u[None, :, :]) ** 2).sum(axis=-1)
+        out[i : i + 2048] = poly6(d2) @ inv_rho
+    return out
+
+
+def feature_block(u: np.ndarray, inv_rho: np.ndarray, low: np.ndarray, size: int) -> np.ndarray:
+    """Dense features of the cell box ``[low, low + size)³`` → ``(size, size, size) float32``.
+
+    Used for training samples, so that training and inference share one feature code.
+    """
+    grid = cell_features(u, inv_rho)
+    return grid.gather_boxes(np.asarray(low, dtype=np.int64)[None], size)[0]

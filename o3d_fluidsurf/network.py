@@ -1,0 +1,176 @@
+"""Stage 5: the network (SPEC §4), its dense form, and checkpoint files.
+
+A checkpoint is a ``torch.save`` of plain tensors, numbers and strings only, read back
+with ``torch.load(weights_only=True)``: loading a model file never executes code.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import os
+import tempfile
+from collections.abc import Mapping, Sequence
+from importlib import resources
+from pathlib import Path
+from typing import Any
+
+import torch
+import torch.nn.functional as F
+from torch import nn
+
+from .errors import ModelError
+
+__all__ = ["FluidSDFNet", "save_checkpoint", "load_checkpoint", "load_model", "default_model_path"]
+
+FORMAT = "o3d_fluidsurf-sdfnet"
+FORMAT_VERSION = 1
+WINDOW = 8  # cells per axis in one node's feature window
+SHRINK = WINDOW - 1  # the dense form maps L cells to L − 7 nodes per axis
+
+
+class FluidSDFNet(nn.Module):
+    """Per-node SDF network: an 8³ feature window → ``φ_n / Δx``.
+
+    Parameters
+    ----------
+    channels : (C0, C1, C2, C3), widths of conv0..conv3.
+    hidden : (H0, H1), widths of linear0 and linear1.
+    """
+
+    def __init__(self, channels: Sequence[int] = (16, 32, 32, 64), hidden: Sequence[int] = (64, 32)) -> None:
+        super().__init__()
+        channels = tuple(int(c) for c in channels)
+        hidden = tuple(int(h) for h in hidden)
+        if len(channels) != 4 or len(hidden) != 2 or min(channels + hidden) < 1:
+            raise ModelError(f"channels must be 4 and hidden 2 positive widths, got {channels} and {hidden}")
+        self.channels = channels
+        self.hidden = hidden
+        c0, c1, c2, c3 = channels
+        h0, h1 = hidden
+        self.conv0 = nn.Conv3d(1, c0, 2)
+        self.conv1 = nn.Conv3d(c0, c1, 2)
+        self.conv2 = nn.Conv3d(c1, c2, 2)
+        self.conv3 = nn.Conv3d(c2, c3, 2)
+        self.linear0 = nn.Linear(c3, h0)
+        self.linear1 = nn.Linear(h0, h1)
+        self.linear2 = nn.Linear(h1, 1)
+
+    def forward(self, windows: torch.Tensor) -> torch.Tensor:
+        """Per-node form: ``(B, 1, 8, 8, 8)`` windows → ``(B, 1)`` values ``φ/Δx``."""
+        x = F.relu(self.conv0(windows))
+        x = self.conv1(x)
+        x = F.relu(F.max_pool3d(x, 2, 2))
+        x = F.relu(self.conv2(x))
+        x = F.relu(self.conv3(x))
+        return self._head(x.flatten(1))
+
+    def dense(self, cells: torch.Tensor) -> torch.Tensor:
+        """Dense (shift-and-stitch) form on blocks of cells.
+
+        ``(B, 1, L, L, L)`` features → ``(B, 1, L−7, L−7, L−7)``; output ``u`` is the
+        node whose window starts at cell ``u`` (node ``u + 4``). Same weights and the
+        same arithmetic as :meth:`forward`, for every node at once.
+        """
+        x = F.relu(self.conv0(cells))
+        x = self.conv1(x)
+        x = F.relu(F.max_pool3d(x, 2, 1))
+        x = F.relu(F.conv3d(x, self.conv2.weight, self.conv2.bias, dilation=2))
+        x = F.relu(F.conv3d(x, self.conv3.weight, self.conv3.bias, dilation=2))
+        y = self._head(x.movedim(1, -1))  # linear layers act on channels, i.e. 1×1×1 convs
+        return y.movedim(-1, 1)
+
+    def _head(self, x: torch.Tensor) -> torch.Tensor:
+        x = torch.tanh(self.linear0(x))
+        x = torch.tanh(self.linear1(x))
+        return self.linear2(x)
+
+    def num_parameters(self) -> int:
+        return sum(p.numel() for p in self.parameters())
+
+
+def save_checkpoint(model: FluidSDFNet, path: str | os.PathLike[str], metadata: Mapping[str, Any] | None = None) -> Path:
+    """Write ``model`` with its widths and ``metadata`` (str/number/bool/list values) atomically."""
+    path = Path(path)
+    meta = dict(metadata or {})
+    _check_plain(meta, "metadata")
+    payload = {
+        "format": FORMAT,
+        "version": FORMAT_VERSION,
+        "channels": list(model.channels),
+        "hidden": list(model.hidden),
+        "metadata": meta,
+        "state_dict": {k: v.detach().cpu().clone() for k, v in model.state_dict().items()},
+    }
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
+    os.close(fd)
+    try:
+        torch.save(payload, tmp)
+        os.replace(tmp, path)
+    finally:
+        if os.path.exists(tmp):
+            os.unlink(tmp)
+    return path
+
+
+def _check_plain(value: Any, where: str) -> None:
+    if isinstance(value, Mapping):
+        for k, v in value.items():
+            if not isinstance(k, str):
+                raise ModelError(f"{where} keys must be strings, got {k!r}")
+            _check_plain(v, f"{where}[{k!r}]")
+    elif isinstance(value, (list, tuple)):
+        for i, v in enumerate(value):
+            _check_plain(v, f"{where}[{i}]")
+    elif not (value is None or isinstance(value, (str, int, float, bool))):
+        raise ModelError(f"{where} must hold only str, numbers, bools, lists and dicts, got {type(value).__name__}")
+
+
+def load_checkpoint(path: str | os.PathLike[str]) -> tuple[FluidSDFNet, dict[str, Any]]:
+    """Read a checkpoint written by :func:`save_checkpoint` → ``(model in eval mode, metadata)``.
+
+    Raises
+    ------
+    ModelError
+        The file is missing, is not a torch file, is not one of ours, or its weights do
+        not match its widths.
+    """
+    path = Path(path)
+    if not path.is_file():
+        raise ModelError(f"model file not found: {path}")
+    try:
+        payload = torch.load(path, map_location="cpu", weights_only=True)
+    except Exception as exc:  # torch raises many types for corrupt/pickled-code files
+        raise ModelError(f"{path} is not a readable o3d_fluidsurf model file ({type(exc).__name__}: {exc})".split("\n")[0]) from None
+    if not isinstance(payload, dict) or payload.get("format") != FORMAT:
+        raise ModelError(f"{path} is not an o3d_fluidsurf model file (no '{FORMAT}' header)")
+    if payload.get("version") != FORMAT_VERSION:
+        raise ModelError(f"{path} has model format version {payload.get('version')!r}; this library reads {FORMAT_VERSION}")
+    try:
+        model = FluidSDFNet(payload["channels"], payload["hidden"])
+        model.load_state_dict(payload["state_dict"], strict=True)
+    except (KeyError, RuntimeError, TypeError) as exc:
+        raise ModelError(f"{path}: weights do not match the stored widths ({str(exc).splitlines()[0]})") from None
+    model.eval()
+    meta = dict(payload.get("metadata") or {})
+    meta.setdefault("sha256", hashlib.sha256(path.read_bytes()).hexdigest())
+    return model, meta
+
+
+def default_model_path() -> Path:
+    """Path of the model shipped inside the package."""
+    return Path(str(resources.files("o3d_fluidsurf") / "models" / "default.pt"))
+
+
+def load_model(model: "FluidSDFNet | str | os.PathLike[str] | None" = None) -> FluidSDFNet:
+    """Resolve the ``model`` argument of :func:`reconstruct`: a module, a path, or None (shipped)."""
+    if isinstance(model, FluidSDFNet):
+        return model
+    if model is None:
+        path = default_model_path()
+        if not path.is_file():
+            raise ModelError(f"the shipped model is missing ({path}); reinstall o3d_fluidsurf or pass model=")
+        return load_checkpoint(path)[0]
+    if isinstance(model, (str, os.PathLike)):
+        return load_checkpoint(model)[0]
+    raise ModelError(f"model must be a FluidSDFNet, a path to a model file or None, got {type(model).__name__}")

@@ -1,0 +1,92 @@
+"""The one parameters object of a reconstruction."""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, fields
+
+from ._types import NeighborMethod, Precision, PruneMode
+from .errors import InputError, InputTypeError
+
+#: Default memory budget: refuse reconstructions whose grid would need more than this.
+DEFAULT_MEMORY_BUDGET_BYTES = 8 * 1024**3
+
+
+@dataclass(frozen=True)
+class ReconstructionParams:
+    """Parameters of :func:`o3d_fluidsurf.reconstruct`.
+
+    ``Δx`` is the feature cell size (the ``voxel_size`` argument); the output spacing is
+    ``h = Δx/2`` with doubling and ``h = Δx`` without.
+
+    Attributes
+    ----------
+    band : float, multiple of Δx
+        Half-width of the stored narrow band. Network outputs are clamped to
+        ``±band·Δx``, pruned nodes get ``∓band·Δx`` and the VDB background is
+        ``+band·Δx``. Must cover the trained range of the network (targets reach
+        about 3.7 Δx), hence the default 4.
+    doubling : bool
+        Resolution doubling (SPEC §5): eight staggered coarse reconstructions
+        interleaved into a grid of spacing Δx/2.
+    prune : {"occupancy", "none"}
+        ``"occupancy"`` skips nodes by counting occupied fine cells (size Δx/2) in the
+        node's 16³ fine-cell window through a summed-volume table (SPEC §6);
+        ``"none"`` runs the network on every node within reach of a particle.
+    prune_inside_fraction : float, fraction of the 4096 fine cells of a window
+        A node whose window has more occupied fine cells than this fraction is
+        labelled inside (``-band``). The paper's 2000/4096.
+    tile_nodes : int, count of coarse nodes per axis
+        Edge of one inference tile; the network's dense form runs on
+        ``(tile_nodes + 7)³`` cells to produce ``tile_nodes³`` nodes.
+    batch_tiles : int, count
+        Tiles per network call.
+    neighbor_method : {"open3d", "scipy", "brute"}
+        Radius search used for the particle densities ρ_p.
+    precision : {"float32", "bfloat16"}
+        Arithmetic of the network at inference (float32 is the reference).
+    memory_budget_bytes : int, bytes
+        Reconstructions whose estimated peak grid memory exceeds this are refused up
+        front with the estimate in the message.
+    """
+
+    band: float = 4.0
+    doubling: bool = True
+    prune: PruneMode = "occupancy"
+    prune_inside_fraction: float = 2000.0 / 4096.0
+    tile_nodes: int = 8
+    batch_tiles: int = 32
+    neighbor_method: NeighborMethod = "open3d"
+    precision: Precision = "float32"
+    memory_budget_bytes: int = DEFAULT_MEMORY_BUDGET_BYTES
+
+    def __post_init__(self) -> None:
+        for name in ("band", "prune_inside_fraction"):
+            value = getattr(self, name)
+            if isinstance(value, bool) or not isinstance(value, (int, float)):
+                raise InputTypeError(f"ReconstructionParams.{name} must be a number, got {type(value).__name__}")
+            if not math.isfinite(value) or value <= 0:
+                raise InputError(f"ReconstructionParams.{name} must be a positive finite number, got {value!r}")
+        if self.band < 1.0:
+            raise InputError(f"ReconstructionParams.band is in units of voxel_size and must be >= 1, got {self.band!r}")
+        if self.prune_inside_fraction > 1.0:
+            raise InputError(
+                f"ReconstructionParams.prune_inside_fraction must be in (0, 1], got {self.prune_inside_fraction!r}"
+            )
+        for name in ("tile_nodes", "batch_tiles", "memory_budget_bytes"):
+            value = getattr(self, name)
+            if isinstance(value, bool) or not isinstance(value, int) or value < 1:
+                raise InputError(f"ReconstructionParams.{name} must be a positive integer, got {value!r}")
+        choices = {
+            "prune": ("occupancy", "none"),
+            "neighbor_method": ("open3d", "scipy", "brute"),
+            "precision": ("float32", "bfloat16"),
+        }
+        for name, allowed in choices.items():
+            if getattr(self, name) not in allowed:
+                raise InputError(f"ReconstructionParams.{name} must be one of {allowed}, got {getattr(self, name)!r}")
+        if not isinstance(self.doubling, bool):
+            raise InputTypeError(f"ReconstructionParams.doubling must be a bool, got {self.doubling!r}")
+
+    def as_dict(self) -> dict[str, object]:
+        return {f.name: getattr(self, f.name) for f in fields(self)}
