@@ -36,6 +36,10 @@ class ReconstructionParams:
     prune_inside_fraction : float, fraction of the 4096 fine cells of a window
         A node whose window has more occupied fine cells than this fraction is
         labelled inside (``-band``). The paper's 2000/4096.
+    prune_margin : float, multiple of Δx
+        Inside-pruned nodes are kept at least this far (Chebyshev) from every node that
+        is inferred or outside, so pruning cannot move the surface (see
+        :func:`o3d_fluidsurf.pruning.label_tiles`).
     tile_nodes : int, count of coarse nodes per axis
         Edge of one inference tile; the network's dense form runs on
         ``(tile_nodes + 7)³`` cells to produce ``tile_nodes³`` nodes.
@@ -54,6 +58,7 @@ class ReconstructionParams:
     doubling: bool = True
     prune: PruneMode = "occupancy"
     prune_inside_fraction: float = 2000.0 / 4096.0
+    prune_margin: float = 2.0
     tile_nodes: int = 8
     batch_tiles: int = 32
     neighbor_method: NeighborMethod = "open3d"
@@ -67,6 +72,10 @@ class ReconstructionParams:
                 raise InputTypeError(f"ReconstructionParams.{name} must be a number, got {type(value).__name__}")
             if not math.isfinite(value) or value <= 0:
                 raise InputError(f"ReconstructionParams.{name} must be a positive finite number, got {value!r}")
+        if isinstance(self.prune_margin, bool) or not isinstance(self.prune_margin, (int, float)) or not (
+            math.isfinite(self.prune_margin) and self.prune_margin >= 0
+        ):
+            raise InputError(f"ReconstructionParams.prune_margin must be a finite number >= 0, got {self.prune_margin!r}")
         if self.band < 1.0:
             raise InputError(f"ReconstructionParams.band is in units of voxel_size and must be >= 1, got {self.band!r}")
         if self.prune_inside_fraction > 1.0:
@@ -77,6 +86,8 @@ class ReconstructionParams:
             value = getattr(self, name)
             if isinstance(value, bool) or not isinstance(value, int) or value < 1:
                 raise InputError(f"ReconstructionParams.{name} must be a positive integer, got {value!r}")
+        if self.tile_nodes % 8:
+            raise InputError(f"ReconstructionParams.tile_nodes must be a multiple of 8, got {self.tile_nodes!r}")
         choices = {
             "prune": ("occupancy", "none"),
             "neighbor_method": ("open3d", "scipy", "brute"),

@@ -1,0 +1,169 @@
+"""Stage 4: pruning (SPEC §6) — which nodes need the network at all.
+
+Fine cells have size ``Δx/2`` and fine cell ``F`` covers ``[F, F+1)·Δx/2`` in the
+local frame. The feature window of fine node ``N`` (coarse node ``n`` on stagger
+``(a, b, c)``, ``N = 2n + (a, b, c)``) is exactly the fine cells ``[N−8, N+8)³``, so one
+count per fine node serves all eight staggers. Counts come from a summed-volume table
+per tile, never from loops over windows.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from .blocks import BLOCK, BlockGrid, pack_keys, unpack_keys
+
+__all__ = [
+    "WINDOW_FINE",
+    "occupancy_grid",
+    "candidate_tiles",
+    "window_counts",
+    "window_counts_reference",
+    "classify",
+    "label_tiles",
+    "INSIDE",
+    "OUTSIDE",
+    "INFER",
+]
+
+#: Fine cells per axis in one node's window (8 coarse cells of two fine cells each).
+WINDOW_FINE = 16
+_HALF = WINDOW_FINE // 2
+
+INSIDE: int = -1
+OUTSIDE: int = 1
+INFER: int = 0
+
+
+def occupancy_grid(fine_cells: np.ndarray) -> BlockGrid:
+    """Fine cells holding at least one particle.
+
+    Parameters
+    ----------
+    fine_cells : (N, 3) int64, the fine cell of each particle, ``floor(2 u)``.
+
+    Returns
+    -------
+    occupancy : BlockGrid of uint8 (1 = occupied), fill 0.
+    """
+    occupied = np.unique(pack_keys(fine_cells))
+    return BlockGrid.from_points(unpack_keys(occupied), np.ones(occupied.shape[0], np.uint8), fill=0, dtype=np.uint8)
+
+
+def candidate_tiles(occupancy: BlockGrid, tile: int, margin: int = _HALF) -> np.ndarray:
+    """Tiles of fine nodes whose nodes may see a particle.
+
+    Tile ``t`` holds the fine nodes ``[tile·t, tile·t + tile)³``. It is a candidate when
+    the region ``[tile·t − margin, tile·t + tile + margin)³`` of fine cells meets an
+    occupied block (a superset of the tiles with a non-empty window when
+    ``margin = 8``).
+
+    Returns
+    -------
+    tiles : (T, 3) int64, sorted tile coordinates.
+    """
+    if len(occupancy) == 0:
+        return np.zeros((0, 3), np.int64)
+    b = occupancy.coords
+    lo_cell = b * BLOCK
+    hi_cell = lo_cell + BLOCK
+    # tile·t − margin < hi_cell and tile·t + tile + margin > lo_cell
+    tmin = np.floor_divide(lo_cell - tile - margin, tile) + 1
+    tmax = -np.floor_divide(-(hi_cell + margin), tile) - 1
+    span = int((tmax - tmin).max()) + 1
+    r = np.arange(span)
+    rel = np.stack(np.meshgrid(r, r, r, indexing="ij"), axis=-1).reshape(-1, 3)
+    keys: list[np.ndarray] = []
+    for start in range(0, b.shape[0], 65536):
+        cand = tmin[start : start + 65536, None, :] + rel[None]
+        ok = (cand <= tmax[start : start + 65536, None, :]).all(axis=-1)
+        keys.append(np.unique(pack_keys(cand[ok])))
+    return unpack_keys(np.unique(np.concatenate(keys)))
+
+
+def window_counts(occupancy: BlockGrid, tiles: np.ndarray, tile: int, pad: int = 0) -> np.ndarray:
+    """Occupied fine cells in every node's 16³ window, through a summed-volume table.
+
+    Parameters
+    ----------
+    occupancy : BlockGrid from :func:`occupancy_grid`.
+    tiles : (T, 3) int64 tile coordinates; tile ``t`` holds fine nodes ``[tile·t, tile·t+tile)``.
+    tile : int, tile edge in fine nodes.
+    pad : int, extra nodes on each side (the counts cover ``[tile·t − pad, tile·t + tile + pad)``).
+
+    Returns
+    -------
+    counts : (T, E, E, E) int32 with ``E = tile + 2·pad``.
+    """
+    edge = tile + 2 * pad
+    size = edge + WINDOW_FINE
+    occ = occupancy.gather_boxes(tiles * tile - pad - _HALF, size).astype(np.int32)
+    sat = np.zeros((occ.shape[0], size + 1, size + 1, size + 1), np.int32)
+    sat[:, 1:, 1:, 1:] = occ.cumsum(1).cumsum(2).cumsum(3)
+    w = WINDOW_FINE
+
+    # node i of the box has its window at box cells [i, i + 16): inclusion–exclusion
+    def s(x0: int, y0: int, z0: int) -> np.ndarray:
+        return sat[:, x0 : x0 + edge, y0 : y0 + edge, z0 : z0 + edge]
+
+    return (
+        s(w, w, w) - s(0, w, w) - s(w, 0, w) - s(w, w, 0)
+        + s(0, 0, w) + s(0, w, 0) + s(w, 0, 0) - s(0, 0, 0)
+    )
+
+
+def label_tiles(
+    occupancy: BlockGrid, tiles: np.ndarray, tile: int, inside_fraction: float, margin: int
+) -> np.ndarray:
+    """Prune labels of the fine nodes of each tile.
+
+    The paper's rule (:func:`classify`), then the inside region is eroded by ``margin``
+    nodes: an inside node within Chebyshev distance ``margin`` of a node that is not
+    inside is inferred instead. At high particle densities the paper's count passes
+    its threshold less than 1Δx below the surface; the erosion keeps every pruned node
+    at least ``margin`` nodes away from the inferred band, so the zero level set and
+    the values next to it never depend on pruning.
+
+    Returns
+    -------
+    labels : (T, tile, tile, tile) int8, ``INSIDE``, ``OUTSIDE`` or ``INFER``.
+    """
+    from scipy.ndimage import minimum_filter1d
+
+    counts = window_counts(occupancy, tiles, tile, pad=margin)
+    labels = classify(counts, inside_fraction)
+    if margin > 0:
+        inside = labels == INSIDE
+        # Erosion by a cube is a separable minimum filter; the box border counts as
+        # not inside, which is only conservative (it lies outside the cropped tile).
+        core = inside.view(np.uint8)
+        for axis in (1, 2, 3):
+            core = minimum_filter1d(core, 2 * margin + 1, axis=axis, mode="constant", cval=0)
+        labels[inside & (core == 0)] = INFER
+        labels = labels[:, margin:-margin, margin:-margin, margin:-margin]
+    return np.ascontiguousarray(labels)
+
+
+def window_counts_reference(fine_cells: np.ndarray, nodes: np.ndarray) -> np.ndarray:
+    """Brute-force counts: distinct occupied fine cells in ``[N−8, N+8)³`` for each node.
+
+    Parameters
+    ----------
+    fine_cells : (N, 3) int64, fine cell of each particle; nodes : (M, 3) int64.
+    """
+    occ = np.unique(fine_cells, axis=0)
+    out = np.empty(nodes.shape[0], np.int64)
+    for i, n in enumerate(nodes):
+        inside = ((occ >= n - _HALF) & (occ < n + _HALF)).all(axis=1)
+        out[i] = int(inside.sum())
+    return out
+
+
+def classify(counts: np.ndarray, inside_fraction: float) -> np.ndarray:
+    """Label nodes: ``INSIDE`` (-1) when more than ``inside_fraction`` of the 4096 fine
+    cells are occupied, ``OUTSIDE`` (+1) when none is, else ``INFER`` (0). → int8 like counts."""
+    threshold = inside_fraction * WINDOW_FINE**3
+    labels = np.zeros(counts.shape, np.int8)
+    labels[counts > threshold] = INSIDE
+    labels[counts == 0] = OUTSIDE
+    return labels

@@ -1,0 +1,228 @@
+"""The entry point: particles → narrow-band SDF (stages 1–7 in order)."""
+
+from __future__ import annotations
+
+import itertools
+import os
+import time
+from typing import Any
+
+import numpy as np
+
+from . import pruning
+from ._types import Device
+from .blocks import BLOCK, KEY_LIMIT, BlockGrid
+from .errors import InputTypeError, MemoryBudgetError
+from .features import KERNEL_RADIUS, cell_features, particle_density
+from .inference import resolve_device, run_dense, torch_threads
+from .network import SHRINK, FluidSDFNet, load_model
+from .params import ReconstructionParams
+from .particles import as_positions, check_voxel_size, grid_origin, suggest_voxel_size
+from .surface import FluidSurface
+
+__all__ = ["reconstruct", "estimate_memory"]
+
+# Peak bytes of the fixed-size temporaries: splat batches (16384 × 216 × ~100 B) and
+# one neighbour batch; measured with tracemalloc-free RSS deltas on 100 K particles.
+_FIXED_BYTES = 600 * 1024**2
+# Margin (fine cells) beyond a node's window within which particles still feed its
+# features: the kernel radius R = 3Δx = 6 fine cells.
+_FEATURE_REACH_FINE = int(2 * KERNEL_RADIUS)
+
+
+def estimate_memory(n_particles: int, n_tiles: int, params: ReconstructionParams) -> int:
+    """Upper estimate (bytes) of the peak memory of a reconstruction.
+
+    Counts the per-tile buffers (output values, labels, counts), the feature grid of
+    one stagger (the tiles' input boxes), per-particle arrays and fixed temporaries.
+    """
+    t = params.tile_nodes
+    fine = 2 * t if params.doubling else t
+    per_tile = fine**3 * (4 + 1) + (2 * t) ** 3 * 4 + (t + SHRINK + BLOCK) ** 3 * 4 * 2
+    per_particle = 3 * 8 * 6 + 8 * 4
+    return int(n_tiles * per_tile + n_particles * per_particle + _FIXED_BYTES)
+
+
+def reconstruct(
+    points: Any,
+    voxel_size: float | None = None,
+    *,
+    params: ReconstructionParams | None = None,
+    model: FluidSDFNet | str | os.PathLike[str] | None = None,
+    device: Device = "auto",
+    threads: int | None = None,
+    progress: bool = False,
+) -> FluidSurface:
+    """Reconstruct the fluid surface of particles as a narrow-band SDF.
+
+    Parameters
+    ----------
+    points : open3d.geometry.PointCloud, open3d.t.geometry.PointCloud or (N, 3) array
+        Particle positions sampling the fluid volume.
+    voxel_size : float or None, absolute length
+        Feature cell size ``Δx``. None: :func:`suggest_voxel_size` (~2 particles/cell).
+    params : ReconstructionParams or None (defaults).
+    model : FluidSDFNet, path to a model file, or None for the shipped model.
+    device : "auto", "cpu" or "cuda".
+    threads : int or None, CPU threads for the network (None: torch's default).
+    progress : bool, show a progress bar over the stages (tqdm, on stderr).
+
+    Returns
+    -------
+    FluidSurface
+        φ on nodes of spacing ``h = Δx/2`` (``Δx`` without doubling), with ``stats``
+        holding timings (s) per stage and node counts.
+    """
+    t_start = time.perf_counter()
+    positions = as_positions(points)
+    params = ReconstructionParams() if params is None else params
+    if not isinstance(params, ReconstructionParams):
+        raise InputTypeError(f"params must be a ReconstructionParams, got {type(params).__name__}")
+    dx = suggest_voxel_size(positions) if voxel_size is None else check_voxel_size(voxel_size)
+    torch_device = resolve_device(device)
+    with torch_threads(threads):
+        net = load_model(model).to(torch_device).eval()
+        return _Reconstruction(positions, dx, params, net, torch_device, progress, t_start).run()
+
+
+class _Reconstruction:
+    """One run of the pipeline; keeps the per-stage timings."""
+
+    def __init__(self, positions, dx, params, net, device, progress, t_start):
+        self.positions = positions
+        self.dx = dx
+        self.params = params
+        self.net = net
+        self.device = device
+        self.timings: dict[str, float] = {}
+        self.t_last = t_start
+        self.bar = None
+        if progress:
+            from tqdm.auto import tqdm
+
+            staggers = 8 if params.doubling else 1
+            self.bar = tqdm(total=3 + staggers, desc="reconstruct", unit="stage", leave=False)
+
+    def _tick(self, stage: str, advance: bool = True) -> None:
+        now = time.perf_counter()
+        self.timings[stage] = self.timings.get(stage, 0.0) + now - self.t_last
+        self.t_last = now
+        if advance and self.bar is not None:
+            self.bar.set_postfix_str(stage)
+            self.bar.update(1)
+
+    def run(self) -> FluidSurface:
+        p, dx = self.params, self.dx
+        try:
+            origin = grid_origin(self.positions, dx)
+            # Relative to a whole-cell origin: far-away data keeps its precision.
+            u = (self.positions - origin * dx) / dx
+            fine_cells = np.floor(2.0 * u).astype(np.int64)
+            self._check_extent(fine_cells)
+            tile = p.tile_nodes
+            tile2 = 2 * tile  # fine nodes per tile edge (all staggers)
+            occ = pruning.occupancy_grid(fine_cells)
+            margin = pruning.WINDOW_FINE // 2 + (0 if p.prune == "occupancy" else _FEATURE_REACH_FINE)
+            tiles = pruning.candidate_tiles(occ, tile2, margin)
+            estimate = estimate_memory(len(u), len(tiles), p)
+            if estimate > p.memory_budget_bytes:
+                raise MemoryBudgetError(
+                    f"this reconstruction needs about {estimate / 1024**3:.2f} GiB "
+                    f"({len(tiles):,} tiles of {tile2}³ nodes for {len(u):,} particles at voxel_size={dx:g}), "
+                    f"over the budget of {p.memory_budget_bytes / 1024**3:.2f} GiB: raise voxel_size or "
+                    "ReconstructionParams.memory_budget_bytes"
+                )
+            labels2 = self._labels(occ, tiles, tile2)
+            self._tick("pruning")
+
+            rho = particle_density(u, method=p.neighbor_method)
+            inv_rho = 1.0 / rho
+            self._tick("neighbours")
+
+            band = p.band * dx
+            labels = labels2 if p.doubling else labels2[:, ::2, ::2, ::2]
+            values = np.where(labels == pruning.INSIDE, -band, band).astype(np.float32)
+            inferred = 0
+            staggers = list(itertools.product((0, 1), repeat=3)) if p.doubling else [(0, 0, 0)]
+            for abc in staggers:
+                inferred += self._stagger(u, inv_rho, abc, tiles, labels, values, band)
+                if self.bar is not None:
+                    self.bar.update(1)
+            surface = self._assemble(tiles, values, band, origin, inferred, labels)
+            self._tick("assemble")
+            return surface
+        finally:
+            if self.bar is not None:
+                self.bar.close()
+
+    def _check_extent(self, fine_cells: np.ndarray) -> None:
+        extent = fine_cells.max(axis=0) - fine_cells.min(axis=0)
+        if int(extent.max()) >= (KEY_LIMIT - 4) * BLOCK:
+            raise MemoryBudgetError(
+                f"the particles span {int(extent.max()):,} fine cells along one axis at voxel_size={self.dx:g}, "
+                f"more than the grid's limit of {(KEY_LIMIT - 4) * BLOCK:,}: raise voxel_size"
+            )
+
+    def _labels(self, occ: BlockGrid, tiles: np.ndarray, tile2: int) -> np.ndarray:
+        p = self.params
+        if p.prune == "none":
+            return np.zeros((len(tiles), tile2, tile2, tile2), np.int8)
+        margin = int(np.ceil(2.0 * p.prune_margin))  # Δx → fine nodes
+        out = np.empty((len(tiles), tile2, tile2, tile2), np.int8)
+        for s in range(0, len(tiles), 32):
+            out[s : s + 32] = pruning.label_tiles(occ, tiles[s : s + 32], tile2, p.prune_inside_fraction, margin)
+        return out
+
+    def _stagger(self, u, inv_rho, abc, tiles, labels, values, band) -> int:
+        """Features and network for one stagger; writes its nodes into ``values``."""
+        p = self.params
+        tile = p.tile_nodes
+        a, b, c = abc
+        view = (slice(None), slice(a, None, 2), slice(b, None, 2), slice(c, None, 2)) if p.doubling else (slice(None),) * 4
+        need = (labels[view] == pruning.INFER).reshape(len(tiles), -1).any(axis=1)
+        todo = np.flatnonzero(need)
+        if todo.size == 0:
+            self._tick("inference", advance=False)
+            return 0
+        feats = cell_features(u - 0.5 * np.asarray(abc, dtype=np.float64), inv_rho)
+        self._tick("features", advance=False)
+        n = 0
+        for s in range(0, todo.size, p.batch_tiles):
+            idx = todo[s : s + p.batch_tiles]
+            # Coarse nodes [tile·t, tile·t + tile) need the cells [tile·t − 4, tile·t + tile + 3).
+            cells = feats.gather_boxes(tiles[idx] * tile - 4, tile + SHRINK)
+            phi = np.clip(run_dense(self.net, cells, device=self.device, precision=p.precision) * self.dx, -band, band)
+            sub_labels = labels[view][idx]
+            sub_values = values[view][idx]
+            infer = sub_labels == pruning.INFER
+            sub_values[infer] = phi[infer]
+            values[(idx,) + view[1:]] = sub_values
+            n += int(infer.sum())
+        self._tick("inference", advance=False)
+        return n
+
+    def _assemble(self, tiles, values, band, origin, inferred, labels) -> FluidSurface:
+        p = self.params
+        edge = values.shape[1]
+        per = edge // BLOCK
+        blocks = values.reshape(len(tiles), per, BLOCK, per, BLOCK, per, BLOCK).transpose(0, 1, 3, 5, 2, 4, 6)
+        blocks = blocks.reshape(-1, BLOCK, BLOCK, BLOCK)
+        r = np.arange(per)
+        rel = np.stack(np.meshgrid(r, r, r, indexing="ij"), axis=-1).reshape(-1, 3)
+        coords = (tiles[:, None, :] * per + rel[None]).reshape(-1, 3)
+        keep = (blocks < band).any(axis=(1, 2, 3))
+        grid = BlockGrid.from_blocks(coords[keep], blocks[keep], fill=band)
+        h = self.dx / 2 if p.doubling else self.dx
+        origin_index = origin * (2 if p.doubling else 1)
+        stats = {
+            "particles": int(len(self.positions)),
+            "feature_voxel_size": self.dx,
+            "tiles": int(len(tiles)),
+            "nodes_inferred": int(inferred),
+            "nodes_pruned_inside": int((labels == pruning.INSIDE).sum()),
+            "nodes_pruned_outside": int((labels == pruning.OUTSIDE).sum()),
+            "blocks": int(keep.sum()),
+            "timings_s": self.timings,  # the final tick still lands here
+            "params": p.as_dict(),
+        }
+        return FluidSurface(grid, h, origin_index, band, stats)

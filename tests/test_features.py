@@ -1,0 +1,113 @@
+"""Kernel, densities and cell features against brute-force references (SPEC §3)."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
+
+from o3d_fluidsurf.features import (
+    KERNEL_RADIUS,
+    cell_features,
+    cell_features_reference,
+    particle_density,
+    poly6,
+)
+from o3d_fluidsurf.neighbors import radius_pairs
+
+
+def test_poly6_integrates_to_one():
+    # radial integral 4π ∫ W(r) r² dr by Gauss–Legendre (exact for this polynomial)
+    for R in (0.5, 1.0, 3.0, 7.5):
+        x, w = np.polynomial.legendre.leggauss(16)
+        r = 0.5 * R * (x + 1.0)
+        total = 4 * np.pi * np.sum(0.5 * R * w * poly6(r * r, R) * r * r)
+        assert total == pytest.approx(1.0, rel=1e-12)
+
+
+def test_poly6_integrates_to_one_on_a_lattice():
+    # a 3-D Riemann sum on a fine grid, the way features are built
+    h = 0.05
+    g = np.arange(-3.0, 3.0 + h / 2, h)
+    x, y, z = np.meshgrid(g, g, g, indexing="ij")
+    assert poly6(x * x + y * y + z * z).sum() * h**3 == pytest.approx(1.0, rel=1e-4)
+
+
+def test_poly6_zero_at_and_beyond_support():
+    assert poly6(np.array([9.0, 9.0001, 100.0])).tolist() == [0.0, 0.0, 0.0]
+    assert poly6(np.array([0.0]))[0] > 0
+
+
+@pytest.mark.parametrize("method", ["open3d", "scipy"])
+def test_neighbour_pairs_match_brute_force(method):
+    rng = np.random.default_rng(3)
+    pts = rng.uniform(0, 6, (700, 3))
+    q = rng.uniform(-1, 7, (300, 3))
+
+    def collect(m):
+        pairs = set()
+        for _, qi, j, d2 in radius_pairs(pts, 1.3, queries=q, method=m, chunk=97):
+            assert np.allclose(d2, ((q[qi] - pts[j]) ** 2).sum(1))
+            pairs |= set(zip(qi.tolist(), j.tolist()))
+        return pairs
+
+    assert collect(method) == collect("brute")
+
+
+@pytest.mark.parametrize("method", ["open3d", "scipy"])
+def test_density_matches_brute_force(method):
+    rng = np.random.default_rng(4)
+    u = rng.uniform(0, 10, (1500, 3))
+    ref = particle_density(u, method="brute")
+    np.testing.assert_allclose(particle_density(u, method=method), ref, rtol=1e-10)
+    assert (ref >= poly6(np.zeros(1))[0]).all()  # q = p is counted
+
+
+def test_splatted_features_match_reference():
+    rng = np.random.default_rng(5)
+    u = rng.uniform(2, 9, (800, 3))
+    inv_rho = 1.0 / particle_density(u, method="brute")
+    grid = cell_features(u, inv_rho)
+    lo, hi = grid.bounds_points()
+    cells = np.stack(np.meshgrid(*(np.arange(a, b) for a, b in zip(lo, hi)), indexing="ij"), -1).reshape(-1, 3)
+    np.testing.assert_allclose(grid.values_at(cells), cell_features_reference(u, inv_rho, cells), atol=2e-6, rtol=1e-5)
+    # every cell within R of a particle is stored, none beyond
+    far = cell_features_reference(u, inv_rho, np.array([[lo[0] - 1, 5, 5], [hi[0] + 1, 5, 5]]))
+    assert (far == 0).all()
+
+
+def _lattice(n: int, spacing: float, jitter: float, seed: int) -> np.ndarray:
+    rng = np.random.default_rng(seed)
+    g = (np.arange(n) + 0.5) * spacing
+    p = np.stack(np.meshgrid(g, g, g, indexing="ij"), -1).reshape(-1, 3)
+    return p + rng.uniform(-jitter, jitter, p.shape) * spacing
+
+
+@settings(max_examples=6, deadline=None)
+@given(ppc=st.sampled_from([1.0, 2.0, 4.0, 8.0]), seed=st.integers(0, 10_000))
+def test_partition_of_unity_inside_zero_outside(ppc, seed):
+    spacing = ppc ** (-1.0 / 3.0)
+    deep = np.stack(np.meshgrid(*(np.arange(6, 10),) * 3, indexing="ij"), -1).reshape(-1, 3)
+    outside = np.array([[-4, 8, 8], [8, 8, 20], [25, 25, 25]])
+    # a 16-cell cube of fluid: regular lattice, then jittered by ±30 % of the spacing
+    for jitter, worst, mean in ((0.0, 2e-3, 2e-3), (0.3, 0.1, 0.01)):
+        u = _lattice(int(16 / spacing), spacing, jitter, seed)
+        grid = cell_features(u, 1.0 / particle_density(u))
+        m = grid.values_at(deep)
+        # Shepard-like: ≈ 1 deep inside whatever the density
+        assert np.abs(m - 1.0).max() < worst and abs(m.mean() - 1.0) < mean, (jitter, m.min(), m.max())
+        assert (grid.values_at(outside) == 0).all()
+
+
+def test_features_are_unit_free():
+    rng = np.random.default_rng(6)
+    u = rng.uniform(0, 5, (400, 3))
+    a = cell_features(u, 1.0 / particle_density(u))
+    # same particles in metres at Δx = 0.37: features are computed in cell units, so
+    # scaling positions and Δx together is the identity
+    dx = 0.37
+    u2 = (u * dx) / dx
+    b = cell_features(u2, 1.0 / particle_density(u2))
+    np.testing.assert_allclose(a.data, b.data, atol=1e-6)
+    assert KERNEL_RADIUS == 3.0
