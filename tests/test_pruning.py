@@ -1,0 +1,101 @@
+"""Sparse blocks and pruning counts against brute force (SPEC §6)."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from o3d_fluidsurf import pruning
+from o3d_fluidsurf.blocks import BlockGrid, pack_keys, unpack_keys
+
+
+def test_pack_round_trip_and_order():
+    rng = np.random.default_rng(0)
+    c = rng.integers(-(2**20), 2**20, (1000, 3))
+    np.testing.assert_array_equal(unpack_keys(pack_keys(c)), c)
+    order = np.lexsort((c[:, 2], c[:, 1], c[:, 0]))
+    assert (np.diff(pack_keys(c[order])) >= 0).all()
+
+
+def test_gather_boxes_matches_dense():
+    rng = np.random.default_rng(1)
+    idx = np.unique(rng.integers(-20, 30, (3000, 3)), axis=0)
+    vals = rng.normal(size=len(idx)).astype(np.float32)
+    grid = BlockGrid.from_points(idx, vals, fill=-7.0)
+    dense = np.full((80, 80, 80), -7.0, np.float32)
+    dense[tuple((idx + 30).T)] = vals
+    lows = rng.integers(-35, 35, (20, 3))
+    boxes = grid.gather_boxes(lows, 11)
+    for b, lo in zip(boxes, lows):
+        ref = np.full((11, 11, 11), -7.0, np.float32)
+        a = np.maximum(lo + 30, 0)
+        e = np.minimum(lo + 30 + 11, 80)
+        ref[tuple(slice(x - l - 30, y - l - 30) for x, y, l in zip(a, e, lo))] = dense[tuple(slice(x, y) for x, y in zip(a, e))]
+        np.testing.assert_array_equal(b, ref)
+    np.testing.assert_array_equal(grid.values_at(idx), vals)
+
+
+def _fine_cells(n: int, seed: int) -> np.ndarray:
+    rng = np.random.default_rng(seed)
+    u = rng.normal(scale=5.0, size=(n, 3)) + 3.0
+    return np.floor(2 * u).astype(np.int64)
+
+
+def test_window_counts_match_brute_force():
+    fine = _fine_cells(1500, 2)
+    occ = pruning.occupancy_grid(fine)
+    tile = 16
+    tiles = pruning.candidate_tiles(occ, tile)
+    rng = np.random.default_rng(3)
+    pick = rng.choice(len(tiles), size=min(6, len(tiles)), replace=False)
+    counts = pruning.window_counts(occ, tiles[pick], tile)
+    for c, t in zip(counts, tiles[pick]):
+        local = rng.integers(0, tile, (40, 3))
+        ref = pruning.window_counts_reference(fine, t * tile + local)
+        np.testing.assert_array_equal(c[tuple(local.T)], ref)
+    padded = pruning.window_counts(occ, tiles[pick[:1]], tile, pad=3)
+    np.testing.assert_array_equal(padded[0, 3:-3, 3:-3, 3:-3], counts[0])
+
+
+def test_candidate_tiles_cover_every_node_that_sees_a_particle():
+    fine = _fine_cells(300, 4)
+    occ = pruning.occupancy_grid(fine)
+    tile = 16
+    tiles = {tuple(t) for t in pruning.candidate_tiles(occ, tile)}
+    lo, hi = fine.min(0) - 10, fine.max(0) + 10
+    rng = np.random.default_rng(5)
+    nodes = rng.integers(lo, hi, (3000, 3))
+    counts = pruning.window_counts_reference(fine, nodes)
+    for n, c in zip(nodes, counts):
+        if c > 0:
+            assert tuple(np.floor_divide(n, tile)) in tiles
+
+
+def test_classify_and_erosion():
+    counts = np.zeros((1, 24, 24, 24), np.int32)
+    counts[:, 2:22, 2:22, 2:22] = 10
+    counts[:, 6:18, 6:18, 6:18] = 4000
+    labels = pruning.classify(counts, 2000 / 4096)
+    assert (labels[0, 0, 0, 0], labels[0, 3, 3, 3], labels[0, 10, 10, 10]) == (pruning.OUTSIDE, pruning.INFER, pruning.INSIDE)
+
+
+def test_label_tiles_keeps_inside_nodes_away_from_the_band():
+    # a dense block of particles: deep nodes inside, and none pruned within the margin
+    g = np.arange(0, 40)
+    fine = np.stack(np.meshgrid(g, g, g, indexing="ij"), -1).reshape(-1, 3)
+    occ = pruning.occupancy_grid(fine)
+    tiles = pruning.candidate_tiles(occ, 16)
+    margin = 4
+    labels = np.concatenate([pruning.label_tiles(occ, tiles[i : i + 1], 16, 2000 / 4096, margin) for i in range(len(tiles))])
+    raw = pruning.classify(pruning.window_counts(occ, tiles, 16), 2000 / 4096)
+    assert (labels == pruning.INSIDE).sum() > 0
+    assert ((labels == pruning.INSIDE) <= (raw == pruning.INSIDE)).all()  # erosion only removes
+    # every inside node: all nodes within the margin are raw-inside
+    nodes = []
+    for t, lab in zip(tiles, labels):
+        for loc in np.argwhere(lab == pruning.INSIDE)[::97]:
+            nodes.append(t * 16 + loc)
+    for n in nodes:
+        box = n + np.stack(np.meshgrid(*(np.arange(-margin, margin + 1),) * 3, indexing="ij"), -1).reshape(-1, 3)
+        c = pruning.window_counts_reference(fine, box)
+        assert (c > 2000).all()
