@@ -1,0 +1,154 @@
+"""The engine end to end: input checks, budget, invariances, pruning, threads.
+
+Tests with ``random_model`` check plumbing and invariances (which hold for any
+weights); surface quality is measured with the shipped model in test_model.py.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+import open3d as o3d
+import pytest
+
+import o3d_fluidsurf as fs
+from o3d_fluidsurf.errors import InputError, InputTypeError, MemoryBudgetError
+
+from conftest import ball_particles
+
+DX = 0.05
+
+
+@pytest.fixture(scope="module")
+def ball():
+    return ball_particles(2500, 0.3, seed=1)  # ≈ 2 ppc at Δx = 0.05
+
+
+def test_accepts_open3d_clouds_and_arrays(ball, random_model):
+    legacy = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(ball))
+    tensor = o3d.t.geometry.PointCloud(o3d.core.Tensor(ball.astype(np.float32)))
+    a = fs.reconstruct(ball, DX, model=random_model)
+    b = fs.reconstruct(legacy, DX, model=random_model)
+    c = fs.reconstruct(tensor, DX, model=random_model)
+    np.testing.assert_array_equal(a.grid.data, b.grid.data)
+    assert a.voxel_size == pytest.approx(DX / 2) and c.voxel_size == pytest.approx(DX / 2)
+    assert np.abs(c.grid.data - a.grid.data).max() < 1e-3 * DX  # float32 input
+
+
+@pytest.mark.parametrize(
+    "points,exc,match",
+    [
+        (np.zeros((0, 3)), InputError, "empty"),
+        (np.zeros((5, 2)), InputError, r"shape \(N, 3\)"),
+        (np.zeros(3), InputError, r"shape \(N, 3\)"),
+        (np.array([[0, 0, np.nan]]), InputError, "non-finite"),
+        (np.array([[0, 0, np.inf], [1, 1, 1]]), InputError, "non-finite"),
+        (np.array([["a", "b", "c"]]), InputTypeError, "real numbers"),
+        ("points.ply", InputTypeError, "PointCloud"),
+        (None, InputTypeError, "PointCloud"),
+    ],
+)
+def test_bad_points_fail_early(points, exc, match, random_model):
+    with pytest.raises(exc, match=match):
+        fs.reconstruct(points, DX, model=random_model)
+
+
+@pytest.mark.parametrize("vs", [0.0, -1.0, float("nan"), float("inf"), "0.1", True])
+def test_bad_voxel_size(vs, ball, random_model):
+    with pytest.raises((InputError, InputTypeError), match="voxel_size"):
+        fs.reconstruct(ball, vs, model=random_model)
+
+
+def test_bad_params_and_threads(ball, random_model):
+    with pytest.raises(InputError, match="band"):
+        fs.ReconstructionParams(band=0.5)
+    with pytest.raises(InputError, match="tile_nodes"):
+        fs.ReconstructionParams(tile_nodes=12)
+    with pytest.raises(InputError, match="prune"):
+        fs.ReconstructionParams(prune="sometimes")  # type: ignore[arg-type]
+    with pytest.raises(InputTypeError, match="params"):
+        fs.reconstruct(ball, DX, params={"band": 3}, model=random_model)  # type: ignore[arg-type]
+    with pytest.raises(InputTypeError, match="threads"):
+        fs.reconstruct(ball, DX, model=random_model, threads=0)
+    with pytest.raises(InputError, match="device"):
+        fs.reconstruct(ball, DX, model=random_model, device="tpu")  # type: ignore[arg-type]
+
+
+def test_memory_budget_refused_up_front(random_model):
+    rng = np.random.default_rng(0)
+    spread = rng.uniform(0, 1000, (2000, 3))  # isolated particles over a kilometre
+    with pytest.raises(MemoryBudgetError, match=r"GiB"):
+        fs.reconstruct(spread, 0.01, model=random_model, params=fs.ReconstructionParams(memory_budget_bytes=2**30))
+    with pytest.raises(MemoryBudgetError, match="span"):
+        fs.reconstruct(np.array([[0, 0, 0], [1e4, 0, 0]]), 1e-4, model=random_model)
+
+
+def test_suggest_voxel_size_gives_two_particles_per_cell():
+    rng = np.random.default_rng(2)
+    p = rng.uniform(0, 1, (40000, 3))  # 40000 particles per unit volume
+    dx = fs.suggest_voxel_size(p)
+    assert 40000 * dx**3 == pytest.approx(2.0, rel=0.15)
+    g = (np.arange(30) + 0.5) / 30  # SPH-like lattice, 27000 per unit volume
+    lattice = np.stack(np.meshgrid(g, g, g, indexing="ij"), -1).reshape(-1, 3)
+    assert 27000 * fs.suggest_voxel_size(lattice, ppc=4.0) ** 3 == pytest.approx(4.0, rel=0.2)
+
+
+def test_translation_by_whole_cells_translates_sample_exactly(ball, random_model):
+    # Δx a power of two and a whole-cell shift: every coordinate stays exactly representable
+    dx = 2.0**-4
+    p = ball_particles(900, 0.5, seed=3)
+    shift = np.array([7, -3, 12]) * dx
+    a = fs.reconstruct(p, dx, model=random_model)
+    b = fs.reconstruct(p + shift, dx, model=random_model)
+    np.testing.assert_array_equal(a.grid.data, b.grid.data)
+    np.testing.assert_array_equal(a.origin_index + np.array([14, -6, 24]), b.origin_index)
+    # dyadic queries, so that q + shift is exact too
+    q = np.round(np.random.default_rng(4).uniform(-0.7, 0.7, (3000, 3)) * 4096) / 4096
+    np.testing.assert_array_equal(a.sample(q), b.sample(q + shift))
+
+
+def test_far_from_origin_gives_the_same_surface(ball, random_model):
+    far = np.array([1e5, -1e5, 1e5])
+    a = fs.reconstruct(ball, DX, model=random_model)
+    b = fs.reconstruct(ball + far, DX, model=random_model)
+    q = np.random.default_rng(5).uniform(-0.4, 0.4, (3000, 3))
+    # positions are only known to ~1e-11 at 1e5 m, so this is as exact as float64 allows
+    np.testing.assert_allclose(a.sample(q), b.sample(q + far), atol=1e-6 * DX)
+    lo, hi = b.bounds
+    assert np.all(lo > far - 0.5) and np.all(hi < far + 0.5)
+
+
+def test_threads_and_progress_do_not_change_values(ball, random_model, capsys):
+    a = fs.reconstruct(ball, DX, model=random_model, threads=1)
+    b = fs.reconstruct(ball, DX, model=random_model, threads=2, progress=True)
+    np.testing.assert_allclose(a.grid.data, b.grid.data, atol=1e-6 * DX)
+    assert "reconstruct" in capsys.readouterr().err
+
+
+def test_neighbour_methods_agree(ball, random_model):
+    a = fs.reconstruct(ball, DX, model=random_model)
+    b = fs.reconstruct(ball, DX, model=random_model, params=fs.ReconstructionParams(neighbor_method="scipy"))
+    np.testing.assert_allclose(a.grid.data, b.grid.data, atol=1e-5 * DX)
+
+
+def test_result_object(ball, random_model):
+    s = fs.reconstruct(ball, DX, model=random_model)
+    st = s.stats
+    assert st["particles"] == len(ball) and st["feature_voxel_size"] == DX
+    assert set(st["timings_s"]) >= {"pruning", "neighbours", "features", "inference", "assemble"}
+    assert np.all(np.abs(s.grid.data) <= s.band + 1e-7)
+    far = s.sample(np.array([[5.0, 5.0, 5.0]]))
+    assert far[0] == pytest.approx(s.band)
+    origin, h, values = s.to_dense()
+    assert h == s.voxel_size and values.ndim == 3
+    # the dense array and sample() agree at nodes
+    idx = np.array([[3, 4, 5], [10, 12, 9]])
+    np.testing.assert_allclose(s.sample(origin + idx * h), values[tuple(idx.T)], atol=1e-6)
+
+
+def test_no_doubling_gives_dx_spacing(ball, random_model):
+    s = fs.reconstruct(ball, DX, model=random_model, params=fs.ReconstructionParams(doubling=False))
+    assert s.voxel_size == pytest.approx(DX)
+    d = fs.reconstruct(ball, DX, model=random_model)
+    # the base stagger of the doubled grid is the undoubled grid
+    nodes = np.random.default_rng(6).integers(-6, 6, (500, 3)) * DX
+    np.testing.assert_allclose(s.sample(nodes), d.sample(nodes), atol=1e-6 * DX)
