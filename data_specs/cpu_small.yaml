@@ -1,13 +1,13 @@
 # The spec of the shipped model: the paper's composition at a size a 2-core CPU
-# generates and trains on within one working session. Also adds 4 ppc (paper §3.5
+# generates (~25 min) and trains on (~3 min an epoch) within one working session. Also adds 4 ppc (paper §3.5
 # names 1, 2 and 4 ppc) so the model sees the densities it is evaluated at.
 name: cpu_small
 seed: 7
 samples:
-  train: 163840
+  train: 327680
   val: 16384
 shard_size: 8192
-samples_per_body: 192        # bodies cost ~3 s each to sample on this CPU
+samples_per_body: 128        # 10³ blocks drawn from one sampled body
 shapes: [sphere, capped_cone, torus, capped_cylinder]
 strategies:
   regular:    {weight: 1.0, ppc: {1: 0.5, 2: 0.3, 4: 0.2}}

@@ -7,8 +7,9 @@ from typing import Literal
 #: Where the network runs. ``"auto"`` picks CUDA when present, else the CPU.
 Device = Literal["auto", "cpu", "cuda"]
 
-#: Neighbour-search back end for particle densities (``"brute"`` is the O(N²) reference).
-NeighborMethod = Literal["open3d", "scipy", "brute"]
+#: Neighbour search for particle densities: ``"cells"`` a compiled cell list,
+#: ``"open3d"`` ``o3d.core.nns``, ``"scipy"`` ``cKDTree``, ``"brute"`` the O(N²) reference.
+NeighborMethod = Literal["cells", "open3d", "scipy", "brute"]
 
 #: Pruning rule: ``"occupancy"`` is the paper's summed-volume count of occupied fine
 #: cells, ``"none"`` infers every node that may lie in the band.

@@ -57,25 +57,38 @@ def poly6(r2: np.ndarray, radius: float = KERNEL_RADIUS) -> np.ndarray:
     return c * d * d * d
 
 
-def particle_density(u: np.ndarray, *, method: NeighborMethod = "open3d") -> np.ndarray:
+def particle_density(u: np.ndarray, *, method: NeighborMethod = "cells") -> np.ndarray:
     """Kernel density ``ρ_p = Σ_q W(|u_p − u_q|, R)`` of each particle, ``q = p`` included.
 
     Parameters
     ----------
     u : (N, 3) float64, particle positions in cell units.
-    method : neighbour-search back end (see :mod:`o3d_fluidsurf.neighbors`).
+    method : ``"cells"`` (compiled cell list, the fastest measured here; falls back to
+        open3d without numba) or a back end of :mod:`o3d_fluidsurf.neighbors`.
 
     Returns
     -------
     rho : (N,) float64, in particles per cell³ (≥ W(0) > 0).
     """
+    if method == "cells":
+        from ._kernels import HAVE_NUMBA, density
+
+        if HAVE_NUMBA:
+            keys = pack_keys(np.floor(u / KERNEL_RADIUS).astype(np.int64))
+            order = np.argsort(keys, kind="stable")
+            # particles sorted by cell: neighbours are contiguous in memory
+            us = np.ascontiguousarray(u[order], np.float64)
+            rho = np.empty(u.shape[0])
+            rho[order] = density(us, keys[order], np.arange(u.shape[0]), KERNEL_RADIUS, 1)
+            return rho
+        method = "open3d"
     rho = np.zeros(u.shape[0], dtype=np.float64)
     for _, q, _, d2 in radius_pairs(u, KERNEL_RADIUS, method=method):
         rho += np.bincount(q, weights=poly6(d2), minlength=u.shape[0])
     return rho
 
 
-def cell_features(u: np.ndarray, inv_rho: np.ndarray) -> BlockGrid:
+def cell_features(u: np.ndarray, inv_rho: np.ndarray, *, compiled: bool | None = None) -> BlockGrid:
     """Splat particles into the sparse feature grid ``m_c = Σ_p W(|x_c − u_p|) / ρ_p``.
 
     Cell ``c`` has its centre at ``c + ½`` (cell units, relative to the origin that
@@ -88,9 +101,20 @@ def cell_features(u: np.ndarray, inv_rho: np.ndarray) -> BlockGrid:
 
     Returns
     -------
+    compiled : bool or None, use the numba kernel (None: when numba is installed);
+        False runs the vectorised numpy splat (same values up to summation order).
+
+    Returns
+    -------
     features : BlockGrid of float32 8³ blocks, fill 0; holds every cell within R of a
         particle (and only blocks touching one).
     """
+    from . import _kernels
+
+    if compiled is None:
+        compiled = _kernels.HAVE_NUMBA
+    if compiled:
+        return _cell_features_compiled(u, inv_rho)
     keys_parts: list[np.ndarray] = []
     sums_parts: list[np.ndarray] = []
     base_all = np.floor(u - (KERNEL_RADIUS + 0.5)).astype(np.int64) + 1
@@ -111,6 +135,22 @@ def cell_features(u: np.ndarray, inv_rho: np.ndarray) -> BlockGrid:
     uk, inv = np.unique(keys, return_inverse=True)
     total = np.bincount(inv, weights=sums)
     return BlockGrid.from_points(unpack_keys(uk), total, fill=0.0, dtype=np.float32)
+
+
+def _cell_features_compiled(u: np.ndarray, inv_rho: np.ndarray) -> BlockGrid:
+    from ._kernels import splat
+
+    if u.shape[0] == 0:
+        return BlockGrid.empty(0.0)
+    base = np.floor(u - (KERNEL_RADIUS + 0.5)).astype(np.int64) + 1
+    lo = np.floor_divide(base, 8)
+    hi = np.floor_divide(base + _REACH - 1, 8)
+    corners = [np.where(np.array(c, bool), hi, lo) for c in np.ndindex(2, 2, 2)]
+    keys = np.unique(pack_keys(np.concatenate(corners)))
+    data = np.zeros((keys.shape[0], 8, 8, 8), np.float64)
+    splat(np.ascontiguousarray(u, np.float64), np.ascontiguousarray(inv_rho, np.float64), keys, data, KERNEL_RADIUS)
+    live = data.reshape(len(keys), -1).any(axis=1)
+    return BlockGrid(keys[live], data[live].astype(np.float32), 0.0)
 
 
 def cell_features_reference(u: np.ndarray, inv_rho: np.ndarray, cells: np.ndarray) -> np.ndarray:

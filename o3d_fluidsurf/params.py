@@ -45,8 +45,9 @@ class ReconstructionParams:
         ``(tile_nodes + 7)³`` cells to produce ``tile_nodes³`` nodes.
     batch_tiles : int, count
         Tiles per network call.
-    neighbor_method : {"open3d", "scipy", "brute"}
-        Radius search used for the particle densities ρ_p.
+    neighbor_method : {"cells", "open3d", "scipy", "brute"}
+        Radius search used for the particle densities ρ_p (``"cells"``: compiled cell
+        list, fastest measured here; the others are checked against it in the tests).
     precision : {"float32", "bfloat16"}
         Arithmetic of the network at inference (float32 is the reference).
     memory_budget_bytes : int, bytes
@@ -61,7 +62,7 @@ class ReconstructionParams:
     prune_margin: float = 2.0
     tile_nodes: int = 8
     batch_tiles: int = 32
-    neighbor_method: NeighborMethod = "open3d"
+    neighbor_method: NeighborMethod = "cells"
     precision: Precision = "float32"
     memory_budget_bytes: int = DEFAULT_MEMORY_BUDGET_BYTES
 
@@ -90,7 +91,7 @@ class ReconstructionParams:
             raise InputError(f"ReconstructionParams.tile_nodes must be a multiple of 8, got {self.tile_nodes!r}")
         choices = {
             "prune": ("occupancy", "none"),
-            "neighbor_method": ("open3d", "scipy", "brute"),
+            "neighbor_method": ("cells", "open3d", "scipy", "brute"),
             "precision": ("float32", "bfloat16"),
         }
         for name, allowed in choices.items():

@@ -55,13 +55,23 @@ def test_neighbour_pairs_match_brute_force(method):
     assert collect(method) == collect("brute")
 
 
-@pytest.mark.parametrize("method", ["open3d", "scipy"])
+@pytest.mark.parametrize("method", ["cells", "open3d", "scipy"])
 def test_density_matches_brute_force(method):
     rng = np.random.default_rng(4)
     u = rng.uniform(0, 10, (1500, 3))
     ref = particle_density(u, method="brute")
     np.testing.assert_allclose(particle_density(u, method=method), ref, rtol=1e-10)
     assert (ref >= poly6(np.zeros(1))[0]).all()  # q = p is counted
+
+
+def test_compiled_splat_matches_numpy_splat():
+    rng = np.random.default_rng(7)
+    u = rng.normal(scale=6.0, size=(3000, 3))  # negative coordinates too
+    inv_rho = 1.0 / particle_density(u)
+    a = cell_features(u, inv_rho, compiled=True)
+    b = cell_features(u, inv_rho, compiled=False)
+    np.testing.assert_array_equal(a.keys, b.keys)
+    np.testing.assert_allclose(a.data, b.data, atol=1e-7)
 
 
 def test_splatted_features_match_reference():

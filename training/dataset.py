@@ -114,7 +114,7 @@ def _body(spec: DatasetSpec, rng: np.random.Generator):
     valid = None
     if strategy == "inverted":
         lo, hi = shape.bounding_box()
-        pad = WALL_CLEARANCE + 4.0  # room for centres outside the shape, away from the walls
+        pad = WALL_CLEARANCE + 3.0  # surface nodes of the shape stay ≥ 8Δx from the walls
         body = shapes.Inverted(shape, lo - pad, hi + pad)
         valid = lambda x: body.wall_distance(x) >= WALL_CLEARANCE  # noqa: E731
     elif strategy == "thin_sheet":
@@ -122,7 +122,9 @@ def _body(spec: DatasetSpec, rng: np.random.Generator):
     else:
         body = shape
     # blocks on nodes |φ| ≤ 2Δx never see particles deeper than ~13Δx (sampling.py)
-    particles = sampling.sample_particles(body, 1.0, ppc, rng, max_depth=16.0)
+    # "tiled": cached periodic Poisson-disk tiles under a random rotation and shift, then
+    # fresh jitter — ~6–75× faster than growing each body (sampling.py measures it)
+    particles = sampling.sample_particles(body, 1.0, ppc, rng, max_depth=16.0, method="tiled")
     return particles, body.sdf, valid, f"{kind}/{strategy}/{ppc:g}"
 
 
