@@ -1,10 +1,10 @@
 # The spec of the shipped model: the paper's composition at a size a 2-core CPU
-# generates (~25 min) and trains on (~3 min an epoch) within one working session. Also adds 4 ppc (paper §3.5
+# generates (~40 min) and trains on (~2 min an epoch) within one working session. Also adds 4 ppc (paper §3.5
 # names 1, 2 and 4 ppc) so the model sees the densities it is evaluated at.
 name: cpu_small
 seed: 7
 samples:
-  train: 327680
+  train: 196608
   val: 16384
 shard_size: 8192
 samples_per_body: 128        # 10³ blocks drawn from one sampled body

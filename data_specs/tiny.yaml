@@ -2,14 +2,14 @@
 name: tiny
 seed: 3
 samples:
-  train: 2048
-  val: 512
-shard_size: 512
+  train: 1024
+  val: 256
+shard_size: 256
 samples_per_body: 64
 shapes: [sphere, torus]
 strategies:
   regular:    {weight: 1.0, ppc: {2: 1.0}}
-  inverted:   {weight: 0.5, ppc: {2: 1.0}}
+  inverted:   {weight: 0.3, ppc: {2: 1.0}}
   thin_sheet: {weight: 0.5, ppc: {1: 1.0}}
 isolated:
   fraction: 0.05

@@ -36,6 +36,10 @@ class ReconstructionParams:
     prune_inside_fraction : float, fraction of the 4096 fine cells of a window
         A node whose window has more occupied fine cells than this fraction is
         labelled inside (``-band``). The paper's 2000/4096.
+    prune_feature_min : float, feature value (dimensionless); 0 disables
+        With ``prune="occupancy"``, a node is also inside when every feature of its
+        window widened by ``prune_margin`` is at least this (features are ≈ 1 deep in
+        the fluid at any density; see :func:`o3d_fluidsurf.pruning.feature_inside`).
     prune_margin : float, multiple of Δx
         Inside-pruned nodes are kept at least this far (Chebyshev) from every node that
         is inferred or outside, so pruning cannot move the surface (see
@@ -59,6 +63,7 @@ class ReconstructionParams:
     doubling: bool = True
     prune: PruneMode = "occupancy"
     prune_inside_fraction: float = 2000.0 / 4096.0
+    prune_feature_min: float = 0.6
     prune_margin: float = 2.0
     tile_nodes: int = 8
     batch_tiles: int = 32
@@ -77,6 +82,8 @@ class ReconstructionParams:
             math.isfinite(self.prune_margin) and self.prune_margin >= 0
         ):
             raise InputError(f"ReconstructionParams.prune_margin must be a finite number >= 0, got {self.prune_margin!r}")
+        if not (0.0 <= float(self.prune_feature_min) < 2.0):
+            raise InputError(f"ReconstructionParams.prune_feature_min must be in [0, 2), got {self.prune_feature_min!r}")
         if self.band < 1.0:
             raise InputError(f"ReconstructionParams.band is in units of voxel_size and must be >= 1, got {self.band!r}")
         if self.prune_inside_fraction > 1.0:

@@ -20,6 +20,7 @@ __all__ = [
     "window_counts",
     "window_counts_reference",
     "classify",
+    "feature_inside",
     "label_tiles",
     "INSIDE",
     "OUTSIDE",
@@ -157,6 +158,34 @@ def window_counts_reference(fine_cells: np.ndarray, nodes: np.ndarray) -> np.nda
         inside = ((occ >= n - _HALF) & (occ < n + _HALF)).all(axis=1)
         out[i] = int(inside.sum())
     return out
+
+
+def feature_inside(cells: np.ndarray, tile: int, threshold: float) -> np.ndarray:
+    """Our inside rule, from the features the network would see (SPEC §6 welcomes one).
+
+    A node is inside when every feature in its 8³ window, widened by ``k`` cells on
+    each side, is at least ``threshold``: ``m_c ≈ 1`` deep in the fluid whatever the
+    density (partition of unity) and falls towards 0 within R of the surface, so such
+    a window lies in the fluid with ``k`` cells to spare; every node within ``k`` of
+    it passes the plain-window test too, which keeps pruned nodes away from the band.
+    Unlike the occupancy count it works at 1–2 particles per cell.
+
+    Parameters
+    ----------
+    cells : (T, tile + 7 + 2k, …) float32, features of each tile widened by ``k``.
+    tile : int, coarse nodes per tile edge.
+
+    Returns
+    -------
+    inside : (T, tile, tile, tile) bool.
+    """
+    from numpy.lib.stride_tricks import sliding_window_view
+
+    w = cells.shape[1] - tile + 1  # window edge 8 + 2k
+    m = cells
+    for axis in (1, 2, 3):
+        m = sliding_window_view(m, w, axis=axis).min(axis=-1)
+    return m >= threshold
 
 
 def classify(counts: np.ndarray, inside_fraction: float) -> np.ndarray:

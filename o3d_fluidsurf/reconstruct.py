@@ -186,16 +186,28 @@ class _Reconstruction:
             return 0
         feats = cell_features(u - 0.5 * np.asarray(abc, dtype=np.float64), inv_rho)
         self._tick("features", advance=False)
+        k = int(np.ceil(p.prune_margin)) if p.prune == "occupancy" and p.prune_feature_min > 0 else 0
         n = 0
         for s in range(0, todo.size, p.batch_tiles):
             idx = todo[s : s + p.batch_tiles]
-            # Coarse nodes [tile·t, tile·t + tile) need the cells [tile·t − 4, tile·t + tile + 3).
-            cells = feats.gather_boxes(tiles[idx] * tile - 4, tile + SHRINK)
-            phi = np.clip(run_dense(self.net, cells, device=self.device, precision=p.precision) * self.dx, -band, band)
+            # Coarse nodes [tile·t, tile·t + tile) need the cells [tile·t − 4, tile·t + tile + 3);
+            # k more on each side for the feature rule's margin.
+            big = feats.gather_boxes(tiles[idx] * tile - 4 - k, tile + SHRINK + 2 * k)
             sub_labels = labels[view][idx]
+            if k:
+                deep = pruning.feature_inside(big, tile, p.prune_feature_min)
+                sub_labels = np.where(deep & (sub_labels == pruning.INFER), pruning.INSIDE, sub_labels).astype(np.int8)
             sub_values = values[view][idx]
             infer = sub_labels == pruning.INFER
-            sub_values[infer] = phi[infer]
+            sub_values[sub_labels == pruning.INSIDE] = -band
+            run = np.flatnonzero(infer.reshape(len(idx), -1).any(axis=1))
+            if run.size:
+                cells = big[run][:, k : k + tile + SHRINK, k : k + tile + SHRINK, k : k + tile + SHRINK]
+                phi = np.clip(run_dense(self.net, cells, device=self.device, precision=p.precision) * self.dx, -band, band)
+                sub_run = sub_values[run]
+                sub_run[infer[run]] = phi[infer[run]]
+                sub_values[run] = sub_run
+            labels[(idx,) + view[1:]] = sub_labels
             values[(idx,) + view[1:]] = sub_values
             n += int(infer.sum())
         self._tick("inference", advance=False)

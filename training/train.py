@@ -112,6 +112,7 @@ def train(
     device: str = "auto",
     threads: int | None = None,
     max_steps: int | None = None,
+    train_limit: int | None = None,
     generate_missing: bool = True,
     progress: bool = True,
 ) -> Path:
@@ -125,6 +126,8 @@ def train(
         generate(spec_path, data_root, jobs=2, progress=progress)
     train_x, train_y = load_split(data_root, spec, "train")
     val_x, val_y = load_split(data_root, spec, "val")
+    if train_limit is not None:  # ablations: the first samples of the same data
+        train_x, train_y = train_x[:train_limit], train_y[:train_limit]
     dev = torch.device("cuda" if device == "auto" and torch.cuda.is_available() else ("cpu" if device == "auto" else device))
     if threads:
         torch.set_num_threads(threads)
@@ -195,6 +198,8 @@ def train(
         "schedule": schedule,
         "lambda": lam,
         "train_samples": int(len(train_x)),
+        "channels": list(channels),
+        "hidden": list(hidden),
         "val_samples": int(len(val_x)),
         "wall_s": wall,
         "hardware": f"{platform.processor() or platform.machine()} ({os.cpu_count()} cpus), torch {torch.__version__}, {dev.type}",
@@ -224,11 +229,12 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--device", default="auto", help="auto, cpu or cuda")
     ap.add_argument("--threads", type=int, default=None)
     ap.add_argument("--max-steps", type=int, default=None)
+    ap.add_argument("--train-limit", type=int, default=None, help="use only the first N training samples")
     ap.add_argument("--no-progress", action="store_true")
     a = ap.parse_args(argv)
     path = train(a.spec, data_root=a.data, out=a.out, epochs=a.epochs, batch=a.batch, lr=a.lr, schedule=a.schedule,
                  warmup=a.warmup, lam=a.lam, channels=a.channels, hidden=a.hidden, seed=a.seed, device=a.device,
-                 threads=a.threads, max_steps=a.max_steps, progress=not a.no_progress)
+                 threads=a.threads, max_steps=a.max_steps, train_limit=a.train_limit, progress=not a.no_progress)
     print(path)
     return 0
 

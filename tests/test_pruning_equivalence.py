@@ -1,0 +1,43 @@
+"""Pruning is an optimisation: pruned and unpruned runs give the same surface (SPEC §6).
+
+Needs a network that produces a surface: the shipped model.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+import o3d_fluidsurf as fs
+
+DX = 0.05
+
+
+def _ball(ppc: float, seed: int) -> np.ndarray:
+    from training.sampling import sample_particles
+    from training.shapes import Sphere
+
+    rng = np.random.default_rng(seed)
+    return sample_particles(Sphere(np.array([0.013, -0.021, 0.007]), 0.5), DX, ppc, rng)
+
+
+@pytest.mark.parametrize("ppc", [1, 2, 4, 8])
+def test_pruned_equals_unpruned_near_the_zero_level_set(ppc, shipped_model_path):
+    model = fs.load_model(shipped_model_path)
+    pts = _ball(ppc, 40 + ppc)
+    pruned = fs.reconstruct(pts, DX, model=model)
+    full = fs.reconstruct(pts, DX, model=model, params=fs.ReconstructionParams(prune="none"))
+    # every node of the unpruned band
+    keys = full.grid.coords
+    k, i, j, l = np.nonzero(np.abs(full.grid.data) < 2 * DX)
+    nodes = keys[k] * 8 + np.stack([i, j, l], 1)
+    a = full.grid.data[k, i, j, l]
+    b = pruned.grid.values_at(nodes + full.origin_index - pruned.origin_index)
+    np.testing.assert_array_equal(a, b)
+    st = pruned.stats
+    assert st["nodes_inferred"] < full.stats["nodes_inferred"]
+    if ppc >= 2:
+        assert st["nodes_pruned_inside"] > 0
+    # and the mesh is the same
+    ma, mb = full.to_mesh(clean=False), pruned.to_mesh(clean=False)
+    np.testing.assert_allclose(np.sort(np.asarray(ma.vertices), axis=0), np.sort(np.asarray(mb.vertices), axis=0))

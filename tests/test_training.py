@@ -1,0 +1,48 @@
+"""Smoke test of the training recipe: generate a tiny dataset, train, loss goes down."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import numpy as np
+
+from o3d_fluidsurf.network import load_checkpoint
+from training.dataset import generate, generate_shard, load_spec, load_split
+
+ROOT = Path(__file__).resolve().parents[1]
+TINY = ROOT / "data_specs" / "tiny.yaml"
+
+
+def test_dataset_is_deterministic_resumable_and_well_formed(tmp_path):
+    spec = load_spec(TINY)
+    a = generate_shard(spec, "val", 0)
+    b = generate_shard(spec, "val", 0)
+    np.testing.assert_array_equal(a["features"], b["features"])
+    assert a["features"].shape == (256, 10, 10, 10) and a["targets"].shape == (256, 27)
+    # centre node (index 13) within 2Δx, all 27 within 2 + √3
+    assert np.abs(a["targets"][:, 13]).max() <= 2.0 + 1e-6
+    assert np.abs(a["targets"]).max() <= 2.0 + np.sqrt(3) + 1e-6
+    assert (a["features"] >= 0).all() and a["features"].max() < 2.0
+    generate(TINY, tmp_path, jobs=1, progress=False)
+    shard = tmp_path / "tiny" / "val" / "shard_00000.npz"
+    before = shard.stat().st_mtime_ns
+    generate(TINY, tmp_path, jobs=1, progress=False)  # a rerun skips valid shards
+    assert shard.stat().st_mtime_ns == before
+    x, y = load_split(tmp_path, spec, "train")
+    assert len(x) == 1024
+
+
+def test_training_smoke_loss_goes_down(tmp_path):
+    from training.train import train
+
+    generate(TINY, tmp_path / "data", jobs=1, progress=False)
+    path = train(str(TINY), data_root=str(tmp_path / "data"), out=str(tmp_path / "run"), epochs=20, batch=32,
+                 lr=3e-3, channels=(4, 8, 8, 16), hidden=(16, 8), generate_missing=False, progress=False, max_steps=400)
+    hist = json.loads((tmp_path / "run" / "history.json").read_text())
+    first, last = hist[0], hist[-1]
+    assert last["train_data"] < 0.5 * first["train_data"]
+    assert last["val_data"] < first["val_data"]
+    assert (tmp_path / "run" / "loss.png").stat().st_size > 1000
+    model, meta = load_checkpoint(path)
+    assert meta["spec"] == "tiny" and len(meta["spec_sha256"]) == 64 and model.channels == (4, 8, 8, 16)
