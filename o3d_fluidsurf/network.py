@@ -73,7 +73,7 @@ class FluidSDFNet(nn.Module):
         """
         x = F.relu(self.conv0(cells))
         x = self.conv1(x)
-        x = F.relu(F.max_pool3d(x, 2, 1))
+        x = F.relu(_max_pool_2_stride_1(x))
         x = F.relu(F.conv3d(x, self.conv2.weight, self.conv2.bias, dilation=2))
         x = F.relu(F.conv3d(x, self.conv3.weight, self.conv3.bias, dilation=2))
         y = self._head(x.movedim(1, -1))  # linear layers act on channels, i.e. 1×1×1 convs
@@ -86,6 +86,13 @@ class FluidSDFNet(nn.Module):
 
     def num_parameters(self) -> int:
         return sum(p.numel() for p in self.parameters())
+
+
+def _max_pool_2_stride_1(x: torch.Tensor) -> torch.Tensor:
+    """``max_pool3d(x, 2, stride=1)`` as three pairwise maxima (exact; ~3× faster on CPU)."""
+    x = torch.maximum(x[:, :, :-1], x[:, :, 1:])
+    x = torch.maximum(x[:, :, :, :-1], x[:, :, :, 1:])
+    return torch.maximum(x[..., :-1], x[..., 1:])
 
 
 def save_checkpoint(model: FluidSDFNet, path: str | os.PathLike[str], metadata: Mapping[str, Any] | None = None) -> Path:
