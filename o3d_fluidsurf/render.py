@@ -7,7 +7,6 @@ a CPU-only machine; a shaded matplotlib projection is enough for demos and repor
 from __future__ import annotations
 
 import os
-import tempfile
 from pathlib import Path
 from typing import Any
 
@@ -67,15 +66,13 @@ def render_mesh_png(
     if title:
         ax.set_title(title)
     fig.subplots_adjust(0, 0, 1, 1)
+    from .io import atomic_output
+
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(prefix=f".{path.stem}.", suffix=".png", dir=path.parent)
-    os.close(fd)
     try:
-        fig.savefig(tmp)
-        os.replace(tmp, path)
+        with atomic_output(path) as tmp:
+            fig.savefig(tmp)
     finally:
         plt.close(fig)
-        if os.path.exists(tmp):
-            os.unlink(tmp)
     return path

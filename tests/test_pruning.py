@@ -3,7 +3,6 @@
 from __future__ import annotations
 
 import numpy as np
-import pytest
 
 from o3d_fluidsurf import pruning
 from o3d_fluidsurf.blocks import BlockGrid, pack_keys, unpack_keys

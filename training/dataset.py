@@ -18,7 +18,6 @@ import hashlib
 import json
 import os
 import sys
-import tempfile
 import time
 from dataclasses import dataclass
 from pathlib import Path
@@ -28,6 +27,7 @@ import numpy as np
 import yaml
 
 from o3d_fluidsurf.features import cell_features, particle_density
+from o3d_fluidsurf.io import atomic_output
 
 from .loss import OFFSETS
 
@@ -195,14 +195,8 @@ def _write_shard(job: tuple[str, str, str, int]) -> str:
         return "skipped"
     data = generate_shard(spec, split, index)
     path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(prefix=f".{path.stem}.", suffix=".npz", dir=path.parent)
-    os.close(fd)
-    try:
+    with atomic_output(path) as tmp:
         np.savez(tmp, **data)
-        os.replace(tmp, path)
-    finally:
-        if os.path.exists(tmp):
-            os.unlink(tmp)
     return "written"
 
 

@@ -17,13 +17,13 @@ import math
 import os
 import platform
 import sys
-import tempfile
 import time
 from pathlib import Path
 
 import numpy as np
 import torch
 
+from o3d_fluidsurf.io import atomic_output
 from o3d_fluidsurf.network import FluidSDFNet, save_checkpoint
 
 from .dataset import generate, load_spec, load_split
@@ -61,17 +61,6 @@ def _evaluate(net, loss_fn, feats, targs, device, batch=2048):
     return tot_d / len(feats), tot_r / len(feats)
 
 
-def _atomic_torch_save(obj, path: Path) -> None:
-    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", dir=path.parent)
-    os.close(fd)
-    try:
-        torch.save(obj, tmp)
-        os.replace(tmp, path)
-    finally:
-        if os.path.exists(tmp):
-            os.unlink(tmp)
-
-
 def _plot(history: list[dict], path: Path) -> None:
     import matplotlib
 
@@ -88,11 +77,9 @@ def _plot(history: list[dict], path: Path) -> None:
     ax.set_title("data term ‖Φ−Φᵗ‖² and regulariser ΦᵀKΦ")
     ax.legend()
     fig.tight_layout()
-    fd, tmp = tempfile.mkstemp(suffix=".png", dir=path.parent)
-    os.close(fd)
-    fig.savefig(tmp)
+    with atomic_output(path) as tmp:
+        fig.savefig(tmp)
     plt.close(fig)
-    os.replace(tmp, path)
 
 
 def train(
@@ -171,8 +158,8 @@ def train(
             opt.zero_grad(set_to_none=True)
             loss.backward()
             opt.step()
-            sum_d += float(d)
-            sum_r += float(r)
+            sum_d += float(d.detach())
+            sum_r += float(r.detach())
             n += 1
             step += 1
             if i % 50 == 0:
@@ -184,7 +171,8 @@ def train(
         history.append(rec)
         print(json.dumps(rec), file=sys.stderr)
         (out_dir / "history.json").write_text(json.dumps(history, indent=1))
-        _atomic_torch_save({"model": net.state_dict(), "optim": opt.state_dict(), "epoch": epoch + 1, "step": step, "wall_s": wall}, state_path)
+        with atomic_output(state_path) as tmp:
+            torch.save({"model": net.state_dict(), "optim": opt.state_dict(), "epoch": epoch + 1, "step": step, "wall_s": wall}, tmp)
         _plot(history, out_dir / "loss.png")
     final = history[-1] if history else {}
     meta = {
