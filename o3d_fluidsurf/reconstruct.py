@@ -147,6 +147,7 @@ class _Reconstruction:
             for abc in staggers:
                 inferred += self._stagger(u, inv_rho, abc, tiles, labels, values, band)
                 if self.bar is not None:
+                    self.bar.set_postfix_str(f"stagger {abc}")
                     self.bar.update(1)
             surface = self._assemble(tiles, values, band, origin, inferred, labels)
             self._tick("assemble")

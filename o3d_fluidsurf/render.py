@@ -24,6 +24,7 @@ def render_mesh_png(
     max_triangles: int = 120_000,
     size_px: int = 900,
     color: tuple[float, float, float] = (0.35, 0.6, 0.9),
+    up: str = "z",
 ) -> Path:
     """Render an ``open3d.geometry.TriangleMesh`` with Lambert shading to ``path`` (atomically).
 
@@ -31,6 +32,7 @@ def render_mesh_png(
     ----------
     view : (elevation, azimuth) in degrees.
     max_triangles : meshes above this are decimated (quadric) for the picture only.
+    up : "z" or "y", the world axis drawn vertical (SPlisHSPlasH and Houdini are y-up).
     """
     import matplotlib
 
@@ -41,6 +43,8 @@ def render_mesh_png(
     if len(mesh.triangles) > max_triangles:
         mesh = mesh.simplify_quadric_decimation(max_triangles)
     v = np.asarray(mesh.vertices)
+    if up == "y":  # cyclic (x, y, z) → (z, x, y): right-handed, y drawn vertical
+        v = v[:, [2, 0, 1]]
     f = np.asarray(mesh.triangles)
     fig = plt.figure(figsize=(size_px / 100, size_px / 100), dpi=100)
     ax = fig.add_subplot(projection="3d")
@@ -56,7 +60,7 @@ def render_mesh_png(
         colors = np.clip(np.asarray(color)[None, :] * shade[:, None] + 0.15 * shade[:, None] ** 8, 0, 1)
         ax.add_collection3d(Poly3DCollection(tri, facecolors=colors, edgecolors="none", linewidths=0))
         lo, hi = v.min(0), v.max(0)
-        c, r = (lo + hi) / 2, (hi - lo).max() / 2
+        c, r = (lo + hi) / 2, 0.42 * (hi - lo).max()
         ax.set_xlim(c[0] - r, c[0] + r)
         ax.set_ylim(c[1] - r, c[1] + r)
         ax.set_zlim(c[2] - r, c[2] + r)

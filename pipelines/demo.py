@@ -27,14 +27,14 @@ def main(argv: list[str] | None = None) -> int:
     a.out.mkdir(parents=True, exist_ok=True)
     points = read_particles(a.input)
     t0 = time.perf_counter()
-    surface = fs.reconstruct(points, a.voxel_size, progress=True)
+    surface = fs.reconstruct(points, a.voxel_size, progress=True)  # Δx None: ~2 particles per cell
     t1 = time.perf_counter()
     stem = a.input.name.split(".")[0]
     vdb = a.out / f"{stem}.vdb"
     surface.to_vdb(vdb)
     mesh = surface.to_mesh()
     ply = write_mesh(mesh, a.out / f"{stem}.ply")
-    png = render_mesh_png(mesh, a.out / f"{stem}.png", title=f"{stem}: {len(points):,} particles")
+    png = render_mesh_png(mesh, a.out / f"{stem}.png", title=f"{stem}: {len(points):,} particles", up="y")
     print(f"{len(points):,} particles, voxel size {surface.stats['feature_voxel_size']:.4g}, reconstructed in {t1 - t0:.1f} s;"
           f" mesh {len(mesh.vertices):,} vertices, watertight={mesh.is_watertight()}")
     for p in (vdb, ply, png):
