@@ -22,10 +22,12 @@ fi
 if [[ ! -x .venv/bin/python ]]; then
   "$PYTHON" -m venv .venv
 fi
-.venv/bin/python -m pip install -q --upgrade pip >/dev/null
+# pip's notes about local index folders that do not exist are noise here
+pipq() { .venv/bin/python -m pip install -q "$@" 2>&1 | { grep -v "is ignored: it is neither a file nor a directory" || true; }; }
+pipq --upgrade pip >/dev/null
 # torch first and pinned: a bare or open range would pull a multi-GB CUDA build
-.venv/bin/python -m pip install -q torch==2.13.0
-.venv/bin/python -m pip install -q -e ".[test,train,render]"
+pipq torch==2.13.0
+pipq -e ".[test,train,render]"
 
 # Debian's python3-openvdb (OpenVDB 10, module pyopenvdb) is built for Python 3.11:
 # link its extension module into the venv when the venv's Python matches.

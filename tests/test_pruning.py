@@ -89,12 +89,10 @@ def test_label_tiles_keeps_inside_nodes_away_from_the_band():
     raw = pruning.classify(pruning.window_counts(occ, tiles, 16), 2000 / 4096)
     assert (labels == pruning.INSIDE).sum() > 0
     assert ((labels == pruning.INSIDE) <= (raw == pruning.INSIDE)).all()  # erosion only removes
-    # every inside node: all nodes within the margin are raw-inside
-    nodes = []
-    for t, lab in zip(tiles, labels):
-        for loc in np.argwhere(lab == pruning.INSIDE)[::97]:
-            nodes.append(t * 16 + loc)
-    for n in nodes:
-        box = n + np.stack(np.meshgrid(*(np.arange(-margin, margin + 1),) * 3, indexing="ij"), -1).reshape(-1, 3)
-        c = pruning.window_counts_reference(fine, box)
-        assert (c > 2000).all()
+    # every inside node: all nodes within the margin are raw-inside (counts on the
+    # padded box, which test_window_counts_match_brute_force checks against brute force)
+    padded = pruning.window_counts(occ, tiles, 16, pad=margin)
+    for lab, cnt in zip(labels, padded):
+        for loc in np.argwhere(lab == pruning.INSIDE)[::7]:
+            box = cnt[loc[0] : loc[0] + 2 * margin + 1, loc[1] : loc[1] + 2 * margin + 1, loc[2] : loc[2] + 2 * margin + 1]
+            assert (box > 2000).all()

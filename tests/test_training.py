@@ -6,6 +6,7 @@ import json
 from pathlib import Path
 
 import numpy as np
+import pytest
 
 from o3d_fluidsurf.network import load_checkpoint
 from training.dataset import generate, generate_shard, load_spec, load_split
@@ -14,7 +15,14 @@ ROOT = Path(__file__).resolve().parents[1]
 TINY = ROOT / "data_specs" / "tiny.yaml"
 
 
-def test_dataset_is_deterministic_resumable_and_well_formed(tmp_path):
+@pytest.fixture(scope="module")
+def tiny_data(tmp_path_factory):
+    root = tmp_path_factory.mktemp("data")
+    generate(TINY, root, jobs=1, progress=False)
+    return root
+
+
+def test_dataset_is_deterministic_resumable_and_well_formed(tiny_data):
     spec = load_spec(TINY)
     a = generate_shard(spec, "val", 0)
     b = generate_shard(spec, "val", 0)
@@ -24,21 +32,20 @@ def test_dataset_is_deterministic_resumable_and_well_formed(tmp_path):
     assert np.abs(a["targets"][:, 13]).max() <= 2.0 + 1e-6
     assert np.abs(a["targets"]).max() <= 2.0 + np.sqrt(3) + 1e-6
     assert (a["features"] >= 0).all() and a["features"].max() < 2.0
-    generate(TINY, tmp_path, jobs=1, progress=False)
-    shard = tmp_path / "tiny" / "val" / "shard_00000.npz"
+    shard = tiny_data / "tiny" / "val" / "shard_00000.npz"
+    np.testing.assert_array_equal(np.load(shard)["features"], a["features"])
     before = shard.stat().st_mtime_ns
-    generate(TINY, tmp_path, jobs=1, progress=False)  # a rerun skips valid shards
+    generate(TINY, tiny_data, jobs=1, progress=False)  # a rerun skips valid shards
     assert shard.stat().st_mtime_ns == before
-    x, y = load_split(tmp_path, spec, "train")
+    x, y = load_split(tiny_data, spec, "train")
     assert len(x) == 1024
 
 
-def test_training_smoke_loss_goes_down(tmp_path):
+def test_training_smoke_loss_goes_down(tiny_data, tmp_path):
     from training.train import train
 
-    generate(TINY, tmp_path / "data", jobs=1, progress=False)
-    path = train(str(TINY), data_root=str(tmp_path / "data"), out=str(tmp_path / "run"), epochs=20, batch=32,
-                 lr=3e-3, channels=(4, 8, 8, 16), hidden=(16, 8), generate_missing=False, progress=False, max_steps=400)
+    path = train(str(TINY), data_root=str(tiny_data), out=str(tmp_path / "run"), epochs=10, batch=32,
+                 lr=3e-3, channels=(4, 8, 8, 16), hidden=(16, 8), generate_missing=False, progress=False, max_steps=300)
     hist = json.loads((tmp_path / "run" / "history.json").read_text())
     first, last = hist[0], hist[-1]
     assert last["train_data"] < 0.5 * first["train_data"]
