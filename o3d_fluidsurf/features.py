@@ -142,11 +142,13 @@ def _cell_features_compiled(u: np.ndarray, inv_rho: np.ndarray) -> BlockGrid:
 
     if u.shape[0] == 0:
         return BlockGrid.empty(0.0)
+    # A particle's 6-cell stencil starts in block b = floor(base/8) and spans b or b+1
+    # per axis: the unique start blocks, each with its 8 neighbours, cover every touched
+    # block (a few untouched ones are dropped below).
     base = np.floor(u - (KERNEL_RADIUS + 0.5)).astype(np.int64) + 1
-    lo = np.floor_divide(base, 8)
-    hi = np.floor_divide(base + _REACH - 1, 8)
-    corners = [np.where(np.array(c, bool), hi, lo) for c in np.ndindex(2, 2, 2)]
-    keys = np.unique(pack_keys(np.concatenate(corners)))
+    starts = unpack_keys(np.unique(pack_keys(np.floor_divide(base, 8))))
+    corners = np.array(list(np.ndindex(2, 2, 2)), np.int64)
+    keys = np.unique(pack_keys((starts[:, None, :] + corners[None]).reshape(-1, 3)))
     data = np.zeros((keys.shape[0], 8, 8, 8), np.float64)
     splat(np.ascontiguousarray(u, np.float64), np.ascontiguousarray(inv_rho, np.float64), keys, data, KERNEL_RADIUS)
     live = data.reshape(len(keys), -1).any(axis=1)
