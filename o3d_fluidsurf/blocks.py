@@ -148,8 +148,13 @@ class BlockGrid:
         rel = np.stack(np.meshgrid(rng, rng, rng, indexing="ij"), axis=-1).reshape(-1, 3)
         want = (b0[:, None, :] + rel[None, :, :]).reshape(-1, 3)
         idx = self.lookup(want)
-        padded = np.concatenate([self.data, np.full((1, b, b, b), self.fill, self.data.dtype)], axis=0)
-        blocks = padded[idx].reshape(lows.shape[0], nb, nb, nb, b, b, b)
+        if len(self) == 0:
+            blocks = np.full((idx.shape[0], b, b, b), self.fill, self.data.dtype)
+        else:
+            # gather, then overwrite the absent ones (no copy of the whole grid per call)
+            blocks = self.data[np.maximum(idx, 0)]
+            blocks[idx < 0] = self.fill
+        blocks = blocks.reshape(lows.shape[0], nb, nb, nb, b, b, b)
         dense = blocks.transpose(0, 1, 4, 2, 5, 3, 6).reshape(lows.shape[0], nb * b, nb * b, nb * b)
         out = np.empty((lows.shape[0], size, size, size), dtype=self.data.dtype)
         for t, (ox, oy, oz) in enumerate(offs):
