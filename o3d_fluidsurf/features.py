@@ -21,7 +21,6 @@ __all__ = [
     "particle_density",
     "cell_features",
     "cell_features_reference",
-    "feature_block",
 ]
 
 #: Kernel support ``R`` in units of Δx (SPEC §3). The network is trained for this value.
@@ -173,12 +172,3 @@ def cell_features_reference(u: np.ndarray, inv_rho: np.ndarray, cells: np.ndarra
         d2 = ((centres[i : i + 2048, None, :] - u[None, :, :]) ** 2).sum(axis=-1)
         out[i : i + 2048] = poly6(d2) @ inv_rho
     return out
-
-
-def feature_block(u: np.ndarray, inv_rho: np.ndarray, low: np.ndarray, size: int) -> np.ndarray:
-    """Dense features of the cell box ``[low, low + size)³`` → ``(size, size, size) float32``.
-
-    Used for training samples, so that training and inference share one feature code.
-    """
-    grid = cell_features(u, inv_rho)
-    return grid.gather_boxes(np.asarray(low, dtype=np.int64)[None], size)[0]

@@ -22,8 +22,8 @@ from .surface import FluidSurface
 
 __all__ = ["reconstruct", "estimate_memory"]
 
-# Peak bytes of the fixed-size temporaries: splat batches (16384 × 216 × ~100 B) and
-# one neighbour batch; measured with tracemalloc-free RSS deltas on 100 K particles.
+# Peak bytes of the fixed-size temporaries, an upper estimate (not a measurement): the
+# numpy splat's batches (16384 × 216 × ~100 B) and one neighbour batch.
 _FIXED_BYTES = 600 * 1024**2
 # Margin (fine cells) beyond a node's window within which particles still feed its
 # features: the kernel radius R = 3Δx = 6 fine cells.
