@@ -6,6 +6,8 @@ with ``torch.load(weights_only=True)``: loading a model file never executes code
 
 from __future__ import annotations
 
+import copy
+import functools
 import hashlib
 import os
 from collections.abc import Mapping, Sequence
@@ -159,6 +161,11 @@ def load_checkpoint(path: str | os.PathLike[str]) -> tuple[FluidSDFNet, dict[str
     return model, meta
 
 
+@functools.lru_cache(maxsize=1)
+def _shipped_model(path: str) -> FluidSDFNet:
+    return load_checkpoint(path)[0]
+
+
 def default_model_path() -> Path:
     """Path of the model shipped inside the package."""
     return Path(str(resources.files("o3d_fluidsurf") / "models" / "default.pt"))
@@ -172,7 +179,9 @@ def load_model(model: "FluidSDFNet | str | os.PathLike[str] | None" = None) -> F
         path = default_model_path()
         if not path.is_file():
             raise ModelError(f"the shipped model is missing ({path}); reinstall o3d_fluidsurf or pass model=")
-        return load_checkpoint(path)[0]
+        # read and hashed once per process; a copy per call, so moving it to a device
+        # (reconstruct does) never changes what the next call gets
+        return copy.deepcopy(_shipped_model(str(path)))
     if isinstance(model, (str, os.PathLike)):
         return load_checkpoint(model)[0]
     raise ModelError(f"model must be a FluidSDFNet, a path to a model file or None, got {type(model).__name__}")

@@ -10,7 +10,7 @@ import numpy as np
 
 from .blocks import BLOCK, BlockGrid
 from .errors import InputError
-from .particles import check_voxel_size
+from .particles import as_positions, check_voxel_size
 
 if TYPE_CHECKING:  # pragma: no cover
     import open3d as o3d
@@ -79,8 +79,6 @@ class FluidSurface:
         -------
         phi : (M,) float64; ``+band`` far outside, ``-band`` deep inside.
         """
-        from .particles import as_positions
-
         p = as_positions(points, name="points")
         g = p / self.voxel_size - self.origin_index  # local node coordinates
         base = np.floor(g).astype(np.int64)

@@ -53,3 +53,17 @@ def test_training_smoke_loss_goes_down(tiny_data, tmp_path):
     assert (tmp_path / "run" / "loss.png").stat().st_size > 1000
     model, meta = load_checkpoint(path)
     assert meta["spec"] == "tiny" and len(meta["spec_sha256"]) == 64 and model.channels == (4, 8, 8, 16)
+
+
+def test_resumed_training_equals_uninterrupted(tiny_data, tmp_path):
+    import torch
+
+    from training.train import train
+
+    kw = dict(data_root=str(tiny_data), batch=64, lr=3e-3, channels=(4, 8, 8, 16), hidden=(16, 8),
+              generate_missing=False, progress=False, threads=1)
+    straight = train(str(TINY), out=str(tmp_path / "a"), epochs=2, **kw)
+    train(str(TINY), out=str(tmp_path / "b"), epochs=1, **kw)  # stopped after epoch 1 …
+    resumed = train(str(TINY), out=str(tmp_path / "b"), epochs=2, **kw)  # … and resumed
+    a, b = load_checkpoint(straight)[0].state_dict(), load_checkpoint(resumed)[0].state_dict()
+    assert all(torch.equal(a[k], b[k]) for k in a)

@@ -134,7 +134,8 @@ def train(
         opt.load_state_dict(state["optim"])
         start_epoch, step, wall = int(state["epoch"]), int(state["step"]), float(state["wall_s"])
         history = json.loads((out_dir / "history.json").read_text())
-        rng = np.random.default_rng([seed, start_epoch])
+        if "rng" in state:  # the shuffling stream continues exactly where it stopped
+            rng.bit_generator.state = json.loads(state["rng"])
         print(f"resuming {out_dir} at epoch {start_epoch}, step {step}", file=sys.stderr)
     for epoch in range(start_epoch, epochs):
         if step >= total:
@@ -172,7 +173,8 @@ def train(
         print(json.dumps(rec), file=sys.stderr)
         (out_dir / "history.json").write_text(json.dumps(history, indent=1))
         with atomic_output(state_path) as tmp:
-            torch.save({"model": net.state_dict(), "optim": opt.state_dict(), "epoch": epoch + 1, "step": step, "wall_s": wall}, tmp)
+            torch.save({"model": net.state_dict(), "optim": opt.state_dict(), "epoch": epoch + 1, "step": step,
+                        "wall_s": wall, "rng": json.dumps(rng.bit_generator.state)}, tmp)
         _plot(history, out_dir / "loss.png")
     final = history[-1] if history else {}
     meta = {
