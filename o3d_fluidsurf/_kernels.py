@@ -115,39 +115,157 @@ def _touches_py(u, keys, lo_off, hi_off):  # pragma: no cover - compiled below
     return out
 
 
-def _density_py(u, sorted_keys, queries, radius, m):  # pragma: no cover - compiled below
+def _density_py(xs, ys, zs, sorted_keys, queries, group_starts, radius, m):  # pragma: no cover - compiled below
     """ρ_p = Σ_q W(|u_p − u_q|) for ``p`` in ``queries``, over a cell list of cell size ``radius / m``.
 
-    ``u`` is sorted by cell key (``sorted_keys``); each query is independent, so the
-    loop runs in parallel and the result does not depend on the thread count.
+    Positions come as three coordinate arrays sorted by cell key (``sorted_keys``);
+    ``queries`` are sorted positions, grouped by cell (``group_starts``): a group shares
+    its ``(2m+1)²`` ranges of neighbour cells (the z-neighbours are consecutive keys), so
+    the binary searches are paid once per cell, not once per particle. Groups are
+    independent: the loop runs in parallel and the result does not depend on the
+    thread count. The inner sum is vectorised (its order is fixed by the build, not
+    by the threads).
     """
     R2 = radius * radius
     c = 315.0 / (64.0 * math.pi * radius**9)
     nq = queries.shape[0]
     rho = np.zeros(nq, np.float64)
     h = radius / m
-    for t in numba.prange(nq):
-        p = queries[t]
-        gx = int(math.floor(u[p, 0] / h))
-        gy = int(math.floor(u[p, 1] / h))
-        gz = int(math.floor(u[p, 2] / h))
-        acc = 0.0
+    ng = group_starts.shape[0] - 1
+    nr = (2 * m + 1) * (2 * m + 1)
+    for g in numba.prange(ng):
+        p0 = queries[group_starts[g]]
+        gx = int(math.floor(xs[p0] / h))
+        gy = int(math.floor(ys[p0] / h))
+        gz = int(math.floor(zs[p0] / h))
+        starts = np.empty(nr, np.int64)
+        ends = np.empty(nr, np.int64)
+        r = 0
         for i in range(-m, m + 1):
             for j in range(-m, m + 1):
-                # the z-neighbours are consecutive keys: one range per (i, j)
                 k0 = (((gx + i + _OFFSET) << (2 * _BITS)) | ((gy + j + _OFFSET) << _BITS)) | (gz - m + _OFFSET)
-                start = np.searchsorted(sorted_keys, k0)
-                end = np.searchsorted(sorted_keys, k0 + 2 * m + 1)
-                for q in range(start, end):
-                    dx = u[p, 0] - u[q, 0]
-                    dy = u[p, 1] - u[q, 1]
-                    dz = u[p, 2] - u[q, 2]
-                    r2 = dx * dx + dy * dy + dz * dz
-                    if r2 < R2:
-                        d = R2 - r2
-                        acc += d * d * d
-        rho[t] = c * acc
+                starts[r] = np.searchsorted(sorted_keys, k0)
+                ends[r] = np.searchsorted(sorted_keys, k0 + 2 * m + 1)
+                r += 1
+        for t in range(group_starts[g], group_starts[g + 1]):
+            p = queries[t]
+            px = xs[p]
+            py = ys[p]
+            pz = zs[p]
+            acc = 0.0
+            for r in range(nr):
+                for q in range(starts[r], ends[r]):
+                    dx = px - xs[q]
+                    dy = py - ys[q]
+                    dz = pz - zs[q]
+                    d = R2 - (dx * dx + dy * dy + dz * dz)
+                    d = d if d > 0.0 else 0.0
+                    acc += d * d * d
+            rho[t] = c * acc
     return rho
+
+
+def _splat_fine_py(g, w, pkeys, pstarts, bkeys, radius):  # pragma: no cover - compiled below
+    """Kernel sums on the fine lattice of all eight staggers at once, per 16³ block.
+
+    Fine point ``G`` (integer, per axis) sits at ``G + 1`` half-cells from the origin:
+    it is cell ``(G − a)/2`` of stagger ``a = G mod 2``. ``g`` holds the particles in
+    the same frame (``2u − 1``, so that ``|G − g| < radius`` is the kernel's reach),
+    sorted by the 16³ block of ``floor(g)`` (``pkeys`` unique, ``pstarts`` their runs).
+    Block ``b`` of ``bkeys`` covers ``G ∈ 16b + [0, 16)³``: every particle of the 27
+    blocks around it is tried, in a fixed order, and summed into a local block, so
+    blocks run in parallel and the sums do not depend on the thread count.
+
+    Returns (len(bkeys), 16, 16, 16) float32 of ``Σ_p w_p · max(radius² − |G − g_p|², 0)³``.
+    """
+    nb = bkeys.shape[0]
+    out = np.empty((nb, 16, 16, 16), np.float32)
+    R2 = radius * radius
+    npk = pkeys.shape[0]
+    mask = (1 << _BITS) - 1
+    for bi in numba.prange(nb):
+        key0 = bkeys[bi]
+        bx = ((key0 >> (2 * _BITS)) & mask) - _OFFSET
+        by = ((key0 >> _BITS) & mask) - _OFFSET
+        bz = (key0 & mask) - _OFFSET
+        acc = np.zeros((16, 16, 16), np.float64)
+        ex2 = np.empty(16)
+        ey2 = np.empty(16)
+        for nx in range(-1, 2):
+            for ny in range(-1, 2):
+                for nz in range(-1, 2):
+                    key = (((bx + nx + _OFFSET) << (2 * _BITS)) | ((by + ny + _OFFSET) << _BITS)) | (bz + nz + _OFFSET)
+                    pos = np.searchsorted(pkeys, key)
+                    if pos >= npk or pkeys[pos] != key:
+                        continue
+                    for q in range(pstarts[pos], pstarts[pos + 1]):
+                        ux = g[q, 0] - 16 * bx
+                        i0 = max(0, int(math.floor(ux - radius)) + 1)
+                        i1 = min(16, int(math.ceil(ux + radius)))
+                        if i0 >= i1:
+                            continue
+                        uy = g[q, 1] - 16 * by
+                        j0 = max(0, int(math.floor(uy - radius)) + 1)
+                        j1 = min(16, int(math.ceil(uy + radius)))
+                        if j0 >= j1:
+                            continue
+                        uz = g[q, 2] - 16 * bz
+                        if uz - radius >= 15.0 or uz + radius <= 0.0:
+                            continue
+                        for i in range(i0, i1):
+                            e = i - ux
+                            ex2[i] = R2 - e * e
+                        for j in range(j0, j1):
+                            e = j - uy
+                            ey2[j] = e * e
+                        wq = w[q]
+                        for i in range(i0, i1):
+                            for j in range(j0, j1):
+                                base = ex2[i] - ey2[j]
+                                if base <= 0.0:
+                                    continue
+                                row = acc[i, j]
+                                # a whole row of 16, branch-free: vectorised (SLP)
+                                for k in range(16):
+                                    e = k - uz
+                                    d = base - e * e
+                                    d = d if d > 0.0 else 0.0
+                                    row[k] += wq * (d * d * d)
+        for i in range(16):
+            for j in range(16):
+                for k in range(16):
+                    out[bi, i, j, k] = acc[i, j, k]
+    return out
+
+
+def _gather_strided_py(keys, data, fill, lows, size, stride):  # pragma: no cover - compiled below
+    """Boxes ``lows[t] + stride·[0, size)³`` of a grid of 16³ blocks ``(keys, data)``, ``fill`` elsewhere."""
+    nt = lows.shape[0]
+    out = np.empty((nt, size, size, size), data.dtype)
+    nk = keys.shape[0]
+    span = stride * (size - 1)
+    for t in numba.prange(nt):
+        lx, ly, lz = lows[t, 0], lows[t, 1], lows[t, 2]
+        for bx in range(lx >> 4, ((lx + span) >> 4) + 1):
+            # outputs x with lx + stride·x in [16 bx, 16 bx + 16)
+            x0 = max(0, -((lx - 16 * bx) // stride))
+            x1 = min(size, -((lx - 16 * bx - 16) // stride))
+            for by in range(ly >> 4, ((ly + span) >> 4) + 1):
+                y0 = max(0, -((ly - 16 * by) // stride))
+                y1 = min(size, -((ly - 16 * by - 16) // stride))
+                for bz in range(lz >> 4, ((lz + span) >> 4) + 1):
+                    z0 = max(0, -((lz - 16 * bz) // stride))
+                    z1 = min(size, -((lz - 16 * bz - 16) // stride))
+                    key = (((bx + _OFFSET) << (2 * _BITS)) | ((by + _OFFSET) << _BITS)) | (bz + _OFFSET)
+                    pos = np.searchsorted(keys, key)
+                    hit = pos < nk and keys[pos] == key
+                    for x in range(x0, x1):
+                        gx = lx + stride * x - 16 * bx
+                        for y in range(y0, y1):
+                            gy = ly + stride * y - 16 * by
+                            for z in range(z0, z1):
+                                out[t, x, y, z] = data[pos, gx, gy, lz + stride * z - 16 * bz] if hit else fill
+    return out
 
 
 _LAUNCH = threading.Lock()
@@ -162,13 +280,38 @@ def _serialised(kernel: Callable[..., Any]) -> Callable[..., Any]:
     return launch
 
 
+def _with_slp(kernel: Callable[..., Any]) -> Callable[..., Any]:
+    """Compile ``kernel`` (lazily, on its first call) with LLVM's SLP vectoriser on.
+
+    numba leaves it off by default; the fine splat's unrolled 16-wide rows only
+    vectorise with it (4.5× on the row loop, measured). The setting is read when a
+    function is compiled, so it is switched on around the call and restored.
+    """
+
+    @functools.wraps(kernel)
+    def launch(*args: Any) -> Any:
+        before = numba.config.SLP_VECTORIZE
+        numba.config.SLP_VECTORIZE = 1
+        try:
+            return kernel(*args)
+        finally:
+            numba.config.SLP_VECTORIZE = before
+
+    return launch
+
+
 if HAVE_NUMBA:
     _splat_range = numba.njit(cache=True, nogil=True)(_splat_range_py)
     splat = _serialised(numba.njit(cache=True, nogil=True, parallel=True)(_splat_py))
     touches = _serialised(numba.njit(cache=True, nogil=True, parallel=True)(_touches_py))
-    density = _serialised(numba.njit(cache=True, nogil=True, parallel=True)(_density_py))
+    # reassociation lets the inner sum vectorise; no other fast-math liberties
+    density = _serialised(
+        numba.njit(cache=True, nogil=True, parallel=True, fastmath={"reassoc", "nsz", "contract"})(_density_py)
+    )
+    splat_fine = _serialised(_with_slp(numba.njit(cache=True, nogil=True, parallel=True)(_splat_fine_py)))
+    gather_strided = _serialised(numba.njit(cache=True, nogil=True, parallel=True)(_gather_strided_py))
 else:  # pragma: no cover
-    splat = touches = density = None
+    splat = touches = density = splat_fine = gather_strided = None
 
 
 def thread_count() -> int:
@@ -339,3 +482,48 @@ if HAVE_NUMBA:
     gather_boxes = _serialised(numba.njit(cache=True, nogil=True, parallel=True)(_gather_boxes_py))
 else:  # pragma: no cover
     gather_boxes = None
+
+
+def _window_min_py(cells, out_edge, threshold):  # pragma: no cover - compiled below
+    """``min`` of every ``w³`` window (``w = edge − out_edge + 1``) of each box ``≥ threshold``.
+
+    Separable: running minima along z, then y, then x. Returns (T, out_edge, …) bool.
+    """
+    nt, e = cells.shape[0], cells.shape[1]
+    w = e - out_edge + 1
+    o = out_edge
+    out = np.empty((nt, o, o, o), np.bool_)
+    for t in numba.prange(nt):
+        mz = np.empty((e, e, o), np.float32)
+        for x in range(e):
+            for y in range(e):
+                for z in range(o):
+                    m = cells[t, x, y, z]
+                    for d in range(1, w):
+                        v = cells[t, x, y, z + d]
+                        m = v if v < m else m
+                    mz[x, y, z] = m
+        my = np.empty((e, o, o), np.float32)
+        for x in range(e):
+            for y in range(o):
+                for z in range(o):
+                    m = mz[x, y, z]
+                    for d in range(1, w):
+                        v = mz[x, y + d, z]
+                        m = v if v < m else m
+                    my[x, y, z] = m
+        for x in range(o):
+            for y in range(o):
+                for z in range(o):
+                    m = my[x, y, z]
+                    for d in range(1, w):
+                        v = my[x + d, y, z]
+                        m = v if v < m else m
+                    out[t, x, y, z] = m >= threshold
+    return out
+
+
+if HAVE_NUMBA:
+    window_min = _serialised(numba.njit(cache=True, nogil=True, parallel=True)(_window_min_py))
+else:  # pragma: no cover
+    window_min = None

@@ -131,26 +131,41 @@ class BlockGrid:
         out[hit] = self.data[idx[hit], local[hit, 0], local[hit, 1], local[hit, 2]]
         return out
 
-    def gather_boxes(self, lows: np.ndarray, size: int, *, compiled: bool | None = None) -> np.ndarray:
-        """Dense boxes ``[low, low + size)³`` of the grid → ``(T, size, size, size)``.
+    def gather_boxes(self, lows: np.ndarray, size: int, *, stride: int = 1, compiled: bool | None = None) -> np.ndarray:
+        """Dense boxes of the grid → ``(T, size, size, size)``: box ``t`` holds the points
+        ``lows[t] + stride·(x, y, z)`` for ``x, y, z`` in ``[0, size)``.
 
         Parameters
         ----------
         lows : (T, 3) int64, lower corner of each box in grid points.
-        size : int, edge of the boxes.
+        size : int, edge of the boxes (in samples).
+        stride : int (≥ 1), step between samples (2 reads one stagger of a fine
+            feature grid, see :func:`o3d_fluidsurf.features.fine_features`).
         compiled : bool or None, the numba kernel (one pass, parallel over boxes; None:
-            when numba is installed and blocks are 8³) or the numpy version (same values).
+            when numba is installed and blocks are 8³, or 16³ for strided boxes) or the
+            numpy version (same values).
         """
         lows = np.asarray(lows, dtype=np.int64).reshape(-1, 3)
         b = self.block
+        if isinstance(stride, bool) or not isinstance(stride, (int, np.integer)) or stride < 1:
+            raise ValueError(f"stride must be a positive integer, got {stride!r}")
         if compiled is None:
             from ._kernels import HAVE_NUMBA
 
-            compiled = HAVE_NUMBA and b == 8 and len(self) > 0
+            compiled = HAVE_NUMBA and len(self) > 0 and ((b == 8 and stride == 1) or b == 16)
         if compiled:
-            from ._kernels import gather_boxes
+            from . import _kernels
 
-            return gather_boxes(self.keys, self.data, self.data.dtype.type(self.fill), np.ascontiguousarray(lows), int(size))
+            fill = self.data.dtype.type(self.fill)
+            lows = np.ascontiguousarray(lows)
+            if b == 16:
+                return _kernels.gather_strided(self.keys, self.data, fill, lows, int(size), int(stride))
+            if b != 8 or stride != 1:
+                raise ValueError(f"the compiled gather reads 8³ blocks (stride 1) or 16³ blocks, not {b}³ with stride {stride}")
+            return _kernels.gather_boxes(self.keys, self.data, fill, lows, int(size))
+        if stride > 1:
+            dense = self.gather_boxes(lows, stride * (size - 1) + 1, compiled=False)
+            return np.ascontiguousarray(dense[:, ::stride, ::stride, ::stride])
         nb = (size + 2 * b - 2) // b  # blocks per axis that always cover the box
         b0 = np.floor_divide(lows, b)
         offs = lows - b0 * b

@@ -22,7 +22,12 @@ __all__ = [
     "particle_density",
     "cell_features",
     "cell_features_reference",
+    "fine_features",
+    "FINE_BLOCK",
 ]
+
+#: Edge of the blocks of :func:`fine_features` (one 8³ coarse block of every stagger).
+FINE_BLOCK = 16
 
 #: Kernel support ``R`` in units of Δx (SPEC §3). The network is trained for this value.
 KERNEL_RADIUS = 3.0
@@ -98,12 +103,16 @@ def particle_density(
                 )
             keys = pack_keys(cells)
             order = np.argsort(keys, kind="stable")
+            sorted_keys = keys[order]
             # particles sorted by cell: neighbours are contiguous in memory
-            us = np.ascontiguousarray(u[order], np.float64)
-            # queries by position in the sorted order: neighbouring queries share cache lines
+            xs, ys, zs = (np.ascontiguousarray(u[order, axis], np.float64) for axis in range(3))
+            # queries by position in the sorted order, so that a cell's queries are a run
             queries = np.arange(n) if mask is None else np.flatnonzero(mask[order])
+            qk = sorted_keys[queries]
+            heads = np.flatnonzero(np.r_[True, qk[1:] != qk[:-1]]) if qk.size else np.zeros(0, np.int64)
+            groups = np.append(heads, qk.size).astype(np.int64)
             rho = np.zeros(n)
-            rho[order[queries]] = density(us, keys[order], queries, KERNEL_RADIUS, _DENSITY_SPLIT)
+            rho[order[queries]] = density(xs, ys, zs, sorted_keys, queries, groups, KERNEL_RADIUS, _DENSITY_SPLIT)
             return rho
         method = "open3d"
     rho = np.zeros(n, dtype=np.float64)
@@ -202,6 +211,71 @@ def _cell_features_compiled(u: np.ndarray, inv_rho: np.ndarray, blocks: np.ndarr
         live = data.reshape(len(keys), -1).any(axis=1)
         return BlockGrid(keys[live], data[live].astype(np.float32), 0.0)
     return BlockGrid(keys, data.astype(np.float32), 0.0)
+
+
+def fine_features(
+    u: np.ndarray, inv_rho: np.ndarray, *, blocks: np.ndarray | None = None, compiled: bool | None = None
+) -> BlockGrid:
+    """The features of all eight staggers (SPEC §5) at once, interleaved on the fine lattice.
+
+    Fine point ``G`` (per axis) is cell ``c = (G − a) / 2`` of stagger ``a = G mod 2``;
+    its centre lies at ``(G + 1) / 2`` cell units, and its value is the one
+    :func:`cell_features` gives that cell for the particles shifted by ``−a/2``. So
+    ``grid.gather_boxes(2·lows + (a, b, c), size, stride=2)`` reads the cells
+    ``[lows, lows + size)`` of stagger ``(a, b, c)``. One pass over the particles
+    serves all eight staggers.
+
+    Parameters
+    ----------
+    u : (N, 3) float64, particle positions in cell units.
+    inv_rho : (N,) float64, ``1 / ρ_p`` (0 for particles that need not be summed).
+    blocks : (K, 3) int64 or None, coordinates of 8³ coarse blocks; fine block ``b``
+        (16³ points) holds coarse block ``b`` of every stagger. None: every block
+        within reach of a particle.
+    compiled : bool or None, the numba kernel (None: when numba is installed); False
+        interleaves eight numpy :func:`cell_features` splats (the reference).
+
+    Returns
+    -------
+    features : BlockGrid of float32 16³ blocks, fill 0, with the blocks asked for
+        (all of them, zeros included) or, with ``blocks=None``, the non-zero ones.
+    """
+    from . import _kernels
+
+    u = np.asarray(u, np.float64)
+    inv_rho = np.asarray(inv_rho, np.float64)
+    if compiled is None:
+        compiled = _kernels.HAVE_NUMBA
+    live = inv_rho > 0.0
+    g = 2.0 * u[live] - 1.0  # the fine frame: point G at G + 1 half-cells
+    if blocks is None:
+        if g.shape[0] == 0:
+            return BlockGrid.empty(0.0, block=FINE_BLOCK)
+        starts = unpack_keys(np.unique(pack_keys(np.floor_divide(np.floor(g).astype(np.int64), FINE_BLOCK))))
+        around = np.array(list(np.ndindex(3, 3, 3)), np.int64) - 1
+        keys = np.unique(pack_keys((starts[:, None, :] + around[None]).reshape(-1, 3)))
+    else:
+        keys = np.unique(pack_keys(np.asarray(blocks, np.int64).reshape(-1, 3)))
+    if not compiled:
+        data = np.zeros((keys.shape[0], FINE_BLOCK, FINE_BLOCK, FINE_BLOCK), np.float32)
+        for abc in np.ndindex(2, 2, 2):
+            shifted = cell_features(u - 0.5 * np.asarray(abc, np.float64), inv_rho, blocks=unpack_keys(keys), compiled=False)
+            a, b, c = abc
+            data[:, a::2, b::2, c::2] = shifted.data
+    else:
+        pkeys_all = pack_keys(np.floor_divide(np.floor(g).astype(np.int64), FINE_BLOCK))
+        order = np.argsort(pkeys_all, kind="stable")
+        pk = pkeys_all[order]
+        heads = np.flatnonzero(np.r_[True, pk[1:] != pk[:-1]]) if pk.size else np.zeros(0, np.int64)
+        pstarts = np.append(heads, pk.size).astype(np.int64)
+        radius = 2.0 * KERNEL_RADIUS  # in half-cells
+        # W in cell units: (R² − r²)³ = ((2R)² − (2r)²)³ / 64
+        w = inv_rho[live][order] * (315.0 / (64.0 * math.pi * KERNEL_RADIUS**9) / 64.0)
+        data = _kernels.splat_fine(np.ascontiguousarray(g[order]), np.ascontiguousarray(w), pk[heads], pstarts, keys, radius)
+    if blocks is None:
+        nonzero = data.reshape(len(keys), -1).any(axis=1)
+        return BlockGrid(keys[nonzero], data[nonzero], 0.0)
+    return BlockGrid(keys, data, 0.0)
 
 
 def cell_features_reference(u: np.ndarray, inv_rho: np.ndarray, cells: np.ndarray) -> np.ndarray:

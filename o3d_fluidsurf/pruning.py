@@ -183,7 +183,7 @@ def window_counts_reference(fine_cells: np.ndarray, nodes: np.ndarray) -> np.nda
     return out
 
 
-def feature_inside(cells: np.ndarray, tile: int, threshold: float) -> np.ndarray:
+def feature_inside(cells: np.ndarray, tile: int, threshold: float, *, compiled: bool | None = None) -> np.ndarray:
     """Our inside rule, from the features the network would see (SPEC §6 welcomes one).
 
     A node is inside when every feature in its 8³ window, widened by ``k`` cells on
@@ -197,6 +197,8 @@ def feature_inside(cells: np.ndarray, tile: int, threshold: float) -> np.ndarray
     ----------
     cells : (T, tile + 7 + 2k, …) float32, features of each tile widened by ``k``.
     tile : int, coarse nodes per tile edge.
+    compiled : bool or None, the numba kernel (separable running minima; None: when
+        numba is installed) or numpy's sliding windows (the reference; same result).
 
     Returns
     -------
@@ -204,6 +206,12 @@ def feature_inside(cells: np.ndarray, tile: int, threshold: float) -> np.ndarray
     """
     from numpy.lib.stride_tricks import sliding_window_view
 
+    from . import _kernels
+
+    if compiled is None:
+        compiled = _kernels.HAVE_NUMBA
+    if compiled:
+        return _kernels.window_min(np.ascontiguousarray(cells, np.float32), int(tile), np.float32(threshold))
     w = cells.shape[1] - tile + 1  # window edge 8 + 2k
     m = cells
     for axis in (1, 2, 3):

@@ -16,7 +16,7 @@ from ._kernels import HAVE_NUMBA, kernel_threads, set_thread_count, thread_count
 from ._types import Device
 from .blocks import BLOCK, KEY_LIMIT, BlockGrid, pack_keys, unpack_keys
 from .errors import InputTypeError, MemoryBudgetError
-from .features import KERNEL_RADIUS, cell_features, particle_density
+from .features import KERNEL_RADIUS, cell_features, fine_features, particle_density
 from .inference import prepare_model, resolve_device, resolve_precision, run_dense, torch_threads
 from .network import SHRINK, FluidSDFNet, load_model
 from .params import ReconstructionParams
@@ -185,6 +185,12 @@ class _Reconstruction:
             rho = particle_density(u, method=p.neighbor_method, mask=need)
             inv_rho = np.divide(1.0, rho, out=np.zeros_like(rho), where=need)
             self._tick("neighbours")
+            if p.doubling:
+                # the features of all eight staggers in one pass, on the fine lattice
+                feats = fine_features(u, inv_rho, blocks=unpack_keys(keys))
+            else:
+                feats = cell_features(u, inv_rho, blocks=unpack_keys(keys))
+            self._tick("features", advance=False)
 
             band = p.band * dx
             labels = labels2 if p.doubling else labels2[:, ::2, ::2, ::2]
@@ -192,7 +198,7 @@ class _Reconstruction:
             inferred = 0
             staggers = list(itertools.product((0, 1), repeat=3)) if p.doubling else [(0, 0, 0)]
             for abc in staggers:
-                inferred += self._stagger(u, inv_rho, abc, tiles, labels, values, band)
+                inferred += self._stagger(feats, abc, tiles, labels, values, band)
                 if self.bar is not None:
                     self.bar.set_postfix_str(f"stagger {abc}")
                     self.bar.update(1)
@@ -245,8 +251,12 @@ class _Reconstruction:
             keys.append(np.unique(pack_keys(cand[ok])))
         return np.unique(np.concatenate(keys))
 
-    def _stagger(self, u, inv_rho, abc, tiles, labels, values, band) -> int:
-        """Features and network for one stagger; writes its nodes into ``values``."""
+    def _stagger(self, feats, abc, tiles, labels, values, band) -> int:
+        """The network on one stagger; writes its nodes into ``values``.
+
+        ``feats`` is the fine grid of :func:`fine_features` (doubling) or the coarse
+        grid of :func:`cell_features`.
+        """
         p = self.params
         tile = p.tile_nodes
         a, b, c = abc
@@ -257,15 +267,17 @@ class _Reconstruction:
             self._tick("inference", advance=False)
             return 0
         k = self._feature_margin()
-        blocks = unpack_keys(self._feature_blocks(tiles[todo]))
-        feats = cell_features(u - 0.5 * np.asarray(abc, dtype=np.float64), inv_rho, blocks=blocks)
-        self._tick("features", advance=False)
+        shift = np.asarray(abc, np.int64)
         batches = [todo[s : s + p.batch_tiles] for s in range(0, todo.size, p.batch_tiles)]
 
         def one(idx: np.ndarray) -> tuple[int, int]:
             # Coarse nodes [tile·t, tile·t + tile) need the cells [tile·t − 4, tile·t + tile + 3);
             # k more on each side for the feature rule's margin.
-            big = feats.gather_boxes(tiles[idx] * tile - 4 - k, tile + SHRINK + 2 * k)
+            lows = tiles[idx] * tile - 4 - k
+            if p.doubling:  # stagger (a, b, c) of the fine lattice: cell c at fine point 2c + (a, b, c)
+                big = feats.gather_boxes(2 * lows + shift, tile + SHRINK + 2 * k, stride=2)
+            else:
+                big = feats.gather_boxes(lows, tile + SHRINK + 2 * k)
             sub_labels = labels[view][idx]
             if k:
                 deep = pruning.feature_inside(big, tile, p.prune_feature_min)

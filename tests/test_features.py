@@ -11,6 +11,7 @@ from o3d_fluidsurf.features import (
     KERNEL_RADIUS,
     cell_features,
     cell_features_reference,
+    fine_features,
     particle_density,
     poly6,
 )
@@ -72,6 +73,55 @@ def test_compiled_splat_matches_numpy_splat():
     b = cell_features(u, inv_rho, compiled=False)
     np.testing.assert_array_equal(a.keys, b.keys)
     np.testing.assert_allclose(a.data, b.data, atol=1e-7)
+
+
+@pytest.mark.parametrize("restricted", [False, True])
+def test_fine_features_interleave_the_eight_staggers(restricted):
+    # the one-pass compiled splat on the fine lattice against eight numpy splats
+    rng = np.random.default_rng(8)
+    u = rng.normal(scale=5.0, size=(2500, 3))  # negative coordinates too
+    inv_rho = 1.0 / particle_density(u)
+    inv_rho[::7] = 0.0  # particles that need not be summed
+    blocks = None
+    if restricted:
+        blocks = np.array([[0, 0, 0], [-1, 0, 0], [0, -1, 1], [5, 5, 5]])  # the last one is empty
+    a = fine_features(u, inv_rho, blocks=blocks)
+    b = fine_features(u, inv_rho, blocks=a.coords, compiled=False)
+    assert a.block == 16 and a.data.dtype == np.float32
+    np.testing.assert_array_equal(a.keys, b.keys)
+    np.testing.assert_allclose(a.data, b.data, atol=1e-7)
+    if restricted:
+        assert len(a) == 4 and not a.data[-1].any()
+    else:
+        assert a.data.reshape(len(a), -1).any(axis=1).all()
+    # stagger (a, b, c) read back with stride 2 is that stagger's cell features
+    lows = rng.integers(-12, 6, (5, 3))
+    for abc in [(0, 0, 0), (1, 0, 1), (1, 1, 1)]:
+        shifted = cell_features(u - 0.5 * np.asarray(abc), inv_rho)
+        got = a.gather_boxes(2 * lows + np.asarray(abc), 9, stride=2)
+        want = shifted.gather_boxes(lows, 9)
+        if restricted:  # only cells of the stored blocks
+            fill = a.gather_boxes(2 * lows + np.asarray(abc), 9, stride=2, compiled=False)
+            np.testing.assert_array_equal(got, fill)
+        else:
+            np.testing.assert_allclose(got, want, atol=1e-7)
+
+
+@pytest.mark.parametrize("stride", [1, 2, 3])
+def test_strided_gather_matches_numpy(stride):
+    rng = np.random.default_rng(9)
+    idx = np.unique(rng.integers(-40, 40, (5000, 3)), axis=0)
+    from o3d_fluidsurf.blocks import BlockGrid
+
+    grid = BlockGrid.from_points(idx, rng.normal(size=len(idx)), fill=-3.0, block=16)
+    lows = rng.integers(-60, 40, (25, 3))
+    a = grid.gather_boxes(lows, 10, stride=stride, compiled=True)
+    b = grid.gather_boxes(lows, 10, stride=stride, compiled=False)
+    np.testing.assert_array_equal(a, b)
+    x, y, z = 3, 1, 7
+    np.testing.assert_array_equal(a[:, x, y, z], grid.values_at(lows + stride * np.array([x, y, z])))
+    with pytest.raises(ValueError, match="stride"):
+        grid.gather_boxes(lows, 10, stride=0)
 
 
 def test_splatted_features_match_reference():

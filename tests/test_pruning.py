@@ -123,3 +123,19 @@ def test_compiled_labels_match_numpy_reference(ppc, margin):
     assert (ref == pruning.INFER).any() and (ref == pruning.OUTSIDE).any()
     if ppc >= 64:
         assert (ref == pruning.INSIDE).any()
+
+
+@pytest.mark.parametrize("k", [0, 2])
+def test_feature_inside_compiled_matches_numpy(k):
+    rng = np.random.default_rng(11)
+    tile = 8
+    cells = rng.uniform(0.3, 1.0, (6, tile + 7 + 2 * k, tile + 7 + 2 * k, tile + 7 + 2 * k)).astype(np.float32)
+    cells[2] = np.maximum(cells[2], 0.65)  # one box where every window passes
+    a = pruning.feature_inside(cells, tile, 0.6, compiled=True)
+    b = pruning.feature_inside(cells, tile, 0.6, compiled=False)
+    np.testing.assert_array_equal(a, b)
+    assert a[2].all() and a.shape == (6, tile, tile, tile)
+    # brute force at a few nodes: the min over the node's widened window
+    w = 8 + 2 * k
+    for t, x, y, z in [(0, 0, 0, 0), (2, 7, 7, 7), (4, 3, 5, 1)]:
+        assert a[t, x, y, z] == (cells[t, x : x + w, y : y + w, z : z + w].min() >= np.float32(0.6))
