@@ -310,8 +310,11 @@ if HAVE_NUMBA:
     )
     splat_fine = _serialised(_with_slp(numba.njit(cache=True, nogil=True, parallel=True)(_splat_fine_py)))
     gather_strided = _serialised(numba.njit(cache=True, nogil=True, parallel=True)(_gather_strided_py))
+    # one-thread twins for callers that already run in parallel threads (the network's
+    # workers): no launch lock, no oversubscription
+    gather_strided_serial = numba.njit(cache=True, nogil=True)(_gather_strided_py)
 else:  # pragma: no cover
-    splat = touches = density = splat_fine = gather_strided = None
+    splat = touches = density = splat_fine = gather_strided = gather_strided_serial = None
 
 
 def thread_count() -> int:
@@ -480,8 +483,9 @@ def _gather_boxes_py(keys, data, fill, lows, size):  # pragma: no cover - compil
 
 if HAVE_NUMBA:
     gather_boxes = _serialised(numba.njit(cache=True, nogil=True, parallel=True)(_gather_boxes_py))
+    gather_boxes_serial = numba.njit(cache=True, nogil=True)(_gather_boxes_py)
 else:  # pragma: no cover
-    gather_boxes = None
+    gather_boxes = gather_boxes_serial = None
 
 
 def _window_min_py(cells, out_edge, threshold):  # pragma: no cover - compiled below
@@ -525,5 +529,6 @@ def _window_min_py(cells, out_edge, threshold):  # pragma: no cover - compiled b
 
 if HAVE_NUMBA:
     window_min = _serialised(numba.njit(cache=True, nogil=True, parallel=True)(_window_min_py))
+    window_min_serial = numba.njit(cache=True, nogil=True)(_window_min_py)
 else:  # pragma: no cover
-    window_min = None
+    window_min = window_min_serial = None

@@ -131,7 +131,9 @@ class BlockGrid:
         out[hit] = self.data[idx[hit], local[hit, 0], local[hit, 1], local[hit, 2]]
         return out
 
-    def gather_boxes(self, lows: np.ndarray, size: int, *, stride: int = 1, compiled: bool | None = None) -> np.ndarray:
+    def gather_boxes(
+        self, lows: np.ndarray, size: int, *, stride: int = 1, compiled: bool | None = None, parallel: bool = True
+    ) -> np.ndarray:
         """Dense boxes of the grid → ``(T, size, size, size)``: box ``t`` holds the points
         ``lows[t] + stride·(x, y, z)`` for ``x, y, z`` in ``[0, size)``.
 
@@ -144,6 +146,8 @@ class BlockGrid:
         compiled : bool or None, the numba kernel (one pass, parallel over boxes; None:
             when numba is installed and blocks are 8³, or 16³ for strided boxes) or the
             numpy version (same values).
+        parallel : bool, the compiled kernel on all kernel threads (True) or on the
+            calling thread only, for callers that already run in parallel threads.
         """
         lows = np.asarray(lows, dtype=np.int64).reshape(-1, 3)
         b = self.block
@@ -159,10 +163,12 @@ class BlockGrid:
             fill = self.data.dtype.type(self.fill)
             lows = np.ascontiguousarray(lows)
             if b == 16:
-                return _kernels.gather_strided(self.keys, self.data, fill, lows, int(size), int(stride))
+                kernel = _kernels.gather_strided if parallel else _kernels.gather_strided_serial
+                return kernel(self.keys, self.data, fill, lows, int(size), int(stride))
             if b != 8 or stride != 1:
                 raise ValueError(f"the compiled gather reads 8³ blocks (stride 1) or 16³ blocks, not {b}³ with stride {stride}")
-            return _kernels.gather_boxes(self.keys, self.data, fill, lows, int(size))
+            kernel = _kernels.gather_boxes if parallel else _kernels.gather_boxes_serial
+            return kernel(self.keys, self.data, fill, lows, int(size))
         if stride > 1:
             dense = self.gather_boxes(lows, stride * (size - 1) + 1, compiled=False)
             return np.ascontiguousarray(dense[:, ::stride, ::stride, ::stride])

@@ -95,6 +95,7 @@ def run_dense(
     *,
     device: torch.device,
     precision: Precision = "float32",
+    mask: np.ndarray | None = None,
 ) -> np.ndarray:
     """Evaluate the dense form on a batch of cell blocks.
 
@@ -104,10 +105,13 @@ def run_dense(
     precision : ``"float32"`` or ``"bfloat16"`` (``"auto"`` is resolved here). A
         float32 ``model`` is converted per call for bfloat16; pass a model from
         :func:`prepare_model` to convert once.
+    mask : (T, L−7, L−7, L−7) bool or None, the nodes wanted (the network's head,
+        a per-node function, runs on these only).
 
     Returns
     -------
-    phi : (T, L−7, L−7, L−7) float32, ``φ/Δx`` of the node whose window starts at each cell.
+    phi : (T, L−7, L−7, L−7) float32, ``φ/Δx`` of the node whose window starts at each
+        cell; with ``mask``, ``(mask.sum(),)`` float32 in ``np.nonzero(mask)`` order.
     """
     precision = resolve_precision(precision, device)
     x = torch.from_numpy(np.ascontiguousarray(cells, dtype=np.float32)).to(device).unsqueeze(1)
@@ -116,8 +120,13 @@ def run_dense(
         model = prepare_model(model, precision, device)
     if dtype == torch.bfloat16:
         x = x.to(dtype).contiguous(memory_format=torch.channels_last_3d)
-    y = model.dense(x)
-    out = y.squeeze(1).float().cpu().numpy()
-    if out.shape[1] != cells.shape[1] - SHRINK:  # pragma: no cover - guards the dense-form contract
+    n = cells.shape[1] - SHRINK
+    if mask is not None:
+        mask = np.asarray(mask, dtype=bool)
+        if mask.shape != (cells.shape[0], n, n, n):
+            raise InputError(f"mask must have shape {(cells.shape[0], n, n, n)}, got {mask.shape}")
+        return model.dense_values(x, torch.from_numpy(mask).to(device)).cpu().numpy()
+    out = model.dense_values(x).cpu().numpy()
+    if out.shape[1] != n:  # pragma: no cover - guards the dense-form contract
         raise RuntimeError("dense form returned an unexpected shape")
     return out

@@ -80,6 +80,35 @@ class FluidSDFNet(nn.Module):
         y = self._head(x.movedim(1, -1))  # linear layers act on channels, i.e. 1×1×1 convs
         return y.movedim(-1, 1)
 
+    def dense_values(self, cells: torch.Tensor, mask: torch.Tensor | None = None) -> torch.Tensor:
+        """:meth:`dense` for inference only: the same values, computed with less memory traffic.
+
+        In-place ReLUs, the pooling's maxima taken on the integer view of the
+        activations (exact, see :func:`_relu_max_pool_2_stride_1`) and, with ``mask``,
+        the head (a per-node function of the trunk's channels) only on the nodes asked
+        for. Not differentiable: train with :meth:`dense`.
+
+        Parameters
+        ----------
+        cells : (B, 1, L, L, L) features (float32, or bfloat16 for a converted trunk).
+        mask : (B, L−7, L−7, L−7) bool or None.
+
+        Returns
+        -------
+        (B, L−7, L−7, L−7) float32 ``φ/Δx``, or ``(mask.sum(),)`` in the order of
+        ``mask.nonzero()`` when a mask is given.
+        """
+        x = F.relu_(self.conv0(cells))
+        x = _relu_max_pool_2_stride_1(self.conv1(x))
+        x = F.relu_(F.conv3d(x, self.conv2.weight, self.conv2.bias, dilation=2))
+        x = F.relu_(F.conv3d(x, self.conv3.weight, self.conv3.bias, dilation=2))
+        x = x.movedim(1, -1)  # (B, n, n, n, C): channels last for the per-node head
+        if mask is not None:
+            x = x[mask]
+        x = torch.tanh_(self.linear0(x).to(self.linear1.weight.dtype))
+        x = torch.tanh_(self.linear1(x))
+        return self.linear2(x)[..., 0].float()
+
     def _head(self, x: torch.Tensor) -> torch.Tensor:
         # A bfloat16 trunk hands over to a float32 head here (see inference.prepare_model):
         # tanh is ~3× cheaper in float32 on the CPU, and the output more accurate.
@@ -96,6 +125,24 @@ def _max_pool_2_stride_1(x: torch.Tensor) -> torch.Tensor:
     x = torch.maximum(x[:, :, :-1], x[:, :, 1:])
     x = torch.maximum(x[:, :, :, :-1], x[:, :, :, 1:])
     return torch.maximum(x[..., :-1], x[..., 1:])
+
+
+_INT_VIEW = {torch.float32: torch.int32, torch.bfloat16: torch.int16, torch.float16: torch.int16}
+
+
+def _relu_max_pool_2_stride_1(x: torch.Tensor) -> torch.Tensor:
+    """``relu(max_pool3d(x, 2, stride=1))``, exactly, on the integer view of ``x``.
+
+    The bit patterns of non-negative IEEE floats sort like the numbers, and every
+    negative float's pattern is a negative integer: so ``max(0, max of the 8)`` over
+    the integers is the same as over the floats (no NaN in features). Integer maxima
+    are plain SIMD ops, ~2× cheaper on the CPU than bfloat16 ones (measured).
+    """
+    as_int = _INT_VIEW.get(x.dtype)
+    if as_int is None:  # pragma: no cover - float64 models
+        return F.relu(_max_pool_2_stride_1(x))
+    v = _max_pool_2_stride_1(x.view(as_int))
+    return v.clamp_(min=0).view(x.dtype)
 
 
 def save_checkpoint(model: FluidSDFNet, path: str | os.PathLike[str], metadata: Mapping[str, Any] | None = None) -> Path:

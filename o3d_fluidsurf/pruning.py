@@ -183,7 +183,9 @@ def window_counts_reference(fine_cells: np.ndarray, nodes: np.ndarray) -> np.nda
     return out
 
 
-def feature_inside(cells: np.ndarray, tile: int, threshold: float, *, compiled: bool | None = None) -> np.ndarray:
+def feature_inside(
+    cells: np.ndarray, tile: int, threshold: float, *, compiled: bool | None = None, parallel: bool = True
+) -> np.ndarray:
     """Our inside rule, from the features the network would see (SPEC §6 welcomes one).
 
     A node is inside when every feature in its 8³ window, widened by ``k`` cells on
@@ -199,6 +201,7 @@ def feature_inside(cells: np.ndarray, tile: int, threshold: float, *, compiled: 
     tile : int, coarse nodes per tile edge.
     compiled : bool or None, the numba kernel (separable running minima; None: when
         numba is installed) or numpy's sliding windows (the reference; same result).
+    parallel : bool, the compiled kernel on all kernel threads or on the calling one.
 
     Returns
     -------
@@ -211,7 +214,8 @@ def feature_inside(cells: np.ndarray, tile: int, threshold: float, *, compiled: 
     if compiled is None:
         compiled = _kernels.HAVE_NUMBA
     if compiled:
-        return _kernels.window_min(np.ascontiguousarray(cells, np.float32), int(tile), np.float32(threshold))
+        kernel = _kernels.window_min if parallel else _kernels.window_min_serial
+        return kernel(np.ascontiguousarray(cells, np.float32), int(tile), np.float32(threshold))
     w = cells.shape[1] - tile + 1  # window edge 8 + 2k
     m = cells
     for axis in (1, 2, 3):

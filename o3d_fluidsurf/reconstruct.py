@@ -274,13 +274,15 @@ class _Reconstruction:
             # Coarse nodes [tile·t, tile·t + tile) need the cells [tile·t − 4, tile·t + tile + 3);
             # k more on each side for the feature rule's margin.
             lows = tiles[idx] * tile - 4 - k
+            # on the network's worker threads the kernels run on the calling thread
+            par = self.pool is None
             if p.doubling:  # stagger (a, b, c) of the fine lattice: cell c at fine point 2c + (a, b, c)
-                big = feats.gather_boxes(2 * lows + shift, tile + SHRINK + 2 * k, stride=2)
+                big = feats.gather_boxes(2 * lows + shift, tile + SHRINK + 2 * k, stride=2, parallel=par)
             else:
-                big = feats.gather_boxes(lows, tile + SHRINK + 2 * k)
+                big = feats.gather_boxes(lows, tile + SHRINK + 2 * k, parallel=par)
             sub_labels = labels[view][idx]
             if k:
-                deep = pruning.feature_inside(big, tile, p.prune_feature_min)
+                deep = pruning.feature_inside(big, tile, p.prune_feature_min, parallel=par)
                 sub_labels = np.where(deep & (sub_labels == pruning.INFER), pruning.INSIDE, sub_labels).astype(np.int8)
             sub_values = values[view][idx]
             infer = sub_labels == pruning.INFER
@@ -288,9 +290,10 @@ class _Reconstruction:
             run = np.flatnonzero(infer.reshape(len(idx), -1).any(axis=1))
             if run.size:
                 cells = big[run][:, k : k + tile + SHRINK, k : k + tile + SHRINK, k : k + tile + SHRINK]
-                phi = np.clip(run_dense(self.net, cells, device=self.device, precision=self.precision) * self.dx, -band, band)
+                want = infer[run]
+                phi = run_dense(self.net, cells, device=self.device, precision=self.precision, mask=want)
                 sub_run = sub_values[run]
-                sub_run[infer[run]] = phi[infer[run]]
+                sub_run[want] = np.clip(phi * self.dx, -band, band)
                 sub_values[run] = sub_run
             # batches hold disjoint tiles: concurrent writes never overlap
             labels[(idx,) + view[1:]] = sub_labels

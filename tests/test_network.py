@@ -41,6 +41,48 @@ def test_run_dense_float32_matches_module_and_bf16_is_close():
     assert np.abs(bf - ref).max() < 0.05
 
 
+@pytest.mark.parametrize("dtype", [torch.float32, torch.bfloat16])
+def test_inference_form_equals_dense_form(dtype):
+    # in-place ReLUs, integer-view pooling and the masked head change no value
+    from o3d_fluidsurf.inference import prepare_model
+
+    torch.manual_seed(3)
+    net = FluidSDFNet().eval()
+    if dtype == torch.bfloat16:
+        net = prepare_model(net, "bfloat16", torch.device("cpu"))
+    x = (torch.rand(4, 1, 15, 15, 15) * 1.4 - 0.2).to(dtype)  # negative features too: the ReLUs matter
+    x[1] = 0.0  # an empty box
+    with torch.inference_mode():
+        ref = net.dense(x)[:, 0].float()
+        full = net.dense_values(x.clone())
+        mask = torch.rand(4, 8, 8, 8) < 0.3
+        part = net.dense_values(x.clone(), mask)
+    torch.testing.assert_close(full, ref, atol=0, rtol=0)
+    torch.testing.assert_close(part, ref[mask], atol=1e-6, rtol=1e-6)
+
+
+def test_pooling_on_integer_view_is_exact():
+    from o3d_fluidsurf.network import _max_pool_2_stride_1, _relu_max_pool_2_stride_1
+
+    g = torch.Generator().manual_seed(4)
+    for dtype in (torch.float32, torch.bfloat16):
+        x = torch.randn(2, 3, 6, 5, 7, generator=g).to(dtype)
+        x[0, 0, :2] = -0.0
+        x[0, 1] = -torch.rand(6, 5, 7, generator=g).to(dtype)  # all negative: relu gives 0
+        got = _relu_max_pool_2_stride_1(x)
+        want = torch.relu(_max_pool_2_stride_1(x))
+        assert got.dtype == dtype and torch.equal(got, want)
+        assert torch.equal(got, torch.relu(torch.nn.functional.max_pool3d(x.float(), 2, 1)).to(dtype))
+
+
+def test_run_dense_mask_shape_is_checked():
+    from o3d_fluidsurf.errors import InputError
+
+    net = FluidSDFNet().eval()
+    with pytest.raises(InputError, match="mask must have shape"):
+        run_dense(net, np.zeros((2, 15, 15, 15), np.float32), device=torch.device("cpu"), mask=np.ones((2, 7, 8, 8), bool))
+
+
 def test_threads_context_restores():
     before = torch.get_num_threads()
     with torch_threads(1):

@@ -33,11 +33,14 @@ def test_pruned_equals_unpruned_near_the_zero_level_set(ppc, shipped_model_path)
     nodes = keys[k] * 8 + np.stack([i, j, l], 1)
     a = full.grid.data[k, i, j, l]
     b = pruned.grid.values_at(nodes + full.origin_index - pruned.origin_index)
-    np.testing.assert_array_equal(a, b)
+    # the same up to float rounding: the head's matrix products run on different sets
+    # of rows with and without pruning, and BLAS may order a row's sums by the set's size
+    np.testing.assert_allclose(a, b, rtol=0, atol=1e-6 * DX)
     st = pruned.stats
     assert st["nodes_inferred"] < full.stats["nodes_inferred"]
     if ppc >= 2:
         assert st["nodes_pruned_inside"] > 0
     # and the mesh is the same
     ma, mb = full.to_mesh(clean=False), pruned.to_mesh(clean=False)
-    np.testing.assert_allclose(np.sort(np.asarray(ma.vertices), axis=0), np.sort(np.asarray(mb.vertices), axis=0))
+    assert len(ma.vertices) == len(mb.vertices) and len(ma.triangles) == len(mb.triangles)
+    np.testing.assert_allclose(np.sort(np.asarray(ma.vertices), axis=0), np.sort(np.asarray(mb.vertices), axis=0), atol=1e-5 * DX)
