@@ -47,8 +47,16 @@ def occupancy_grid(fine_cells: np.ndarray) -> BlockGrid:
     -------
     occupancy : BlockGrid of uint8 (1 = occupied), fill 0.
     """
-    occupied = np.unique(pack_keys(fine_cells))
-    return BlockGrid.from_points(unpack_keys(occupied), np.ones(occupied.shape[0], np.uint8), fill=0, dtype=np.uint8)
+    fine_cells = np.asarray(fine_cells, np.int64).reshape(-1, 3)
+    if fine_cells.shape[0] == 0:
+        return BlockGrid.empty(0, np.uint8)
+    # one sort (of the blocks), not two: duplicate cells just set the same byte
+    bcoords = fine_cells >> 3
+    keys, inverse = np.unique(pack_keys(bcoords), return_inverse=True)
+    local = fine_cells - (bcoords << 3)
+    data = np.zeros((keys.shape[0], BLOCK, BLOCK, BLOCK), np.uint8)
+    data[inverse, local[:, 0], local[:, 1], local[:, 2]] = 1
+    return BlockGrid(keys, data, 0)
 
 
 def candidate_tiles(occupancy: BlockGrid, tile: int, margin: int = _HALF) -> np.ndarray:

@@ -318,8 +318,12 @@ class _Reconstruction:
         r = np.arange(per)
         rel = np.stack(np.meshgrid(r, r, r, indexing="ij"), axis=-1).reshape(-1, 3)
         coords = (tiles[:, None, :] * per + rel[None]).reshape(-1, 3)
-        keep = (blocks < band).any(axis=(1, 2, 3))
-        grid = BlockGrid.from_blocks(coords[keep], blocks[keep], fill=band)
+        kept = np.flatnonzero((blocks < band).any(axis=(1, 2, 3)))
+        bkeys = pack_keys(coords[kept])
+        order = np.argsort(bkeys, kind="stable")
+        # one gather of the kept blocks in key order (BlockGrid keeps its keys sorted)
+        grid = BlockGrid(bkeys[order], blocks[kept[order]], band)
+        keep = kept
         h = self.dx / 2 if p.doubling else self.dx
         origin_index = origin * (2 if p.doubling else 1)
         stats = {
@@ -330,7 +334,7 @@ class _Reconstruction:
             "nodes_computed": int(self.computed),
             "nodes_pruned_inside": int((labels == pruning.INSIDE).sum()),
             "nodes_pruned_outside": int((labels == pruning.OUTSIDE).sum()),
-            "blocks": int(keep.sum()),
+            "blocks": int(keep.size),
             "timings_s": self.timings,  # the final tick still lands here
             "params": p.as_dict(),
             "precision": self.precision,
