@@ -101,7 +101,7 @@ def run_dense(
 
     Parameters
     ----------
-    cells : (T, L, L, L) float32, feature blocks.
+    cells : (T, L, L, L) float32, feature blocks (boxes ``(T, Lx, Ly, Lz)`` work alike).
     precision : ``"float32"`` or ``"bfloat16"`` (``"auto"`` is resolved here). A
         float32 ``model`` is converted per call for bfloat16; pass a model from
         :func:`prepare_model` to convert once.
@@ -120,13 +120,13 @@ def run_dense(
         model = prepare_model(model, precision, device)
     if dtype == torch.bfloat16:
         x = x.to(dtype).contiguous(memory_format=torch.channels_last_3d)
-    n = cells.shape[1] - SHRINK
+    nodes = (cells.shape[0],) + tuple(d - SHRINK for d in cells.shape[1:])
     if mask is not None:
         mask = np.asarray(mask, dtype=bool)
-        if mask.shape != (cells.shape[0], n, n, n):
-            raise InputError(f"mask must have shape {(cells.shape[0], n, n, n)}, got {mask.shape}")
+        if mask.shape != nodes:
+            raise InputError(f"mask must have shape {nodes}, got {mask.shape}")
         return model.dense_values(x, torch.from_numpy(mask).to(device)).cpu().numpy()
     out = model.dense_values(x).cpu().numpy()
-    if out.shape[1] != n:  # pragma: no cover - guards the dense-form contract
+    if out.shape != nodes:  # pragma: no cover - guards the dense-form contract
         raise RuntimeError("dense form returned an unexpected shape")
     return out

@@ -28,6 +28,10 @@ __all__ = ["reconstruct", "estimate_memory"]
 # Peak bytes of the fixed-size temporaries, an upper estimate (not a measurement): the
 # numpy splat's batches (16384 × 216 × ~100 B) and one neighbour batch.
 _FIXED_BYTES = 600 * 1024**2
+# Aligned 2×2×2 blocks of tiles with at least this many needing the network run as one
+# region of 16³ nodes: 8 tiles' worth of work at ~0.65× the cost per node, so from 6
+# tiles on it is cheaper than running them one by one (measured).
+_BLOCK_MIN_TILES = 6
 # Margin (fine cells) beyond a node's window within which particles still feed its
 # features: the kernel radius R = 3Δx = 6 fine cells.
 _FEATURE_REACH_FINE = int(2 * KERNEL_RADIUS)
@@ -268,46 +272,96 @@ class _Reconstruction:
             return 0
         k = self._feature_margin()
         shift = np.asarray(abc, np.int64)
-        batches = [todo[s : s + p.batch_tiles] for s in range(0, todo.size, p.batch_tiles)]
+        jobs = self._jobs(tiles, todo)
+        lv, vv = labels[view], values[view]  # this stagger's nodes, tile by tile (views)
 
-        def one(idx: np.ndarray) -> tuple[int, int]:
-            # Coarse nodes [tile·t, tile·t + tile) need the cells [tile·t − 4, tile·t + tile + 3);
-            # k more on each side for the feature rule's margin.
-            lows = tiles[idx] * tile - 4 - k
+        def one(job: tuple[np.ndarray, np.ndarray]) -> tuple[int, int]:
+            # A job is S regions of g³ tiles (g = 1, or 2 for a block of 8 tiles), each
+            # region given by its lowest coarse node and its member tiles (−1: absent).
+            # Coarse nodes [o, o + E) need the cells [o − 4, o + E + 3), k more on each
+            # side for the feature rule's margin.
+            org, mem = job
+            g = mem.shape[1]
+            edge = g * tile
+            lows = org - 4 - k
             # on the network's worker threads the kernels run on the calling thread
             par = self.pool is None
             if p.doubling:  # stagger (a, b, c) of the fine lattice: cell c at fine point 2c + (a, b, c)
-                big = feats.gather_boxes(2 * lows + shift, tile + SHRINK + 2 * k, stride=2, parallel=par)
+                big = feats.gather_boxes(2 * lows + shift, edge + SHRINK + 2 * k, stride=2, parallel=par)
             else:
-                big = feats.gather_boxes(lows, tile + SHRINK + 2 * k, parallel=par)
-            sub_labels = labels[view][idx]
+                big = feats.gather_boxes(lows, edge + SHRINK + 2 * k, parallel=par)
+            sub_labels = np.full((len(org), edge, edge, edge), pruning.OUTSIDE, np.int8)
+            sub_values = np.zeros((len(org), edge, edge, edge), np.float32)
+            parts = []
+            for i, j, l in itertools.product(range(g), repeat=3):
+                m = mem[:, i, j, l]
+                ok = np.flatnonzero(m >= 0)
+                part = (ok, slice(i * tile, (i + 1) * tile), slice(j * tile, (j + 1) * tile), slice(l * tile, (l + 1) * tile))
+                sub_labels[part] = lv[m[ok]]
+                sub_values[part] = vv[m[ok]]
+                parts.append((m[ok], part))
             if k:
-                deep = pruning.feature_inside(big, tile, p.prune_feature_min, parallel=par)
-                sub_labels = np.where(deep & (sub_labels == pruning.INFER), pruning.INSIDE, sub_labels).astype(np.int8)
-            sub_values = values[view][idx]
+                deep = pruning.feature_inside(big, edge, p.prune_feature_min, parallel=par)
+                sub_labels[deep & (sub_labels == pruning.INFER)] = pruning.INSIDE
             infer = sub_labels == pruning.INFER
             sub_values[sub_labels == pruning.INSIDE] = -band
-            run = np.flatnonzero(infer.reshape(len(idx), -1).any(axis=1))
+            run = np.flatnonzero(infer.reshape(len(org), -1).any(axis=1))
             if run.size:
-                cells = big[run][:, k : k + tile + SHRINK, k : k + tile + SHRINK, k : k + tile + SHRINK]
+                cells = big[run][:, k : k + edge + SHRINK, k : k + edge + SHRINK, k : k + edge + SHRINK]
                 want = infer[run]
                 phi = run_dense(self.net, cells, device=self.device, precision=self.precision, mask=want)
                 sub_run = sub_values[run]
                 sub_run[want] = np.clip(phi * self.dx, -band, band)
                 sub_values[run] = sub_run
-            # batches hold disjoint tiles: concurrent writes never overlap
-            labels[(idx,) + view[1:]] = sub_labels
-            values[(idx,) + view[1:]] = sub_values
-            return int(infer.sum()), int(run.size) * tile**3
+            # jobs hold disjoint tiles: concurrent writes never overlap
+            for members, part in parts:
+                labels[(members,) + view[1:]] = sub_labels[part]
+                values[(members,) + view[1:]] = sub_values[part]
+            return int(infer.sum()), int(run.size) * edge**3
 
         if self.pool is None:
-            counts = [one(idx) for idx in batches]
+            counts = [one(job) for job in jobs]
         else:
-            counts = list(self.pool.map(one, batches))
+            counts = list(self.pool.map(one, jobs))
         n = sum(c[0] for c in counts)
         self.computed += sum(c[1] for c in counts)
         self._tick("inference", advance=False)
         return n
+
+    def _jobs(self, tiles: np.ndarray, todo: np.ndarray) -> list[tuple[np.ndarray, np.ndarray]]:
+        """Batches of the tiles ``todo`` for the network, as (lowest coarse nodes, member tiles).
+
+        The dense form's cost per node falls with the region's size (its 7-cell margin
+        is shared): on 16³ nodes it is ~35 % cheaper than on 8³ (measured,
+        ``docs/performance.md``). So aligned 2×2×2 blocks of tiles of which at least
+        :data:`_BLOCK_MIN_TILES` need the network run as one region; the rest run tile
+        by tile. The regions give the same values (the dense form is exact).
+        """
+        p = self.params
+        t = p.tile_nodes
+        jobs: list[tuple[np.ndarray, np.ndarray]] = []
+        singles = todo
+        if t == 8 and todo.size >= _BLOCK_MIN_TILES:
+            sup = np.floor_divide(tiles[todo], 2)
+            keys, inverse, counts = np.unique(pack_keys(sup), return_inverse=True, return_counts=True)
+            inverse = inverse.reshape(-1)
+            big = counts[inverse] >= _BLOCK_MIN_TILES
+            if big.any():
+                groups = np.flatnonzero(counts >= _BLOCK_MIN_TILES)
+                slot = np.full(keys.shape[0], -1, np.int64)
+                slot[groups] = np.arange(groups.size)
+                members = np.full((groups.size, 2, 2, 2), -1, np.int64)
+                sub = tiles[todo[big]] - 2 * sup[big]
+                members[slot[inverse[big]], sub[:, 0], sub[:, 1], sub[:, 2]] = todo[big]
+                origins = unpack_keys(keys[groups]) * (2 * t)
+                step = max(1, p.batch_tiles // 8)
+                jobs += [(origins[s : s + step], members[s : s + step]) for s in range(0, groups.size, step)]
+                singles = todo[~big]
+        step = p.batch_tiles
+        for s in range(0, singles.size, step):
+            idx = singles[s : s + step]
+            jobs.append((tiles[idx] * t, idx[:, None, None, None]))
+        return jobs
 
     def _assemble(self, tiles, values, band, origin, inferred, labels) -> FluidSurface:
         p = self.params
