@@ -140,6 +140,8 @@ class _Reconstruction:
         self.device = device
         self.timings: dict[str, float] = {}
         self.pool: ThreadPoolExecutor | None = None  # runs the network's batches, when set
+        # the per-job label gather and store compiled (numba) or in numpy (the reference)
+        self.compiled_jobs = HAVE_NUMBA
         self.computed = 0  # nodes the network evaluated (whole tiles), ≥ nodes inferred
         self.t_last = t_start
         self.bar = None
@@ -274,6 +276,7 @@ class _Reconstruction:
         shift = np.asarray(abc, np.int64)
         jobs = self._jobs(tiles, todo)
         lv, vv = labels[view], values[view]  # this stagger's nodes, tile by tile (views)
+        step = 2 if p.doubling else 1
 
         def one(job: tuple[np.ndarray, np.ndarray]) -> tuple[int, int]:
             # A job is S regions of g³ tiles (g = 1, or 2 for a block of 8 tiles), each
@@ -290,6 +293,21 @@ class _Reconstruction:
                 big = feats.gather_boxes(2 * lows + shift, edge + SHRINK + 2 * k, stride=2, parallel=par)
             else:
                 big = feats.gather_boxes(lows, edge + SHRINK + 2 * k, parallel=par)
+            deep = pruning.feature_inside(big, edge, p.prune_feature_min, parallel=par) if k else None
+            if self.compiled_jobs:
+                # label gather and store compiled: no GIL held between the two workers
+                from ._kernels import job_labels, job_store
+
+                empty = np.zeros((0, 1, 1, 1), np.bool_)
+                sub_labels = job_labels(labels, mem, tile, a, b, c, step, empty if deep is None else deep)
+                infer = sub_labels == pruning.INFER
+                run = np.flatnonzero(infer.reshape(len(org), -1).any(axis=1))
+                phi = np.zeros(0, np.float32)
+                if run.size:
+                    phi = self._network(big if run.size == len(org) else big[run], k, edge, infer[run])
+                n = job_store(labels, values, mem, tile, a, b, c, step, sub_labels, phi, np.float32(self.dx), np.float32(band))
+                return int(n), int(run.size) * edge**3
+            # the numpy twin (the reference of the compiled pair above)
             sub_labels = np.full((len(org), edge, edge, edge), pruning.OUTSIDE, np.int8)
             sub_values = np.zeros((len(org), edge, edge, edge), np.float32)
             parts = []
@@ -300,18 +318,15 @@ class _Reconstruction:
                 sub_labels[part] = lv[m[ok]]
                 sub_values[part] = vv[m[ok]]
                 parts.append((m[ok], part))
-            if k:
-                deep = pruning.feature_inside(big, edge, p.prune_feature_min, parallel=par)
+            if deep is not None:
                 sub_labels[deep & (sub_labels == pruning.INFER)] = pruning.INSIDE
             infer = sub_labels == pruning.INFER
             sub_values[sub_labels == pruning.INSIDE] = -band
             run = np.flatnonzero(infer.reshape(len(org), -1).any(axis=1))
             if run.size:
-                cells = big[run][:, k : k + edge + SHRINK, k : k + edge + SHRINK, k : k + edge + SHRINK]
-                want = infer[run]
-                phi = run_dense(self.net, cells, device=self.device, precision=self.precision, mask=want)
+                phi = self._network(big[run], k, edge, infer[run])
                 sub_run = sub_values[run]
-                sub_run[want] = np.clip(phi * self.dx, -band, band)
+                sub_run[infer[run]] = np.clip(phi * np.float32(self.dx), -band, band)
                 sub_values[run] = sub_run
             # jobs hold disjoint tiles: concurrent writes never overlap
             for members, part in parts:
@@ -327,6 +342,11 @@ class _Reconstruction:
         self.computed += sum(c[1] for c in counts)
         self._tick("inference", advance=False)
         return n
+
+    def _network(self, big: np.ndarray, k: int, edge: int, want: np.ndarray) -> np.ndarray:
+        """φ/Δx of the nodes ``want`` of the boxes ``big`` (widened by ``k`` cells for the feature rule)."""
+        cells = big[:, k : k + edge + SHRINK, k : k + edge + SHRINK, k : k + edge + SHRINK]
+        return run_dense(self.net, cells, device=self.device, precision=self.precision, mask=want)
 
     def _jobs(self, tiles: np.ndarray, todo: np.ndarray) -> list[tuple[np.ndarray, np.ndarray]]:
         """Batches of the tiles ``todo`` for the network, as (lowest coarse nodes, member tiles).

@@ -181,3 +181,35 @@ def test_network_workers_keep_the_kernel_thread_limit(monkeypatch):
     finally:
         numba.set_num_threads(before)
     assert seen and set(seen) == {1}
+
+
+@pytest.mark.parametrize("doubling", [True, False])
+def test_compiled_job_kernels_match_numpy(doubling, monkeypatch, shipped_model_path):
+    # the network's per-job label gather and store (numba) against their numpy twin, on
+    # a scene with isolated particles and a body, so that single tiles and blocks of
+    # eight tiles both run and the feature rule prunes
+    import sys
+
+    rec_mod = sys.modules["o3d_fluidsurf.reconstruct"]
+    rng = np.random.default_rng(12)
+    pts = np.concatenate([ball_particles(24000, 0.45, seed=2), rng.uniform(-0.8, 0.8, (40, 3))])  # ~2 per cell
+    params = fs.ReconstructionParams(doubling=doubling)
+    model = fs.load_model(shipped_model_path)
+    kinds = set()
+    jobs = rec_mod._Reconstruction._jobs
+
+    def spy(self, tiles, todo):
+        out = jobs(self, tiles, todo)
+        kinds.update(mem.shape[1] for _, mem in out)
+        return out
+
+    monkeypatch.setattr(rec_mod._Reconstruction, "_jobs", spy)
+    a = fs.reconstruct(pts, 0.03, params=params, model=model, threads=1)
+    assert kinds == {1, 2}  # single tiles and blocks of 2×2×2 tiles
+    monkeypatch.setattr(rec_mod, "HAVE_NUMBA", False)
+    b = fs.reconstruct(pts, 0.03, params=params, model=model, threads=1)
+    np.testing.assert_array_equal(a.grid.keys, b.grid.keys)
+    np.testing.assert_allclose(a.grid.data, b.grid.data, rtol=0, atol=1e-6 * 0.03)
+    for key in ("nodes_inferred", "nodes_computed", "nodes_pruned_inside", "nodes_pruned_outside"):
+        assert a.stats[key] == b.stats[key]
+    assert a.stats["nodes_pruned_inside"] > 0
