@@ -8,6 +8,7 @@ import functools
 import math
 import os
 import threading
+import types
 from collections.abc import Callable, Iterator
 from typing import Any
 
@@ -115,13 +116,15 @@ def _touches_py(u, keys, lo_off, hi_off):  # pragma: no cover - compiled below
     return out
 
 
-def _density_py(xs, ys, zs, sorted_keys, queries, group_starts, radius, m):  # pragma: no cover - compiled below
+def _density_py(xs, ys, zs, sorted_keys, queries, group_starts, radius, m, table, lo, dims):  # pragma: no cover
     """ρ_p = Σ_q W(|u_p − u_q|) for ``p`` in ``queries``, over a cell list of cell size ``radius / m``.
 
     Positions come as three coordinate arrays sorted by cell key (``sorted_keys``);
     ``queries`` are sorted positions, grouped by cell (``group_starts``): a group shares
     its ``(2m+1)²`` ranges of neighbour cells (the z-neighbours are consecutive keys), so
-    the binary searches are paid once per cell, not once per particle. Groups are
+    the binary searches are paid once per cell, not once per particle. With a dense
+    ``table`` of run starts over the cells ``lo + [0, dims)`` (the cells in key order,
+    the neighbours included; empty: none) the ranges are read from it instead. Groups are
     independent: the loop runs in parallel and the result does not depend on the
     thread count. The inner sum is vectorised (its order is fixed by the build, not
     by the threads).
@@ -133,6 +136,7 @@ def _density_py(xs, ys, zs, sorted_keys, queries, group_starts, radius, m):  # p
     h = radius / m
     ng = group_starts.shape[0] - 1
     nr = (2 * m + 1) * (2 * m + 1)
+    use_table = table.shape[0] > 0
     for g in numba.prange(ng):
         p0 = queries[group_starts[g]]
         gx = int(math.floor(xs[p0] / h))
@@ -143,9 +147,14 @@ def _density_py(xs, ys, zs, sorted_keys, queries, group_starts, radius, m):  # p
         r = 0
         for i in range(-m, m + 1):
             for j in range(-m, m + 1):
-                k0 = (((gx + i + _OFFSET) << (2 * _BITS)) | ((gy + j + _OFFSET) << _BITS)) | (gz - m + _OFFSET)
-                starts[r] = np.searchsorted(sorted_keys, k0)
-                ends[r] = np.searchsorted(sorted_keys, k0 + 2 * m + 1)
+                if use_table:
+                    c0 = ((gx + i - lo[0]) * dims[1] + (gy + j - lo[1])) * dims[2] + (gz - m - lo[2])
+                    starts[r] = table[c0]
+                    ends[r] = table[c0 + 2 * m + 1]
+                else:
+                    k0 = (((gx + i + _OFFSET) << (2 * _BITS)) | ((gy + j + _OFFSET) << _BITS)) | (gz - m + _OFFSET)
+                    starts[r] = np.searchsorted(sorted_keys, k0)
+                    ends[r] = np.searchsorted(sorted_keys, k0 + 2 * m + 1)
                 r += 1
         for t in range(group_starts[g], group_starts[g + 1]):
             p = queries[t]
@@ -280,6 +289,20 @@ def _serialised(kernel: Callable[..., Any]) -> Callable[..., Any]:
     return launch
 
 
+def _serial_twin(func: Callable[..., Any]) -> Callable[..., Any]:
+    """A copy of ``func`` under its own name, to compile without ``parallel``.
+
+    numba's on-disk cache is keyed by the function's name, not by its ``parallel``
+    flag: compiled from the same function, a serial twin could load the parallel
+    build from the cache and launch threads from the network's workers (the
+    workqueue layer then aborts the process).
+    """
+    twin = types.FunctionType(func.__code__, func.__globals__, func.__name__ + "_serial", func.__defaults__, func.__closure__)
+    twin.__qualname__ = func.__qualname__ + "_serial"
+    twin.__doc__ = func.__doc__
+    return twin
+
+
 def _with_slp(kernel: Callable[..., Any]) -> Callable[..., Any]:
     """Compile ``kernel`` (lazily, on its first call) with LLVM's SLP vectoriser on.
 
@@ -312,7 +335,7 @@ if HAVE_NUMBA:
     gather_strided = _serialised(numba.njit(cache=True, nogil=True, parallel=True)(_gather_strided_py))
     # one-thread twins for callers that already run in parallel threads (the network's
     # workers): no launch lock, no oversubscription
-    gather_strided_serial = numba.njit(cache=True, nogil=True)(_gather_strided_py)
+    gather_strided_serial = numba.njit(cache=True, nogil=True)(_serial_twin(_gather_strided_py))
 else:  # pragma: no cover
     splat = touches = density = splat_fine = gather_strided = gather_strided_serial = None
 
@@ -483,7 +506,7 @@ def _gather_boxes_py(keys, data, fill, lows, size):  # pragma: no cover - compil
 
 if HAVE_NUMBA:
     gather_boxes = _serialised(numba.njit(cache=True, nogil=True, parallel=True)(_gather_boxes_py))
-    gather_boxes_serial = numba.njit(cache=True, nogil=True)(_gather_boxes_py)
+    gather_boxes_serial = numba.njit(cache=True, nogil=True)(_serial_twin(_gather_boxes_py))
 else:  # pragma: no cover
     gather_boxes = gather_boxes_serial = None
 
@@ -529,7 +552,7 @@ def _window_min_py(cells, out_edge, threshold):  # pragma: no cover - compiled b
 
 if HAVE_NUMBA:
     window_min = _serialised(numba.njit(cache=True, nogil=True, parallel=True)(_window_min_py))
-    window_min_serial = numba.njit(cache=True, nogil=True)(_window_min_py)
+    window_min_serial = numba.njit(cache=True, nogil=True)(_serial_twin(_window_min_py))
 else:  # pragma: no cover
     window_min = window_min_serial = None
 

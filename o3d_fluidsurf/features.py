@@ -111,8 +111,11 @@ def particle_density(
             qk = sorted_keys[queries]
             heads = np.flatnonzero(np.r_[True, qk[1:] != qk[:-1]]) if qk.size else np.zeros(0, np.int64)
             groups = np.append(heads, qk.size).astype(np.int64)
+            table, lo, dims = _cell_table(cells[order], _DENSITY_SPLIT)
             rho = np.zeros(n)
-            rho[order[queries]] = density(xs, ys, zs, sorted_keys, queries, groups, KERNEL_RADIUS, _DENSITY_SPLIT)
+            rho[order[queries]] = density(
+                xs, ys, zs, sorted_keys, queries, groups, KERNEL_RADIUS, _DENSITY_SPLIT, table, lo, dims
+            )
             return rho
         method = "open3d"
     rho = np.zeros(n, dtype=np.float64)
@@ -121,6 +124,31 @@ def particle_density(
     if mask is not None:
         rho[~mask] = 0.0
     return rho
+
+
+def _cell_table(sorted_cells: np.ndarray, pad: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Dense run starts of cells sorted in key order, over their bounding box widened by ``pad``.
+
+    Entry ``c`` (linear index of the cell ``lo + (i, j, k)``, z fastest) is the first
+    particle of that cell or of any later one, so the particles of the z-run of cells
+    ``c … c + w − 1`` are ``[table[c], table[c + w])``. Returns empty arrays (the kernel
+    then searches the keys) when the box has more than ``8 N + 2²⁰`` cells: scattered
+    particles must not cost memory in proportion to their bounding box.
+    """
+    n = sorted_cells.shape[0]
+    empty = (np.zeros(0, np.int64), np.zeros(3, np.int64), np.zeros(3, np.int64))
+    if n == 0:
+        return empty
+    lo = sorted_cells.min(axis=0) - pad
+    dims = sorted_cells.max(axis=0) + pad + 1 - lo
+    total = int(np.prod(dims.astype(np.float64)))
+    if total > 8 * n + (1 << 20):
+        return empty
+    rel = sorted_cells - lo
+    linear = (rel[:, 0] * dims[1] + rel[:, 1]) * dims[2] + rel[:, 2]
+    table = np.zeros(total + 1, np.int32 if n < 2**31 - 1 else np.int64)
+    np.cumsum(np.bincount(linear, minlength=total), out=table[1:])
+    return table, lo.astype(np.int64), dims.astype(np.int64)
 
 
 def cell_features(

@@ -65,6 +65,23 @@ def test_density_matches_brute_force(method):
     assert (ref >= poly6(np.zeros(1))[0]).all()  # q = p is counted
 
 
+def test_density_cell_table_and_key_search_agree(monkeypatch):
+    import o3d_fluidsurf.features as F
+
+    rng = np.random.default_rng(14)
+    u = rng.uniform(0, 10, (1200, 3))
+    a = particle_density(u)
+    table, lo, dims = F._cell_table(np.floor(u[np.argsort(u[:, 0])] / 1.5).astype(np.int64), 2)
+    assert table.size == np.prod(dims) + 1 and table[-1] == len(u)
+    monkeypatch.setattr(F, "_cell_table", lambda cells, pad: (np.zeros(0, np.int64), np.zeros(3, np.int64), np.zeros(3, np.int64)))
+    np.testing.assert_allclose(particle_density(u), a, rtol=1e-12)
+    # two clusters far apart: no table (its box would be huge), still exact
+    far = np.concatenate([u, u + 5e4])
+    monkeypatch.undo()
+    assert F._cell_table(np.floor(far / 1.5).astype(np.int64), 2)[0].size == 0
+    np.testing.assert_allclose(particle_density(far), np.concatenate([a, a]), rtol=1e-9)
+
+
 def test_compiled_splat_matches_numpy_splat():
     rng = np.random.default_rng(7)
     u = rng.normal(scale=6.0, size=(3000, 3))  # negative coordinates too

@@ -139,3 +139,34 @@ def test_feature_inside_compiled_matches_numpy(k):
     w = 8 + 2 * k
     for t, x, y, z in [(0, 0, 0, 0), (2, 7, 7, 7), (4, 3, 5, 1)]:
         assert a[t, x, y, z] == (cells[t, x : x + w, y : y + w, z : z + w].min() >= np.float32(0.6))
+
+
+def test_serial_kernels_are_their_own_builds():
+    # numba caches by function name: a serial twin must not load the parallel build
+    # (launched from two threads at once, the workqueue layer aborts the process)
+    import subprocess
+    import sys
+
+    from o3d_fluidsurf import _kernels
+
+    if not _kernels.HAVE_NUMBA:
+        pytest.skip("needs numba")
+    for serial, parallel in [("gather_strided_serial", "_gather_strided_py"), ("gather_boxes_serial", "_gather_boxes_py"),
+                             ("window_min_serial", "_window_min_py")]:
+        assert getattr(_kernels, serial).py_func.__qualname__ != getattr(_kernels, parallel).__qualname__
+        assert not getattr(_kernels, serial).targetoptions.get("parallel")
+    code = """
+import threading, numpy as np
+from o3d_fluidsurf.blocks import BlockGrid
+g = BlockGrid.from_points(np.arange(300).reshape(100, 3), np.ones(100), fill=0.0, block=16)
+g.gather_boxes(np.zeros((4, 3), np.int64), 9, stride=2)  # the parallel build first
+def work():
+    for _ in range(200):
+        g.gather_boxes(np.zeros((4, 3), np.int64), 9, stride=2, parallel=False)
+ts = [threading.Thread(target=work) for _ in range(2)]
+[t.start() for t in ts]; [t.join() for t in ts]
+print("ok")
+"""
+    for _ in range(2):  # the second process loads both builds from the cache
+        out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=300)
+        assert out.returncode == 0 and "ok" in out.stdout, out.stderr[-2000:]
