@@ -2,9 +2,11 @@
 
 from __future__ import annotations
 
+import functools
 import itertools
 import os
 import time
+from collections.abc import Callable
 from concurrent.futures import ThreadPoolExecutor
 from typing import Any
 
@@ -201,13 +203,19 @@ class _Reconstruction:
             band = p.band * dx
             labels = labels2 if p.doubling else labels2[:, ::2, ::2, ::2]
             values = np.where(labels == pruning.INSIDE, -band, band).astype(np.float32)
-            inferred = 0
             staggers = list(itertools.product((0, 1), repeat=3)) if p.doubling else [(0, 0, 0)]
-            for abc in staggers:
-                inferred += self._stagger(feats, abc, tiles, labels, values, band)
-                if self.bar is not None:
-                    self.bar.set_postfix_str(f"stagger {abc}")
-                    self.bar.update(1)
+            # every stagger's jobs in one queue: no barrier between staggers (the jobs
+            # of different staggers write different nodes)
+            tasks = [task for abc in staggers for task in self._stagger_jobs(feats, abc, tiles, labels, values, band)]
+            if self.pool is None:
+                counts = [task() for task in tasks]
+            else:
+                counts = list(self.pool.map(lambda task: task(), tasks))
+            inferred = sum(c[0] for c in counts)
+            self.computed += sum(c[1] for c in counts)
+            self._tick("inference", advance=False)
+            if self.bar is not None:
+                self.bar.update(len(staggers))
             surface = self._assemble(tiles, values, band, origin, inferred, labels)
             self._tick("assemble")
             return surface
@@ -257,8 +265,9 @@ class _Reconstruction:
             keys.append(np.unique(pack_keys(cand[ok])))
         return np.unique(np.concatenate(keys))
 
-    def _stagger(self, feats, abc, tiles, labels, values, band) -> int:
-        """The network on one stagger; writes its nodes into ``values``.
+    def _stagger_jobs(self, feats, abc, tiles, labels, values, band) -> list[Callable[[], tuple[int, int]]]:
+        """The network's jobs on one stagger, to run in any order: each writes its nodes
+        into ``labels`` and ``values`` and returns (nodes inferred, nodes computed).
 
         ``feats`` is the fine grid of :func:`fine_features` (doubling) or the coarse
         grid of :func:`cell_features`.
@@ -270,8 +279,7 @@ class _Reconstruction:
         need = (labels[view] == pruning.INFER).reshape(len(tiles), -1).any(axis=1)
         todo = np.flatnonzero(need)
         if todo.size == 0:
-            self._tick("inference", advance=False)
-            return 0
+            return []
         k = self._feature_margin()
         shift = np.asarray(abc, np.int64)
         jobs = self._jobs(tiles, todo)
@@ -334,14 +342,7 @@ class _Reconstruction:
                 values[(members,) + view[1:]] = sub_values[part]
             return int(infer.sum()), int(run.size) * edge**3
 
-        if self.pool is None:
-            counts = [one(job) for job in jobs]
-        else:
-            counts = list(self.pool.map(one, jobs))
-        n = sum(c[0] for c in counts)
-        self.computed += sum(c[1] for c in counts)
-        self._tick("inference", advance=False)
-        return n
+        return [functools.partial(one, job) for job in jobs]
 
     def _network(self, big: np.ndarray, k: int, edge: int, want: np.ndarray) -> np.ndarray:
         """φ/Δx of the nodes ``want`` of the boxes ``big`` (widened by ``k`` cells for the feature rule)."""
