@@ -15,13 +15,14 @@ from importlib import resources
 from pathlib import Path
 from typing import Any
 
+import numpy as np
 import torch
 import torch.nn.functional as F
 from torch import nn
 
 from .errors import ModelError
 
-__all__ = ["FluidSDFNet", "save_checkpoint", "load_checkpoint", "load_model", "default_model_path"]
+__all__ = ["FluidSDFNet", "dense_macs", "save_checkpoint", "load_checkpoint", "load_model", "default_model_path"]
 
 FORMAT = "o3d_fluidsurf-sdfnet"
 FORMAT_VERSION = 1
@@ -125,6 +126,52 @@ def _max_pool_2_stride_1(x: torch.Tensor) -> torch.Tensor:
     x = torch.maximum(x[:, :, :-1], x[:, :, 1:])
     x = torch.maximum(x[:, :, :, :-1], x[:, :, :, 1:])
     return torch.maximum(x[..., :-1], x[..., 1:])
+
+
+def dense_macs(
+    channels: Sequence[int], hidden: Sequence[int], box: Sequence[int], head_nodes: int | None = None
+) -> dict[str, int]:
+    """Multiply-adds of each layer of the dense form on one box of cells.
+
+    The dense form maps ``L`` cells per axis to ``L − 7`` nodes: conv0 and conv1 (2³
+    kernels) give ``L−1`` and ``L−2``, the stride-1 max-pool ``L−3`` (no multiply-adds),
+    conv2 and conv3 (2³ kernels dilated by 2) ``L−5`` and ``L−7``; linear0..2 then act
+    per node. Biases, activations and the pool are not counted (as in
+    ``torch.utils.flop_counter``).
+
+    Parameters
+    ----------
+    channels : (C0, C1, C2, C3), hidden : (H0, H1), the model's widths.
+    box : (Lx, Ly, Lz) ints, cells per axis (each ≥ 8).
+    head_nodes : int or None, nodes the head runs on (:meth:`FluidSDFNet.dense_values`
+        with a mask); None: all ``Π (L − 7)``.
+
+    Returns
+    -------
+    macs : dict layer name → multiply-adds (int).
+    """
+    c = [int(v) for v in channels]
+    hh = [int(v) for v in hidden]
+    if len(c) != 4 or len(hh) != 2 or min(c + hh) < 1:
+        raise ModelError(f"channels must be 4 and hidden 2 positive widths, got {tuple(channels)} and {tuple(hidden)}")
+    sizes = [int(v) for v in box]
+    if len(sizes) != 3 or min(sizes) < WINDOW:
+        raise ModelError(f"box must be 3 cell counts of at least {WINDOW}, got {tuple(box)}")
+
+    def vol(shrink: int) -> int:
+        return int(np.prod([v - shrink for v in sizes]))
+
+    n = vol(SHRINK) if head_nodes is None else int(head_nodes)
+    k = 8  # 2×2×2 kernel taps
+    return {
+        "conv0": vol(1) * c[0] * 1 * k,
+        "conv1": vol(2) * c[1] * c[0] * k,
+        "conv2": vol(5) * c[2] * c[1] * k,
+        "conv3": vol(7) * c[3] * c[2] * k,
+        "linear0": n * hh[0] * c[3],
+        "linear1": n * hh[1] * hh[0],
+        "linear2": n * 1 * hh[1],
+    }
 
 
 _INT_VIEW = {torch.float32: torch.int32, torch.bfloat16: torch.int16, torch.float16: torch.int16}

@@ -20,7 +20,7 @@ from .blocks import BLOCK, KEY_LIMIT, BlockGrid, pack_keys, unpack_keys
 from .errors import InputTypeError, MemoryBudgetError
 from .features import KERNEL_RADIUS, cell_features, fine_features, particle_density
 from .inference import prepare_model, resolve_device, resolve_precision, run_dense, torch_threads
-from .network import SHRINK, FluidSDFNet, load_model
+from .network import SHRINK, FluidSDFNet, dense_macs, load_model
 from .params import ReconstructionParams
 from .particles import as_positions, check_voxel_size, grid_origin, suggest_voxel_size
 from .surface import FluidSurface
@@ -145,6 +145,7 @@ class _Reconstruction:
         # the per-job label gather and store compiled (numba) or in numpy (the reference)
         self.compiled_jobs = HAVE_NUMBA
         self.computed = 0  # nodes the network evaluated (whole tiles), ≥ nodes inferred
+        self.flops = 0  # multiply-adds × 2 of those evaluations (network_flops in the stats)
         self.t_last = t_start
         self.bar = None
         if progress:
@@ -213,6 +214,7 @@ class _Reconstruction:
                 counts = list(self.pool.map(lambda task: task(), tasks))
             inferred = sum(c[0] for c in counts)
             self.computed += sum(c[1] for c in counts)
+            self.flops += sum(c[2] for c in counts)
             self._tick("inference", advance=False)
             if self.bar is not None:
                 self.bar.update(len(staggers))
@@ -314,7 +316,7 @@ class _Reconstruction:
                 if run.size:
                     phi = self._network(big if run.size == len(org) else big[run], k, edge, infer[run])
                 n = job_store(labels, values, mem, tile, a, b, c, step, sub_labels, phi, np.float32(self.dx), np.float32(band))
-                return int(n), int(run.size) * edge**3
+                return int(n), int(run.size) * edge**3, self._flops(edge, run.size, int(n))
             # the numpy twin (the reference of the compiled pair above)
             sub_labels = np.full((len(org), edge, edge, edge), pruning.OUTSIDE, np.int8)
             sub_values = np.zeros((len(org), edge, edge, edge), np.float32)
@@ -340,9 +342,19 @@ class _Reconstruction:
             for members, part in parts:
                 labels[(members,) + view[1:]] = sub_labels[part]
                 values[(members,) + view[1:]] = sub_values[part]
-            return int(infer.sum()), int(run.size) * edge**3
+            n = int(infer.sum())
+            return n, int(run.size) * edge**3, self._flops(edge, run.size, n)
 
         return [functools.partial(one, job) for job in jobs]
+
+    def _flops(self, edge: int, regions: int, head_nodes: int) -> int:
+        """FLOPs (2 per multiply-add) of one job's network call: ``regions`` boxes of
+        ``edge + 7`` cells, the head on ``head_nodes`` nodes."""
+        if not regions:
+            return 0
+        trunk = dense_macs(self.net.channels, self.net.hidden, (edge + SHRINK,) * 3, head_nodes=0)
+        head = dense_macs(self.net.channels, self.net.hidden, (edge + SHRINK,) * 3, head_nodes=head_nodes)
+        return 2 * (regions * sum(trunk.values()) + head["linear0"] + head["linear1"] + head["linear2"])
 
     def _network(self, big: np.ndarray, k: int, edge: int, want: np.ndarray) -> np.ndarray:
         """φ/Δx of the nodes ``want`` of the boxes ``big`` (widened by ``k`` cells for the feature rule)."""
@@ -407,6 +419,7 @@ class _Reconstruction:
             "tiles": int(len(tiles)),
             "nodes_inferred": int(inferred),
             "nodes_computed": int(self.computed),
+            "network_flops": int(self.flops),
             "nodes_pruned_inside": int((labels == pruning.INSIDE).sum()),
             "nodes_pruned_outside": int((labels == pruning.OUTSIDE).sum()),
             "blocks": int(keep.size),

@@ -31,10 +31,12 @@ interpreter, the imports and the particles, reported as ``baseline`` (RSS just b
 run), so ``peak − baseline`` is what the run itself added. Generating the scene happens
 in the parent and counts towards neither.
 
-Network throughput: ``nodes_computed × FLOPs per node`` (:func:`dense_flops_per_node`, the
-dense form's multiply-adds on its actual spatial sizes per tile) over the inference
+Network throughput: the FLOPs the reconstruction ran (its ``network_flops`` statistic:
+the dense form's multiply-adds on the actual boxes of every network call, the head on
+the inferred nodes only; :func:`o3d_fluidsurf.network.dense_macs`) over the inference
 stage's seconds, as a fraction of a square torch matmul's rate (edge ``--matmul-n``,
 2048) in the same precision, measured by a worker of the same run with the same threads.
+"FLOPs per node" is that count over the nodes computed.
 """
 
 from __future__ import annotations
@@ -103,43 +105,20 @@ class BenchmarkError(RuntimeError):
 
 
 def dense_layer_macs(channels: Sequence[int], hidden: Sequence[int], tile_nodes: int) -> dict[str, int]:
-    """Multiply-adds of each layer of the dense form on one tile.
+    """Multiply-adds of each layer of the dense form on one tile of ``tile_nodes³`` nodes
+    (``tile_nodes + 7`` cells per axis; :func:`o3d_fluidsurf.network.dense_macs`).
 
-    The dense form (:meth:`o3d_fluidsurf.FluidSDFNet.dense`) maps ``L = t + 7`` cells per
-    axis to ``t`` nodes: conv0 and conv1 (2³ kernels) give ``L−1`` and ``L−2``, the
-    stride-1 max-pool ``L−3`` (no multiply-adds), conv2 and conv3 (2³ kernels dilated by
-    2) ``L−5`` and ``L−7 = t``; linear0..2 then act per node. Biases, activations and the
-    pool are not counted (as in ``torch.utils.flop_counter``).
-
-    Parameters
-    ----------
-    channels : (C0, C1, C2, C3) ints, widths of conv0..conv3.
-    hidden : (H0, H1) ints, widths of linear0 and linear1.
-    tile_nodes : int, ``t``, nodes per tile edge.
-
-    Returns
-    -------
-    macs : dict layer name → multiply-adds on one tile (int).
+    Raises ValueError for widths or a tile size that make no network.
     """
-    c = [int(v) for v in channels]
-    hh = [int(v) for v in hidden]
-    if len(c) != 4 or len(hh) != 2 or min(c + hh) < 1:
-        raise ValueError(f"channels must be 4 and hidden 2 positive widths, got {tuple(channels)} and {tuple(hidden)}")
+    from o3d_fluidsurf.errors import ModelError
+    from o3d_fluidsurf.network import dense_macs
+
     if isinstance(tile_nodes, bool) or not isinstance(tile_nodes, (int, np.integer)) or tile_nodes < 1:
         raise ValueError(f"tile_nodes must be a positive integer, got {tile_nodes!r}")
-    t = int(tile_nodes)
-    L = t + 7
-    k = 8  # 2×2×2 kernel taps
-    n = t**3
-    return {
-        "conv0": (L - 1) ** 3 * c[0] * 1 * k,
-        "conv1": (L - 2) ** 3 * c[1] * c[0] * k,
-        "conv2": (L - 5) ** 3 * c[2] * c[1] * k,
-        "conv3": (L - 7) ** 3 * c[3] * c[2] * k,
-        "linear0": n * hh[0] * c[3],
-        "linear1": n * hh[1] * hh[0],
-        "linear2": n * 1 * hh[1],
-    }
+    try:
+        return dense_macs(channels, hidden, (int(tile_nodes) + 7,) * 3)
+    except ModelError as exc:
+        raise ValueError(str(exc)) from None
 
 
 def dense_flops_per_node(channels: Sequence[int], hidden: Sequence[int], tile_nodes: int) -> float:
@@ -294,9 +273,12 @@ def _worker_ours(spec: Mapping[str, Any]) -> dict[str, Any]:
             row["vdb_error"] = str(exc)
         st = s.stats
         tile = int(st["params"]["tile_nodes"])
-        fpn = dense_flops_per_node(model.channels, model.hidden, tile)
         inference_s = float(st["timings_s"].get("inference", math.nan))
         computed = st.get("nodes_computed")
+        flops = st.get("network_flops")
+        # the reconstruction counts what it ran (regions of several tiles share their
+        # margins, the head runs on the inferred nodes only); older versions did not
+        fpn = flops / computed if flops and computed else dense_flops_per_node(model.channels, model.hidden, tile)
         row.update(
             reconstruct_s=t1 - t0,
             mesh_s=t2 - t1,
@@ -307,6 +289,7 @@ def _worker_ours(spec: Mapping[str, Any]) -> dict[str, Any]:
             nodes_inferred=int(st["nodes_inferred"]),
             nodes_computed=None if computed is None else int(computed),
             flops_per_node=fpn,
+            network_flops=None if flops is None else int(flops),
             network_flop_rate=int(computed) * fpn / inference_s if computed is not None and inference_s > 0 else None,
             blocks=int(st["blocks"]),
             mesh_vertices=len(mesh.vertices),
@@ -953,7 +936,8 @@ def _doc_section(r: Mapping[str, Any], plot_rel: str) -> str:
         frac = s.get("network_matmul_fraction")
         if frac is not None:
             L.append(
-                f"- Network stage at 1 M: {s['nodes_computed']:,} nodes × {s['flops_per_node'] / 1e3:.1f} kFLOP / "
+                f"- Network stage at 1 M: {s['nodes_computed']:,} nodes computed × {s['flops_per_node'] / 1e3:.1f} kFLOP "
+                "(the average the reconstruction counted) / "
                 f"{_fmt_s(s['stages_s'].get('inference'))} s = {s['ours_network_flop_rate'] / 1e9:.1f} GFLOP/s, "
                 f"**{100 * frac:.1f} %** of the {s['precision']} matmul rate "
                 f"({(s.get('matmul_flop_rate') or math.nan) / 1e9:.1f} GFLOP/s, "

@@ -40,6 +40,20 @@ def test_dense_flops_match_torch_flop_counter(channels, hidden, tile):
     assert B.dense_flops_per_node(channels, hidden, tile) == pytest.approx(counter.get_total_flops() / tile**3)
 
 
+def test_dense_macs_of_boxes_and_masked_heads_match_torch_flop_counter():
+    """The count reconstruct reports (network_flops): any box, the head on masked nodes only."""
+    from o3d_fluidsurf.network import dense_macs
+
+    model = FluidSDFNet().eval()
+    mask = torch.zeros(1, 9, 5, 16, dtype=torch.bool)
+    mask[0, ::2, 1:, 3:11] = True
+    with torch.inference_mode(), FlopCounterMode(display=False) as counter:
+        out = model.dense_values(torch.zeros(1, 1, 16, 12, 23), mask)
+    assert out.shape == (int(mask.sum()),)
+    macs = dense_macs(model.channels, model.hidden, (16, 12, 23), head_nodes=int(mask.sum()))
+    assert 2 * sum(macs.values()) == counter.get_total_flops()
+
+
 def test_dense_flops_of_the_default_tile_are_far_below_the_per_node_form():
     """Shift-and-stitch shares the conv work: the per-node form (8³ window per node) costs far more."""
     model = FluidSDFNet().eval()
@@ -258,7 +272,10 @@ def test_small_run_ours_fields(small_run):
     assert ours["vdb_bytes"] is None or ours["vdb_bytes"] > 0
     assert ours["precision"] in ("float32", "bfloat16")
     assert 0 < ours["nodes_inferred"] <= ours["nodes_computed"]
-    assert ours["flops_per_node"] == B.dense_flops_per_node((16, 32, 32, 64), (64, 32), ours["tile_nodes"])
+    # counted by the reconstruction: regions share margins and the head runs on inferred nodes only,
+    # so at most the per-tile count
+    assert ours["flops_per_node"] == pytest.approx(ours["network_flops"] / ours["nodes_computed"])
+    assert 0 < ours["flops_per_node"] <= B.dense_flops_per_node((16, 32, 32, 64), (64, 32), ours["tile_nodes"])
     assert ours["network_flop_rate"] == pytest.approx(
         ours["nodes_computed"] * ours["flops_per_node"] / ours["stages_s"]["inference"]
     )
