@@ -27,6 +27,7 @@ __all__ = ["FluidSDFNet", "dense_macs", "save_checkpoint", "load_checkpoint", "l
 FORMAT = "o3d_fluidsurf-sdfnet"
 FORMAT_VERSION = 1
 WINDOW = 8  # cells per axis in one node's feature window
+_HEAD_ROWS = 1024  # granularity of the masked head's row count (see FluidSDFNet.dense_values)
 SHRINK = WINDOW - 1  # the dense form maps L cells to L − 7 nodes per axis
 
 
@@ -104,11 +105,20 @@ class FluidSDFNet(nn.Module):
         x = _relu_(F.conv3d(x, self.conv2.weight, self.conv2.bias, dilation=2))
         x = _relu_(F.conv3d(x, self.conv3.weight, self.conv3.bias, dilation=2))
         x = x.movedim(1, -1)  # (B, n, n, n, C): channels last for the per-node head
+        rows = None
         if mask is not None:
             x = x[mask]
+            rows = x.shape[0]
+            # Row counts rounded up to a multiple of _HEAD_ROWS: oneDNN builds and caches a
+            # matmul primitive per shape, and one per distinct count held ~0.4 GB after a
+            # 1 M-particle run (measured); padding rows are computed and dropped.
+            padded = head_rows(rows)
+            if padded != rows:
+                x = torch.cat([x, x.new_zeros(padded - rows, x.shape[1])])
         x = torch.tanh_(self.linear0(x).to(self.linear1.weight.dtype))
         x = torch.tanh_(self.linear1(x))
-        return self.linear2(x)[..., 0].float()
+        out = self.linear2(x)[..., 0].float()
+        return out if rows is None else out[:rows]
 
     def _head(self, x: torch.Tensor) -> torch.Tensor:
         # A bfloat16 trunk hands over to a float32 head here (see inference.prepare_model):
@@ -128,6 +138,12 @@ def _max_pool_2_stride_1(x: torch.Tensor) -> torch.Tensor:
     return torch.maximum(x[..., :-1], x[..., 1:])
 
 
+def head_rows(nodes: int) -> int:
+    """Rows the head of :meth:`FluidSDFNet.dense_values` runs on for ``nodes`` masked nodes
+    (rounded up to a multiple of 1024; see there)."""
+    return -(-int(nodes) // _HEAD_ROWS) * _HEAD_ROWS
+
+
 def dense_macs(
     channels: Sequence[int], hidden: Sequence[int], box: Sequence[int], head_nodes: int | None = None
 ) -> dict[str, int]:
@@ -143,8 +159,8 @@ def dense_macs(
     ----------
     channels : (C0, C1, C2, C3), hidden : (H0, H1), the model's widths.
     box : (Lx, Ly, Lz) ints, cells per axis (each ≥ 8).
-    head_nodes : int or None, nodes the head runs on (:meth:`FluidSDFNet.dense_values`
-        with a mask); None: all ``Π (L − 7)``.
+    head_nodes : int or None, rows the head runs on (with a mask,
+        :func:`head_rows` of the masked nodes); None: all ``Π (L − 7)`` nodes.
 
     Returns
     -------

@@ -20,7 +20,7 @@ from .blocks import BLOCK, KEY_LIMIT, BlockGrid, pack_keys, unpack_keys
 from .errors import InputTypeError, MemoryBudgetError
 from .features import KERNEL_RADIUS, cell_features, fine_features, particle_density
 from .inference import prepare_model, resolve_device, resolve_precision, run_dense, torch_threads
-from .network import SHRINK, FluidSDFNet, dense_macs, load_model
+from .network import SHRINK, FluidSDFNet, dense_macs, head_rows, load_model
 from .params import ReconstructionParams
 from .particles import as_positions, check_voxel_size, grid_origin, suggest_voxel_size
 from .surface import FluidSurface
@@ -349,11 +349,11 @@ class _Reconstruction:
 
     def _flops(self, edge: int, regions: int, head_nodes: int) -> int:
         """FLOPs (2 per multiply-add) of one job's network call: ``regions`` boxes of
-        ``edge + 7`` cells, the head on ``head_nodes`` nodes."""
+        ``edge + 7`` cells, the head on ``head_nodes`` nodes (padded, as it runs)."""
         if not regions:
             return 0
         trunk = dense_macs(self.net.channels, self.net.hidden, (edge + SHRINK,) * 3, head_nodes=0)
-        head = dense_macs(self.net.channels, self.net.hidden, (edge + SHRINK,) * 3, head_nodes=head_nodes)
+        head = dense_macs(self.net.channels, self.net.hidden, (edge + SHRINK,) * 3, head_nodes=head_rows(head_nodes))
         return 2 * (regions * sum(trunk.values()) + head["linear0"] + head["linear1"] + head["linear2"])
 
     def _network(self, big: np.ndarray, k: int, edge: int, want: np.ndarray) -> np.ndarray:

@@ -42,7 +42,7 @@ def test_dense_flops_match_torch_flop_counter(channels, hidden, tile):
 
 def test_dense_macs_of_boxes_and_masked_heads_match_torch_flop_counter():
     """The count reconstruct reports (network_flops): any box, the head on masked nodes only."""
-    from o3d_fluidsurf.network import dense_macs
+    from o3d_fluidsurf.network import dense_macs, head_rows
 
     model = FluidSDFNet().eval()
     mask = torch.zeros(1, 9, 5, 16, dtype=torch.bool)
@@ -50,7 +50,8 @@ def test_dense_macs_of_boxes_and_masked_heads_match_torch_flop_counter():
     with torch.inference_mode(), FlopCounterMode(display=False) as counter:
         out = model.dense_values(torch.zeros(1, 1, 16, 12, 23), mask)
     assert out.shape == (int(mask.sum()),)
-    macs = dense_macs(model.channels, model.hidden, (16, 12, 23), head_nodes=int(mask.sum()))
+    assert head_rows(int(mask.sum())) == 1024 and head_rows(1024) == 1024 and head_rows(1025) == 2048
+    macs = dense_macs(model.channels, model.hidden, (16, 12, 23), head_nodes=head_rows(int(mask.sum())))
     assert 2 * sum(macs.values()) == counter.get_total_flops()
 
 
@@ -413,3 +414,13 @@ def test_network_rates_cover_every_variant():
     rates = B.network_rates(tiles=2, reps=1)
     assert set(rates) == {"float32", "bfloat16", "bfloat16 channels-last"}
     assert all(np.isfinite(v) and v > 0 for v in rates.values())
+
+
+def test_bench_regions_prints_the_relative_costs(capsys):
+    import bench_regions
+
+    assert bench_regions.main(["--repeat", "1", "--precision", "float32"]) == 0
+    out = capsys.readouterr().out.splitlines()
+    rows = [line.split() for line in out if line[:1].isdigit()]
+    assert [r[0] for r in rows] == ["8³", "16³", "24³"]
+    assert float(rows[0][-1]) == 1.0 and all(float(r[2]) > 0 for r in rows)
