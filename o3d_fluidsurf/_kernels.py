@@ -303,23 +303,31 @@ def _serial_twin(func: Callable[..., Any]) -> Callable[..., Any]:
     return twin
 
 
+_SLP_LOCK = threading.Lock()
+
+
 def _with_slp(kernel: Callable[..., Any]) -> Callable[..., Any]:
     """Compile ``kernel`` (lazily, on its first call) with LLVM's SLP vectoriser on.
 
     numba leaves it off by default; the fine splat's unrolled 16-wide rows only
     vectorise with it (4.5× on the row loop, measured). The setting is read when a
-    function is compiled, so it is switched on around the call and restored.
+    function is compiled, so it is switched on around the first call (under a lock:
+    the network's workers call some of these kernels concurrently) and restored.
     """
 
-    @functools.wraps(kernel)
+    @functools.wraps(kernel, assigned=("__name__", "__qualname__", "__doc__", "__module__"), updated=())
     def launch(*args: Any) -> Any:
-        before = numba.config.SLP_VECTORIZE
-        numba.config.SLP_VECTORIZE = 1
-        try:
+        if kernel.signatures:  # compiled, or loaded from numba's cache, already
             return kernel(*args)
-        finally:
-            numba.config.SLP_VECTORIZE = before
+        with _SLP_LOCK:
+            before = numba.config.SLP_VECTORIZE
+            numba.config.SLP_VECTORIZE = 1
+            try:
+                return kernel(*args)
+            finally:
+                numba.config.SLP_VECTORIZE = before
 
+    launch.dispatcher = kernel  # type: ignore[attr-defined]
     return launch
 
 
@@ -512,47 +520,52 @@ else:  # pragma: no cover
 
 
 def _window_min_py(cells, out_edge, threshold):  # pragma: no cover - compiled below
-    """``min`` of every ``w³`` window (``w = edge − out_edge + 1``) of each box ``≥ threshold``.
+    """Whether ``min`` of every ``w³`` window (``w = edge − out_edge + 1``) of each box is ``≥ threshold``.
 
-    Separable: running minima along z, then y, then x. Returns (T, out_edge, …) bool.
+    The same as "no cell of the window is below the threshold": the below-threshold
+    cells are counted by running window sums along z, then y, then x (O(1) per cell
+    and axis, whatever ``w``). Returns (T, out_edge, …) bool.
     """
     nt, e = cells.shape[0], cells.shape[1]
     w = e - out_edge + 1
     o = out_edge
     out = np.empty((nt, o, o, o), np.bool_)
     for t in numba.prange(nt):
-        mz = np.empty((e, e, o), np.float32)
+        cz = np.empty((e, e, o), np.int32)
         for x in range(e):
             for y in range(e):
-                for z in range(o):
-                    m = cells[t, x, y, z]
-                    for d in range(1, w):
-                        v = cells[t, x, y, z + d]
-                        m = v if v < m else m
-                    mz[x, y, z] = m
-        my = np.empty((e, o, o), np.float32)
+                acc = 0
+                for z in range(w):
+                    acc += 1 if cells[t, x, y, z] < threshold else 0
+                cz[x, y, 0] = acc
+                for z in range(1, o):
+                    acc += (1 if cells[t, x, y, z + w - 1] < threshold else 0) - (1 if cells[t, x, y, z - 1] < threshold else 0)
+                    cz[x, y, z] = acc
+        cy = np.empty((e, o, o), np.int32)
         for x in range(e):
-            for y in range(o):
-                for z in range(o):
-                    m = mz[x, y, z]
-                    for d in range(1, w):
-                        v = mz[x, y + d, z]
-                        m = v if v < m else m
-                    my[x, y, z] = m
-        for x in range(o):
-            for y in range(o):
-                for z in range(o):
-                    m = my[x, y, z]
-                    for d in range(1, w):
-                        v = my[x + d, y, z]
-                        m = v if v < m else m
-                    out[t, x, y, z] = m >= threshold
+            for z in range(o):
+                acc = 0
+                for y in range(w):
+                    acc += cz[x, y, z]
+                cy[x, 0, z] = acc
+                for y in range(1, o):
+                    acc += cz[x, y + w - 1, z] - cz[x, y - 1, z]
+                    cy[x, y, z] = acc
+        for y in range(o):
+            for z in range(o):
+                acc = 0
+                for x in range(w):
+                    acc += cy[x, y, z]
+                out[t, 0, y, z] = acc == 0
+                for x in range(1, o):
+                    acc += cy[x + w - 1, y, z] - cy[x - 1, y, z]
+                    out[t, x, y, z] = acc == 0
     return out
 
 
 if HAVE_NUMBA:
-    window_min = _serialised(numba.njit(cache=True, nogil=True, parallel=True)(_window_min_py))
-    window_min_serial = numba.njit(cache=True, nogil=True)(_serial_twin(_window_min_py))
+    window_min = _serialised(_with_slp(numba.njit(cache=True, nogil=True, parallel=True)(_window_min_py)))
+    window_min_serial = _with_slp(numba.njit(cache=True, nogil=True)(_serial_twin(_window_min_py)))
 else:  # pragma: no cover
     window_min = window_min_serial = None
 

@@ -206,8 +206,10 @@ class _Reconstruction:
             values = np.where(labels == pruning.INSIDE, -band, band).astype(np.float32)
             staggers = list(itertools.product((0, 1), repeat=3)) if p.doubling else [(0, 0, 0)]
             # every stagger's jobs in one queue: no barrier between staggers (the jobs
-            # of different staggers write different nodes)
-            tasks = [task for abc in staggers for task in self._stagger_jobs(feats, abc, tiles, labels, values, band)]
+            # of different staggers write different nodes), interleaved so that the eight
+            # staggers of a region run one after another and share its features in cache
+            per_stagger = [self._stagger_jobs(feats, abc, tiles, labels, values, band) for abc in staggers]
+            tasks = [task for group in itertools.zip_longest(*per_stagger) for task in group if task is not None]
             if self.pool is None:
                 counts = [task() for task in tasks]
             else:

@@ -153,8 +153,10 @@ def test_serial_kernels_are_their_own_builds():
         pytest.skip("needs numba")
     for serial, parallel in [("gather_strided_serial", "_gather_strided_py"), ("gather_boxes_serial", "_gather_boxes_py"),
                              ("window_min_serial", "_window_min_py")]:
-        assert getattr(_kernels, serial).py_func.__qualname__ != getattr(_kernels, parallel).__qualname__
-        assert not getattr(_kernels, serial).targetoptions.get("parallel")
+        kernel = getattr(_kernels, serial)
+        kernel = getattr(kernel, "dispatcher", kernel)  # under the SLP wrapper
+        assert kernel.py_func.__qualname__ != getattr(_kernels, parallel).__qualname__
+        assert not kernel.targetoptions.get("parallel")
     code = """
 import threading, numpy as np
 from o3d_fluidsurf.blocks import BlockGrid
