@@ -31,8 +31,9 @@ __all__ = ["reconstruct", "estimate_memory"]
 # numpy splat's batches (16384 × 216 × ~100 B) and one neighbour batch.
 _FIXED_BYTES = 600 * 1024**2
 # Aligned 2×2×2 blocks of tiles with at least this many needing the network run as one
-# region of 16³ nodes: 8 tiles' worth of work at ~0.65× the cost per node, so from 6
-# tiles on it is cheaper than running them one by one (measured).
+# region of 16³ nodes: 8 tiles' worth of work at 0.49–0.65× the cost per node (measured
+# at different times with pipelines/bench_regions.py), so from 6 tiles on it is cheaper
+# than running them one by one even at the worst of those ratios (8 × 0.65 = 5.2).
 _BLOCK_MIN_TILES = 6
 # Margin (fine cells) beyond a node's window within which particles still feed its
 # features: the kernel radius R = 3Δx = 6 fine cells.
@@ -367,8 +368,8 @@ class _Reconstruction:
         """Batches of the tiles ``todo`` for the network, as (lowest coarse nodes, member tiles).
 
         The dense form's cost per node falls with the region's size (its 7-cell margin
-        is shared): on 16³ nodes it is ~35 % cheaper than on 8³ (measured,
-        ``docs/performance.md``). So aligned 2×2×2 blocks of tiles of which at least
+        is shared): on 16³ nodes it is 0.49–0.65× that on 8³ (measured,
+        ``docs/performance.md``; 24³ gains nothing more). So aligned 2×2×2 blocks of tiles of which at least
         :data:`_BLOCK_MIN_TILES` need the network run as one region; the rest run tile
         by tile. The regions give the same values (the dense form is exact).
         """
