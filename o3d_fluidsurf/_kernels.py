@@ -320,6 +320,11 @@ def _with_slp(kernel: Callable[..., Any]) -> Callable[..., Any]:
         if kernel.signatures:  # compiled, or loaded from numba's cache, already
             return kernel(*args)
         with _SLP_LOCK:
+            # numba's compiler reloads its config from the environment whenever a NUMBA_*
+            # variable changed since the last reload (our threading-layer default does,
+            # when numba was imported first), which would reset the setting below: absorb
+            # that change now
+            numba.core.config.reload_config()
             before = numba.config.SLP_VECTORIZE
             numba.config.SLP_VECTORIZE = 1
             try:
@@ -530,6 +535,8 @@ def _window_min_py(cells, out_edge, threshold):  # pragma: no cover - compiled b
     w = e - out_edge + 1
     o = out_edge
     out = np.empty((nt, o, o, o), np.bool_)
+    if cells.shape[2] != e or cells.shape[3] != e:
+        raise ValueError("window_min needs cubic boxes")
     for t in numba.prange(nt):
         cz = np.empty((e, e, o), np.int32)
         for x in range(e):

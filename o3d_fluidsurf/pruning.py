@@ -221,6 +221,9 @@ def feature_inside(
 
     if compiled is None:
         compiled = _kernels.HAVE_NUMBA
+    cells = np.asarray(cells)
+    if cells.ndim != 4 or len(set(cells.shape[1:])) != 1 or cells.shape[1] < tile:
+        raise ValueError(f"cells must be (T, E, E, E) boxes with E >= tile = {tile}, got shape {cells.shape}")
     if compiled:
         kernel = _kernels.window_min if parallel else _kernels.window_min_serial
         return kernel(np.ascontiguousarray(cells, np.float32), int(tile), np.float32(threshold))

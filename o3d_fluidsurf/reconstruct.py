@@ -40,17 +40,27 @@ _BLOCK_MIN_TILES = 6
 _FEATURE_REACH_FINE = int(2 * KERNEL_RADIUS)
 
 
-def estimate_memory(n_particles: int, n_tiles: int, params: ReconstructionParams) -> int:
+def estimate_memory(
+    n_particles: int, n_tiles: int, params: ReconstructionParams, feature_blocks: int | None = None
+) -> int:
     """Upper estimate (bytes) of the peak memory of a reconstruction.
 
-    Counts the per-tile buffers (output values, labels, counts), the feature grid of
-    one stagger (the tiles' input boxes), per-particle arrays and fixed temporaries.
+    Counts the per-tile buffers (output values, labels, counts), the feature grid,
+    per-particle arrays and fixed temporaries. The feature grid holds all eight
+    staggers at once (16³ floats per 8³ block of cells) with doubling: given the
+    number of its blocks (``feature_blocks``, known once pruning is done) it is counted
+    exactly; before that, as one stagger's input boxes per tile, which underestimates
+    scattered particles: :func:`reconstruct` checks the budget again with the count.
     """
     t = params.tile_nodes
     fine = 2 * t if params.doubling else t
-    per_tile = fine**3 * (4 + 1) + (2 * t) ** 3 * 4 + (t + SHRINK + BLOCK) ** 3 * 4 * 2
+    per_tile = fine**3 * (4 + 1) + (2 * t) ** 3 * 4
+    if feature_blocks is None:
+        features = n_tiles * (t + SHRINK + BLOCK) ** 3 * 4 * 2
+    else:
+        features = int(feature_blocks) * (2 * BLOCK if params.doubling else BLOCK) ** 3 * 4
     per_particle = 3 * 8 * 6 + 8 * 4
-    return int(n_tiles * per_tile + n_particles * per_particle + _FIXED_BYTES)
+    return int(n_tiles * per_tile + features + n_particles * per_particle + _FIXED_BYTES)
 
 
 def reconstruct(
@@ -191,6 +201,13 @@ class _Reconstruction:
             # density; deep inside and far outside, the features are never read.
             active = (labels2 == pruning.INFER).reshape(len(tiles), -1).any(axis=1)
             keys = self._feature_blocks(tiles[active])
+            estimate = estimate_memory(len(u), len(tiles), p, feature_blocks=len(keys))
+            if estimate > p.memory_budget_bytes:
+                raise MemoryBudgetError(
+                    f"this reconstruction needs about {estimate / 1024**3:.2f} GiB ({len(keys):,} feature blocks "
+                    f"for {len(tiles):,} tiles and {len(u):,} particles at voxel_size={dx:g}), over the budget of "
+                    f"{p.memory_budget_bytes / 1024**3:.2f} GiB: raise voxel_size or ReconstructionParams.memory_budget_bytes"
+                )
             need = _touch_mask(u, keys)
             rho = particle_density(u, method=p.neighbor_method, mask=need)
             inv_rho = np.divide(1.0, rho, out=np.zeros_like(rho), where=need)
@@ -255,7 +272,7 @@ class _Reconstruction:
 
     def _feature_blocks(self, tiles: np.ndarray) -> np.ndarray:
         """Sorted keys of the feature blocks under the input boxes of ``tiles`` (coarse cells
-        ``[tile·t − 4 − k, tile·t + tile + 3 + k)``, the boxes :meth:`_stagger` gathers)."""
+        ``[tile·t − 4 − k, tile·t + tile + 3 + k)``, the boxes :meth:`_stagger_jobs` gathers)."""
         t = self.params.tile_nodes
         k = self._feature_margin()
         lo = np.floor_divide(tiles * t - 4 - k, BLOCK)
@@ -270,9 +287,9 @@ class _Reconstruction:
             keys.append(np.unique(pack_keys(cand[ok])))
         return np.unique(np.concatenate(keys))
 
-    def _stagger_jobs(self, feats, abc, tiles, labels, values, band) -> list[Callable[[], tuple[int, int]]]:
+    def _stagger_jobs(self, feats, abc, tiles, labels, values, band) -> list[Callable[[], tuple[int, int, int]]]:
         """The network's jobs on one stagger, to run in any order: each writes its nodes
-        into ``labels`` and ``values`` and returns (nodes inferred, nodes computed).
+        into ``labels`` and ``values`` and returns (nodes inferred, nodes computed, FLOPs).
 
         ``feats`` is the fine grid of :func:`fine_features` (doubling) or the coarse
         grid of :func:`cell_features`.
@@ -291,7 +308,7 @@ class _Reconstruction:
         lv, vv = labels[view], values[view]  # this stagger's nodes, tile by tile (views)
         step = 2 if p.doubling else 1
 
-        def one(job: tuple[np.ndarray, np.ndarray]) -> tuple[int, int]:
+        def one(job: tuple[np.ndarray, np.ndarray]) -> tuple[int, int, int]:
             # A job is S regions of g³ tiles (g = 1, or 2 for a block of 8 tiles), each
             # region given by its lowest coarse node and its member tiles (−1: absent).
             # Coarse nodes [o, o + E) need the cells [o − 4, o + E + 3), k more on each

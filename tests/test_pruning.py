@@ -172,3 +172,36 @@ print("ok")
     for _ in range(2):  # the second process loads both builds from the cache
         out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=300)
         assert out.returncode == 0 and "ok" in out.stdout, out.stderr[-2000:]
+
+
+def test_slp_stays_on_when_numba_was_imported_first():
+    # numba reloads its config from the environment at compile time when a NUMBA_*
+    # variable changed (our threading-layer default, if numba came first): the SLP
+    # switch must survive that, or a slower build lands in numba's cache for good
+    import subprocess
+    import sys
+
+    code = """
+import os
+os.environ.pop("NUMBA_THREADING_LAYER", None)
+import numba  # first, as a user's script may
+from numba.core import codegen
+seen = []
+orig = codegen.CPUCodegen._pass_builder
+def spy(self, **kw):
+    seen.append(kw.get("slp_vectorize", numba.config.SLP_VECTORIZE))
+    return orig(self, **kw)
+codegen.CPUCodegen._pass_builder = spy
+from o3d_fluidsurf import _kernels
+f = _kernels._with_slp(numba.njit(lambda x: x + 1))
+assert f(1) == 2
+print("SLP", int(max(seen)), "after", numba.config.SLP_VECTORIZE)
+"""
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=300)
+    assert out.returncode == 0, out.stderr[-2000:]
+    assert "SLP 1 after 0" in out.stdout, out.stdout
+
+
+def test_feature_inside_wants_cubic_boxes():
+    with pytest.raises(ValueError, match="cubic|E, E, E"):
+        pruning.feature_inside(np.zeros((1, 22, 22, 30), np.float32), 8, 0.6)

@@ -213,3 +213,24 @@ def test_compiled_job_kernels_match_numpy(doubling, monkeypatch, shipped_model_p
     for key in ("nodes_inferred", "nodes_computed", "nodes_pruned_inside", "nodes_pruned_outside"):
         assert a.stats[key] == b.stats[key]
     assert a.stats["nodes_pruned_inside"] > 0
+
+
+def test_budget_checked_again_with_the_feature_blocks(random_model):
+    # scattered particles: each needs its own feature blocks of all eight staggers, more
+    # than the first estimate (one stagger per tile) counts; the second check must stop
+    # the run before the feature grid is allocated
+    import sys
+
+    from o3d_fluidsurf import pruning
+    from o3d_fluidsurf.particles import grid_origin
+
+    rec_mod = sys.modules["o3d_fluidsurf.reconstruct"]
+    pts = np.random.default_rng(13).uniform(0, 400, (3000, 3))
+    dx = 0.5
+    u = (pts - grid_origin(pts, dx) * dx) / dx
+    tiles = len(pruning.candidate_tiles(pruning.occupancy_grid(np.floor(2 * u).astype(np.int64)), 16, 8))
+    params = fs.ReconstructionParams()
+    first = rec_mod.estimate_memory(len(pts), tiles, params)
+    assert rec_mod.estimate_memory(len(pts), tiles, params, feature_blocks=8 * tiles) > first
+    with pytest.raises(MemoryBudgetError, match="feature blocks"):
+        fs.reconstruct(pts, dx, model=random_model, params=fs.ReconstructionParams(memory_budget_bytes=first + 1))
