@@ -7,6 +7,7 @@ import contextlib
 import functools
 import math
 import os
+import sys
 import threading
 import types
 from collections.abc import Callable, Iterator
@@ -18,12 +19,18 @@ import numpy as np
 # parallel loop and made torch's float32 convolutions 3.5× slower here (measured); the
 # Debian TBB is too old for numba (a warning). workqueue does not allow concurrent
 # launches from several threads, so launches are serialised by `_LAUNCH` below.
-os.environ.setdefault("NUMBA_THREADING_LAYER", "workqueue")
+# When numba is already imported, the environment is left alone and only its config is
+# set: numba reloads its whole config from the environment at the next compile when a
+# NUMBA_* variable has changed, which would undo settings made in code (the SLP switch
+# below, a thread count).
+_LAYER = os.environ.get("NUMBA_THREADING_LAYER", "workqueue")
+if "numba" not in sys.modules:
+    os.environ.setdefault("NUMBA_THREADING_LAYER", _LAYER)
 try:
     import numba
 
     HAVE_NUMBA = True
-    numba.config.THREADING_LAYER = os.environ["NUMBA_THREADING_LAYER"]  # if numba was imported before us
+    numba.config.THREADING_LAYER = _LAYER  # if numba was imported before us
 except ImportError:  # pragma: no cover - numba is a dependency, but keep working without it
     numba = None
     HAVE_NUMBA = False
@@ -312,7 +319,9 @@ def _with_slp(kernel: Callable[..., Any]) -> Callable[..., Any]:
     numba leaves it off by default; the fine splat's unrolled 16-wide rows only
     vectorise with it (4.5× on the row loop, measured). The setting is read when a
     function is compiled, so it is switched on around the first call (under a lock:
-    the network's workers call some of these kernels concurrently) and restored.
+    the network's workers call some of these kernels concurrently) and restored. If a
+    NUMBA_* environment variable changed since numba last read them, its compiler
+    reloads the config and the build is made without SLP: slower, the same values.
     """
 
     @functools.wraps(kernel, assigned=("__name__", "__qualname__", "__doc__", "__module__"), updated=())
@@ -320,11 +329,6 @@ def _with_slp(kernel: Callable[..., Any]) -> Callable[..., Any]:
         if kernel.signatures:  # compiled, or loaded from numba's cache, already
             return kernel(*args)
         with _SLP_LOCK:
-            # numba's compiler reloads its config from the environment whenever a NUMBA_*
-            # variable changed since the last reload (our threading-layer default does,
-            # when numba was imported first), which would reset the setting below: absorb
-            # that change now
-            numba.core.config.reload_config()
             before = numba.config.SLP_VECTORIZE
             numba.config.SLP_VECTORIZE = 1
             try:

@@ -27,6 +27,7 @@ import os
 import pickle
 import re
 import struct
+import sys
 import time
 from collections.abc import Callable, Iterable, Iterator, Sequence
 from pathlib import Path
@@ -594,6 +595,16 @@ def _worker_init(threads: int) -> None:
     global _WORKER_THREADS
     _WORKER_THREADS = threads
     os.environ.update(_thread_env(threads))
+    if "numba" in sys.modules:
+        # Importing this initializer imported numba with the default thread count. numba
+        # rereads NUMBA_* at its next compile and refuses a new thread count once its
+        # threads run: apply the cap now, before any kernel launches them.
+        import numba
+
+        from ._kernels import _LAYER
+
+        os.environ.setdefault("NUMBA_THREADING_LAYER", _LAYER)
+        numba.core.config.reload_config()
 
 
 def _default_threads() -> int | None:

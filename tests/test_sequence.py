@@ -602,3 +602,39 @@ def test_write_frame_wants_a_surface(tmp_path):
     with pytest.raises(InputTypeError, match="FluidSurface"):
         write_frame(np.zeros((3, 3)), vdb_path=tmp_path / "a.vdb")
     assert not list(tmp_path.iterdir())
+
+
+def test_worker_processes_compile_kernels_after_their_thread_cap(tmp_path):
+    # A spawned worker imports numba (with the default thread count) before its
+    # initializer caps NUMBA_NUM_THREADS. A kernel loaded from numba's cache then starts
+    # the threads without rereading the variable; the next compile rereads it and must
+    # not find a different count. The parent runs the density kernel first so that the
+    # worker loads it from the cache; then the worker compiles a fresh kernel.
+    import subprocess
+    import sys
+
+    from o3d_fluidsurf.features import particle_density
+
+    particle_density(np.random.default_rng(0).uniform(0, 3, (50, 3)))
+    script = tmp_path / "worker_compile.py"
+    script.write_text(
+        """
+import multiprocessing as mp
+
+def job():
+    import numba
+    import numpy as np
+    from o3d_fluidsurf.features import particle_density
+    rho = particle_density(np.random.default_rng(0).uniform(0, 3, (50, 3)))  # from the cache: threads start
+    f = numba.njit(parallel=True)(lambda a: a.sum())  # a fresh compile rereads NUMBA_*
+    return float(f(np.ones(100))) + float(rho.min() > 0), numba.config.NUMBA_NUM_THREADS
+
+if __name__ == "__main__":
+    from o3d_fluidsurf.sequence import _worker_init
+    with mp.get_context("spawn").Pool(1, initializer=_worker_init, initargs=(1,)) as pool:
+        print("result", pool.apply(job))
+"""
+    )
+    out = subprocess.run([sys.executable, str(script)], capture_output=True, text=True, timeout=300)
+    assert out.returncode == 0, out.stderr[-3000:]
+    assert "result (101.0, 1)" in out.stdout, out.stdout + out.stderr[-2000:]
