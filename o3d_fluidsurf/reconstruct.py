@@ -186,14 +186,10 @@ class _Reconstruction:
             occ = pruning.occupancy_grid(fine_cells)
             margin = pruning.WINDOW_FINE // 2 + (0 if p.prune == "occupancy" else _FEATURE_REACH_FINE)
             tiles = pruning.candidate_tiles(occ, tile2, margin)
-            estimate = estimate_memory(len(u), len(tiles), p)
-            if estimate > p.memory_budget_bytes:
-                raise MemoryBudgetError(
-                    f"this reconstruction needs about {estimate / 1024**3:.2f} GiB "
-                    f"({len(tiles):,} tiles of {tile2}³ nodes for {len(u):,} particles at voxel_size={dx:g}), "
-                    f"over the budget of {p.memory_budget_bytes / 1024**3:.2f} GiB: raise voxel_size or "
-                    "ReconstructionParams.memory_budget_bytes"
-                )
+            self._check_budget(
+                estimate_memory(len(u), len(tiles), p),
+                f"{len(tiles):,} tiles of {tile2}³ nodes for {len(u):,} particles",
+            )
             labels2 = self._labels(occ, tiles, tile2)
             self._tick("pruning")
 
@@ -201,13 +197,10 @@ class _Reconstruction:
             # density; deep inside and far outside, the features are never read.
             active = (labels2 == pruning.INFER).reshape(len(tiles), -1).any(axis=1)
             keys = self._feature_blocks(tiles[active])
-            estimate = estimate_memory(len(u), len(tiles), p, feature_blocks=len(keys))
-            if estimate > p.memory_budget_bytes:
-                raise MemoryBudgetError(
-                    f"this reconstruction needs about {estimate / 1024**3:.2f} GiB ({len(keys):,} feature blocks "
-                    f"for {len(tiles):,} tiles and {len(u):,} particles at voxel_size={dx:g}), over the budget of "
-                    f"{p.memory_budget_bytes / 1024**3:.2f} GiB: raise voxel_size or ReconstructionParams.memory_budget_bytes"
-                )
+            self._check_budget(
+                estimate_memory(len(u), len(tiles), p, feature_blocks=len(keys)),
+                f"{len(keys):,} feature blocks for {len(tiles):,} tiles and {len(u):,} particles",
+            )
             need = _touch_mask(u, keys)
             rho = particle_density(u, method=p.neighbor_method, mask=need)
             inv_rho = np.divide(1.0, rho, out=np.zeros_like(rho), where=need)
@@ -244,6 +237,15 @@ class _Reconstruction:
         finally:
             if self.bar is not None:
                 self.bar.close()
+
+    def _check_budget(self, estimate: int, what: str) -> None:
+        p = self.params
+        if estimate > p.memory_budget_bytes:
+            raise MemoryBudgetError(
+                f"this reconstruction needs about {estimate / 1024**3:.2f} GiB ({what} at voxel_size={self.dx:g}), "
+                f"over the budget of {p.memory_budget_bytes / 1024**3:.2f} GiB: raise voxel_size or "
+                "ReconstructionParams.memory_budget_bytes"
+            )
 
     def _check_extent(self, fine_cells: np.ndarray) -> None:
         extent = fine_cells.max(axis=0) - fine_cells.min(axis=0)
