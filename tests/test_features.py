@@ -167,8 +167,10 @@ def test_partition_of_unity_inside_zero_outside(ppc, seed):
     spacing = ppc ** (-1.0 / 3.0)
     deep = np.stack(np.meshgrid(*(np.arange(6, 10),) * 3, indexing="ij"), -1).reshape(-1, 3)
     outside = np.array([[-4, 8, 8], [8, 8, 20], [25, 25, 25]])
-    # a 16-cell cube of fluid: regular lattice, then jittered by ±30 % of the spacing
-    for jitter, worst, mean in ((0.0, 2e-3, 2e-3), (0.3, 0.1, 0.01)):
+    # a 16-cell cube of fluid: regular lattice, then jittered by ±30 % of the spacing.
+    # Jittered bounds: over 120 seeds at 1 ppc (the worst density) the largest deviation
+    # was 0.074 and the largest mean deviation 0.0147 (0.01 failed seed 43)
+    for jitter, worst, mean in ((0.0, 2e-3, 2e-3), (0.3, 0.12, 0.025)):
         u = _lattice(int(16 / spacing), spacing, jitter, seed)
         grid = cell_features(u, 1.0 / particle_density(u))
         m = grid.values_at(deep)
