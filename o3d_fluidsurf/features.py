@@ -108,9 +108,7 @@ def particle_density(
             xs, ys, zs = (np.ascontiguousarray(u[order, axis], np.float64) for axis in range(3))
             # queries by position in the sorted order, so that a cell's queries are a run
             queries = np.arange(n) if mask is None else np.flatnonzero(mask[order])
-            qk = sorted_keys[queries]
-            heads = np.flatnonzero(np.r_[True, qk[1:] != qk[:-1]]) if qk.size else np.zeros(0, np.int64)
-            groups = np.append(heads, qk.size).astype(np.int64)
+            groups = _run_starts(sorted_keys[queries])
             table, lo, dims = _cell_table(cells[order], _DENSITY_SPLIT)
             rho = np.zeros(n)
             rho[order[queries]] = density(
@@ -124,6 +122,14 @@ def particle_density(
     if mask is not None:
         rho[~mask] = 0.0
     return rho
+
+
+def _run_starts(sorted_keys: np.ndarray) -> np.ndarray:
+    """Starts of the runs of equal values in ``sorted_keys``, and its length at the end:
+    run ``i`` is ``[starts[i], starts[i + 1])``. (R + 1,) int64."""
+    n = sorted_keys.shape[0]
+    heads = np.flatnonzero(np.r_[True, sorted_keys[1:] != sorted_keys[:-1]]) if n else np.zeros(0, np.int64)
+    return np.append(heads, n).astype(np.int64)
 
 
 def _cell_table(sorted_cells: np.ndarray, pad: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
@@ -294,12 +300,11 @@ def fine_features(
         pkeys_all = pack_keys(np.floor_divide(np.floor(g).astype(np.int64), FINE_BLOCK))
         order = np.argsort(pkeys_all, kind="stable")
         pk = pkeys_all[order]
-        heads = np.flatnonzero(np.r_[True, pk[1:] != pk[:-1]]) if pk.size else np.zeros(0, np.int64)
-        pstarts = np.append(heads, pk.size).astype(np.int64)
+        pstarts = _run_starts(pk)
         radius = 2.0 * KERNEL_RADIUS  # in half-cells
         # W in cell units: (R² − r²)³ = ((2R)² − (2r)²)³ / 64
         w = inv_rho[live][order] * (315.0 / (64.0 * math.pi * KERNEL_RADIUS**9) / 64.0)
-        data = _kernels.splat_fine(np.ascontiguousarray(g[order]), np.ascontiguousarray(w), pk[heads], pstarts, keys, radius)
+        data = _kernels.splat_fine(np.ascontiguousarray(g[order]), np.ascontiguousarray(w), pk[pstarts[:-1]], pstarts, keys, radius)
     if blocks is None:
         nonzero = data.reshape(len(keys), -1).any(axis=1)
         return BlockGrid(keys[nonzero], data[nonzero], 0.0)

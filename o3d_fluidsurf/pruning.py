@@ -207,8 +207,9 @@ def feature_inside(
     ----------
     cells : (T, tile + 7 + 2k, …) float32, features of each tile widened by ``k``.
     tile : int, coarse nodes per tile edge.
-    compiled : bool or None, the numba kernel (separable running minima; None: when
-        numba is installed) or numpy's sliding windows (the reference; same result).
+    compiled : bool or None, the numba kernel (separable running counts of the cells
+        below the threshold; None: when numba is installed) or numpy's sliding windows
+        (the reference; same result).
     parallel : bool, the compiled kernel on all kernel threads or on the calling one.
 
     Returns
