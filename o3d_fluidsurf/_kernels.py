@@ -646,3 +646,140 @@ if HAVE_NUMBA:
     job_store = numba.njit(cache=True, nogil=True)(_job_store_py)
 else:  # pragma: no cover
     job_labels = job_store = None
+
+
+# --- the network's elementwise stages (stage 5), on one worker thread each -------------
+#
+# torch runs each of these as separate passes over memory (the max-pool as three
+# pairwise maxima, the head's bias, tanh and bfloat16 conversions each on their own);
+# here each is one pass over data that stays in the core's cache. Activations come as
+# integer views of bfloat16 (int16) or float32 (int32) tensors in channels-last order.
+
+# Rational approximation of tanh on [-c, c] (odd degree-13 over even degree-6, the
+# minimax fit Eigen uses for float32); |error| < 4e-7 against float64 tanh, tested.
+_TANH_CLAMP = np.float32(7.90531110763549805)
+_TA1, _TA3, _TA5, _TA7, _TA9, _TA11, _TA13 = (
+    np.float32(v)
+    for v in (
+        4.89352455891786e-03, 6.37261928875436e-04, 1.48572235717979e-05, 5.12229709037114e-08,
+        -8.60467152213735e-11, 2.00018790482477e-13, -2.76076847742355e-16,
+    )
+)
+_TB0, _TB2, _TB4, _TB6 = (
+    np.float32(v) for v in (4.89352518554385e-03, 2.26843463243900e-03, 1.18534705686654e-04, 1.19825839466702e-06)
+)
+
+
+def _tanh32_py(x):  # pragma: no cover - compiled below
+    """tanh of a float32 by a rational approximation (branch-free: it vectorises)."""
+    x = min(max(x, -_TANH_CLAMP), _TANH_CLAMP)
+    x2 = x * x
+    p = x2 * _TA13 + _TA11
+    p = x2 * p + _TA9
+    p = x2 * p + _TA7
+    p = x2 * p + _TA5
+    p = x2 * p + _TA3
+    p = x2 * p + _TA1
+    q = x2 * _TB6 + _TB4
+    q = x2 * q + _TB2
+    q = x2 * q + _TB0
+    return x * p / q
+
+
+def _tanh32_array_py(x, out):  # pragma: no cover - compiled below
+    """:func:`_tanh32_py` over a float32 array (for the tests)."""
+    for i in range(x.shape[0]):
+        out[i] = _tanh32(x[i])
+    return out
+
+
+def _bf16_to_f32_py(v):  # pragma: no cover - compiled below
+    return np.int32(np.int32(v) << 16).view(np.float32)
+
+
+def _f32_to_bf16_py(x):  # pragma: no cover - compiled below
+    # round to nearest, ties to even (what torch's conversion does; no NaN here)
+    b = np.float32(x).view(np.int32)
+    b = b + (np.int32(0x7FFF) + ((b >> 16) & 1))
+    return np.int16(b >> 16)
+
+
+def _relu_max_pool_py(a, out):  # pragma: no cover - compiled below
+    """``out = max(0, max of the 2×2×2 cells at stride 1)`` on integer views.
+
+    a : (T, X, Y, Z, C) int16/int32, out : (T, X−1, Y−1, Z−1, C). Exact for the
+    floats behind the integers (see ``network._relu_max_pool_2_stride_1``).
+    """
+    T, X, Y, Z, C = a.shape
+    zero = a.dtype.type(0)
+    tmp = np.empty((Z, C), a.dtype)
+    for t in range(T):
+        for i in range(X - 1):
+            for j in range(Y - 1):
+                for k in range(Z):
+                    r0 = a[t, i, j, k]
+                    r1 = a[t, i + 1, j, k]
+                    r2 = a[t, i, j + 1, k]
+                    r3 = a[t, i + 1, j + 1, k]
+                    tr = tmp[k]
+                    for c in range(C):
+                        tr[c] = max(max(r0[c], r1[c]), max(r2[c], r3[c]))
+                for k in range(Z - 1):
+                    o = out[t, i, j, k]
+                    t0 = tmp[k]
+                    t1 = tmp[k + 1]
+                    for c in range(C):
+                        o[c] = max(max(t0[c], t1[c]), zero)
+    return out
+
+
+def _gather_relu_rows_py(e, rows, out):  # pragma: no cover - compiled below
+    """``out[i] = max(0, e[rows[i]])`` on integer views; rows past ``len(rows)`` are left as they are."""
+    zero = e.dtype.type(0)
+    C = e.shape[1]
+    for t in range(rows.shape[0]):
+        src = e[rows[t]]
+        dst = out[t]
+        for c in range(C):
+            dst[c] = max(src[c], zero)
+    return out
+
+
+def _bias_tanh_bf16_py(h, bias, out):  # pragma: no cover - compiled below
+    """``out = bf16(tanh(h + bias))``: h, out (n, C) int16 views of bfloat16, bias (C,) float32."""
+    n, C = h.shape
+    for t in range(n):
+        src = h[t]
+        dst = out[t]
+        for c in range(C):
+            dst[c] = _f32_to_bf16(_tanh32(_bf16_to_f32(src[c]) + bias[c]))
+    return out
+
+
+def _bias_tanh_dot_bf16_py(h, bias, w, b2, out):  # pragma: no cover - compiled below
+    """``out = b2 + Σ_c w[c] tanh(h[:, c] + bias[c])``: h (n, C) int16 view of bfloat16, out (n,) float32."""
+    n, C = h.shape
+    for t in range(n):
+        src = h[t]
+        acc = np.float32(0.0)
+        for c in range(C):
+            acc += w[c] * _tanh32(_bf16_to_f32(src[c]) + bias[c])
+        out[t] = acc + b2
+    return out
+
+
+if HAVE_NUMBA:
+    # error_model="numpy": no zero-division checks, which would keep the loops scalar
+    _tanh32 = numba.njit(inline="always", error_model="numpy")(_tanh32_py)
+    _bf16_to_f32 = numba.njit(inline="always")(_bf16_to_f32_py)
+    _f32_to_bf16 = numba.njit(inline="always")(_f32_to_bf16_py)
+    tanh32_array = numba.njit(cache=True, error_model="numpy")(_tanh32_array_py)
+    relu_max_pool = numba.njit(cache=True, nogil=True, error_model="numpy")(_relu_max_pool_py)
+    gather_relu_rows = numba.njit(cache=True, nogil=True)(_gather_relu_rows_py)
+    bias_tanh_bf16 = numba.njit(cache=True, nogil=True, error_model="numpy")(_bias_tanh_bf16_py)
+    # reassociation lets the dot product vectorise (its order is fixed by the build)
+    bias_tanh_dot_bf16 = numba.njit(cache=True, nogil=True, error_model="numpy", fastmath={"reassoc", "contract"})(
+        _bias_tanh_dot_bf16_py
+    )
+else:  # pragma: no cover
+    tanh32_array = relu_max_pool = gather_relu_rows = bias_tanh_bf16 = bias_tanh_dot_bf16 = None

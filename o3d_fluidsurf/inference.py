@@ -68,6 +68,11 @@ def prepare_model(model: FluidSDFNet, precision: Precision, device: torch.device
         for conv in (model.conv0, model.conv1, model.conv2, model.conv3):
             conv.to(dtype=torch.bfloat16, memory_format=torch.channels_last_3d)
         model.linear0.to(torch.bfloat16)
+        from . import _kernels
+        from .network import CompiledHead
+
+        if device.type == "cpu" and _kernels.HAVE_NUMBA:
+            model.compiled_head = CompiledHead(model)
         return model.eval()
     return model.to(device).eval()
 

@@ -82,7 +82,9 @@ class FluidSDFNet(nn.Module):
         y = self._head(x.movedim(1, -1))  # linear layers act on channels, i.e. 1×1×1 convs
         return y.movedim(-1, 1)
 
-    def dense_values(self, cells: torch.Tensor, mask: torch.Tensor | None = None) -> torch.Tensor:
+    def dense_values(
+        self, cells: torch.Tensor, mask: torch.Tensor | None = None, *, compiled: bool | None = None
+    ) -> torch.Tensor:
         """:meth:`dense` for inference only: the same values, computed with less memory traffic.
 
         ReLUs and the pooling's maxima taken in place on the integer view of the
@@ -94,17 +96,33 @@ class FluidSDFNet(nn.Module):
         ----------
         cells : (B, 1, L, L, L) features (float32, or bfloat16 for a converted trunk).
         mask : (B, L−7, L−7, L−7) bool or None.
+        compiled : bool or None. The compiled bfloat16 path (:class:`CompiledHead`): the
+            pooling in one pass (exact) and the head as two bfloat16 matrix products
+            with compiled bias, tanh and output passes (within bfloat16 rounding of the
+            torch path, tested). None: when the model was prepared for it
+            (:func:`o3d_fluidsurf.inference.prepare_model`, bfloat16 on the CPU with
+            numba). False: torch only, the reference.
 
         Returns
         -------
         (B, L−7, L−7, L−7) float32 ``φ/Δx``, or ``(mask.sum(),)`` in the order of
         ``mask.nonzero()`` when a mask is given.
         """
+        head = getattr(self, "compiled_head", None)
+        if compiled is None:
+            compiled = head is not None and cells.dtype == torch.bfloat16 and cells.device.type == "cpu"
+        if compiled and head is None:
+            raise ModelError("compiled=True needs a model from prepare_model(model, 'bfloat16', cpu) with numba installed")
         x = _relu_(self.conv0(cells))
-        x = _relu_max_pool_2_stride_1(self.conv1(x))
+        if compiled:
+            x = _relu_max_pool_compiled(self.conv1(x))
+        else:
+            x = _relu_max_pool_2_stride_1(self.conv1(x))
         x = _relu_(F.conv3d(x, self.conv2.weight, self.conv2.bias, dilation=2))
-        x = _relu_(F.conv3d(x, self.conv3.weight, self.conv3.bias, dilation=2))
-        x = x.movedim(1, -1)  # (B, n, n, n, C): channels last for the per-node head
+        x = F.conv3d(x, self.conv3.weight, self.conv3.bias, dilation=2)
+        if compiled:
+            return head(x, mask)  # its row gather applies conv3's ReLU
+        x = _relu_(x).movedim(1, -1)  # (B, n, n, n, C): channels last for the per-node head
         rows = None
         if mask is not None:
             x = x[mask]
@@ -136,6 +154,69 @@ def _max_pool_2_stride_1(x: torch.Tensor) -> torch.Tensor:
     x = torch.maximum(x[:, :, :-1], x[:, :, 1:])
     x = torch.maximum(x[:, :, :, :-1], x[:, :, :, 1:])
     return torch.maximum(x[..., :-1], x[..., 1:])
+
+
+def _relu_max_pool_compiled(x: torch.Tensor) -> torch.Tensor:
+    """:func:`_relu_max_pool_2_stride_1` in one compiled pass over a channels-last tensor (exact)."""
+    from . import _kernels
+
+    as_int = _INT_VIEW[x.dtype]
+    cl = x.permute(0, 2, 3, 4, 1)
+    if not cl.is_contiguous():
+        cl = cl.contiguous()
+    b, X, Y, Z, c = cl.shape
+    out = torch.empty((b, X - 1, Y - 1, Z - 1, c), dtype=as_int)
+    _kernels.relu_max_pool(cl.view(as_int).numpy(), out.numpy())
+    return out.view(x.dtype).permute(0, 4, 1, 2, 3)
+
+
+class CompiledHead:
+    """The head of a bfloat16 model, for :meth:`FluidSDFNet.dense_values` with ``compiled``.
+
+    torch runs the head as seven passes over the nodes (the masked row gather, linear0,
+    the conversion to float32, tanh, linear1, tanh, linear2), and the small float32
+    products are slow on the CPU. Here: one compiled pass gathers the rows of the nodes
+    asked for with conv3's ReLU; linear0 and linear1 are plain bfloat16 products
+    (AMX); their bias and tanh (a rational approximation, |error| < 4·10⁻⁷) are one
+    compiled pass each, the second one ending in linear2's dot product in float32.
+    Against the torch path this also rounds linear1's weights and inputs to bfloat16.
+
+    Built by :func:`o3d_fluidsurf.inference.prepare_model` from the model's weights
+    at that moment (inference only: later changes to the weights are not seen).
+    """
+
+    def __init__(self, model: "FluidSDFNet") -> None:
+        with torch.no_grad():
+            self.w0t = model.linear0.weight.detach().to(torch.bfloat16).t().contiguous()
+            self.b0 = model.linear0.bias.detach().float().numpy().copy()
+            self.w1t = model.linear1.weight.detach().to(torch.bfloat16).t().contiguous()
+            self.b1 = model.linear1.bias.detach().float().numpy().copy()
+            self.w2 = model.linear2.weight.detach()[0].float().numpy().copy()
+            self.b2 = np.float32(model.linear2.bias.detach().float().item())
+
+    def __call__(self, x: torch.Tensor, mask: torch.Tensor | None) -> torch.Tensor:
+        """conv3's output before its ReLU, ``(B, C3, n, n, n)`` bfloat16 → φ/Δx (float32)."""
+        from . import _kernels
+
+        b, c3 = x.shape[0], x.shape[1]
+        nodes = x.shape[2:]
+        flat = x.permute(0, 2, 3, 4, 1).reshape(-1, c3)  # a view when x is channels-last
+        if mask is None:
+            rows = np.arange(flat.shape[0], dtype=np.int64)
+        else:
+            rows = np.flatnonzero(mask.reshape(-1).cpu().numpy())
+        n = rows.shape[0]
+        padded = head_rows(n)  # one matmul shape per 1024 rows (see dense_values)
+        g = torch.zeros((padded, c3), dtype=torch.int16)
+        _kernels.gather_relu_rows(flat.view(torch.int16).numpy(), rows, g.numpy())
+        h = torch.mm(g.view(torch.bfloat16), self.w0t)
+        t = torch.empty_like(h)
+        _kernels.bias_tanh_bf16(h.view(torch.int16).numpy(), self.b0, t.view(torch.int16).numpy())
+        h1 = torch.mm(t, self.w1t)
+        out = np.empty(padded, np.float32)
+        _kernels.bias_tanh_dot_bf16(h1.view(torch.int16).numpy(), self.b1, self.w2, self.b2, out)
+        phi = torch.from_numpy(out[:n])
+        return phi if mask is not None else phi.reshape((b,) + tuple(nodes))
 
 
 def head_rows(nodes: int) -> int:

@@ -54,11 +54,89 @@ def test_inference_form_equals_dense_form(dtype):
     x[1] = 0.0  # an empty box
     with torch.inference_mode():
         ref = net.dense(x)[:, 0].float()
-        full = net.dense_values(x.clone())
+        full = net.dense_values(x.clone(), compiled=False)
         mask = torch.rand(4, 8, 8, 8) < 0.3
-        part = net.dense_values(x.clone(), mask)
+        part = net.dense_values(x.clone(), mask, compiled=False)
     torch.testing.assert_close(full, ref, atol=0, rtol=0)
     torch.testing.assert_close(part, ref[mask], atol=1e-6, rtol=1e-6)
+
+
+@pytest.mark.parametrize("shape", [(3, 15, 15, 15), (2, 23, 23, 23), (2, 15, 19, 23)])
+def test_compiled_bf16_path_matches_torch_path(shape):
+    # the compiled pooling is exact; the compiled head rounds linear1 to bfloat16 and uses
+    # a rational tanh: within bfloat16 rounding of the torch path, and unbiased
+    from o3d_fluidsurf.inference import prepare_model
+
+    torch.manual_seed(5)
+    base = load_model()
+    net = prepare_model(base, "bfloat16", torch.device("cpu"))
+    assert net.compiled_head is not None
+    cells = torch.rand(shape) * 1.3
+    cells[0, :4] = 1.0  # deep inside and empty boxes, as in real tiles
+    cells[-1, -4:] = 0.0
+    x = cells[:, None].to(torch.bfloat16).contiguous(memory_format=torch.channels_last_3d)
+    with torch.inference_mode():
+        ref32 = base.dense(cells[:, None])[:, 0]
+        torch_bf16 = net.dense_values(x, compiled=False)
+        fast = net.dense_values(x, compiled=True)
+        assert fast.shape == torch_bf16.shape and fast.dtype == torch.float32
+        mask = torch.rand(fast.shape) < 0.6
+        fast_part = net.dense_values(x, mask, compiled=True)
+    torch.testing.assert_close(fast_part, fast[mask], atol=0, rtol=0)  # same rows, same values
+    d = (fast - torch_bf16).abs()
+    assert float(d.max()) < 0.03 and float(d.mean()) < 2e-3
+    # as close to the float32 reference as the torch bfloat16 path is
+    e_fast, e_torch = (fast - ref32).abs(), (torch_bf16 - ref32).abs()
+    assert float(e_fast.mean()) < 1.5 * float(e_torch.mean()) + 1e-4
+    assert float(e_fast.max()) < 0.06
+
+
+def test_compiled_pooling_is_exact():
+    from o3d_fluidsurf.network import _relu_max_pool_2_stride_1, _relu_max_pool_compiled
+
+    g = torch.Generator().manual_seed(6)
+    for dtype in (torch.bfloat16, torch.float32):
+        x = torch.randn(2, 32, 9, 7, 8, generator=g).to(dtype)
+        x[0, :3] = -0.0
+        x[1, 5] = -torch.rand(9, 7, 8, generator=g).to(dtype)
+        for layout in (torch.channels_last_3d, torch.contiguous_format):
+            xc = x.contiguous(memory_format=layout)
+            got = _relu_max_pool_compiled(xc)
+            assert got.dtype == dtype and got.is_contiguous(memory_format=torch.channels_last_3d)
+            assert torch.equal(got, _relu_max_pool_2_stride_1(x))
+
+
+def test_compiled_tanh_and_conversions():
+    from o3d_fluidsurf import _kernels
+
+    x = np.linspace(-12.0, 12.0, 400_001).astype(np.float32)
+    got = _kernels.tanh32_array(x, np.empty_like(x))
+    assert np.abs(got.astype(np.float64) - np.tanh(x.astype(np.float64))).max() < 4e-7
+    assert np.array_equal(got, -_kernels.tanh32_array(-x, np.empty_like(x)))  # odd
+    assert got.max() <= 1.0 and got.min() >= -1.0
+    # bias + tanh to bfloat16 rounds like torch's conversion (to nearest, ties to even)
+    rng = np.random.default_rng(7)
+    h = torch.from_numpy(rng.normal(0, 2, (300, 64)).astype(np.float32)).to(torch.bfloat16)
+    bias = rng.normal(0, 1, 64).astype(np.float32)
+    out = torch.empty_like(h)
+    _kernels.bias_tanh_bf16(h.view(torch.int16).numpy(), bias, out.view(torch.int16).numpy())
+    pre = h.float().numpy() + bias
+    want = torch.from_numpy(_kernels.tanh32_array(pre.ravel(), np.empty(pre.size, np.float32)).reshape(pre.shape))
+    assert torch.equal(out, want.to(torch.bfloat16))
+    # the last pass: b2 + w · tanh(h + b1), in float32
+    h1 = h[:, :32].contiguous()
+    w = rng.normal(0, 1, 32).astype(np.float32)
+    y = np.empty(300, np.float32)
+    _kernels.bias_tanh_dot_bf16(h1.view(torch.int16).numpy(), bias[:32].copy(), w, np.float32(0.25), y)
+    ref = np.tanh(h1.double().numpy() + bias[:32]) @ w + 0.25
+    np.testing.assert_allclose(y, ref, atol=1e-5)
+    # rows gathered with a ReLU
+    e = torch.randn(50, 64).to(torch.bfloat16)
+    rows = np.array([3, 0, 49, 3], np.int64)
+    g = torch.zeros(8, 64, dtype=torch.int16)
+    _kernels.gather_relu_rows(e.view(torch.int16).numpy(), rows, g.numpy())
+    assert torch.equal(g.view(torch.bfloat16)[:4], torch.relu(e[torch.from_numpy(rows)]))
+    assert not g[4:].any()
 
 
 def test_pooling_on_integer_view_is_exact():
