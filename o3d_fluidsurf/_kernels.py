@@ -391,15 +391,19 @@ def _tile_labels_py(keys, data, lows, size, edge, threshold, margin):  # pragma:
     classified (> threshold inside, 0 outside, else infer) and the inside region is
     eroded by ``margin`` (Chebyshev); the result is cropped by ``margin``.
 
+    The running sums along x and y (and the erosion's along x and y) advance whole
+    z-rows at a time, so that they vectorise; counts fit int16 (at most 16³).
+
     Returns (T, edge − 2·margin, …) int8.
     """
     w = 16
     nt = lows.shape[0]
     e2 = edge - 2 * margin
+    span = 2 * margin + 1
     out = np.empty((nt, e2, e2, e2), np.int8)
     nk = keys.shape[0]
     for t in numba.prange(nt):
-        box = np.zeros((size, size, size), np.int32)
+        box = np.zeros((size, size, size), np.int16)
         lx, ly, lz = lows[t, 0], lows[t, 1], lows[t, 2]
         b0x, b0y, b0z = lx >> 3, ly >> 3, lz >> 3
         b1x, b1y, b1z = (lx + size - 1) >> 3, (ly + size - 1) >> 3, (lz + size - 1) >> 3
@@ -410,6 +414,8 @@ def _tile_labels_py(keys, data, lows, size, edge, threshold, margin):  # pragma:
                     pos = np.searchsorted(keys, key)
                     if pos >= nk or keys[pos] != key:
                         continue
+                    z0 = max(bz * 8 - lz, 0)
+                    z1 = min(bz * 8 + 8 - lz, size)
                     for i in range(8):
                         x = bx * 8 + i - lx
                         if x < 0 or x >= size:
@@ -418,73 +424,92 @@ def _tile_labels_py(keys, data, lows, size, edge, threshold, margin):  # pragma:
                             y = by * 8 + j - ly
                             if y < 0 or y >= size:
                                 continue
-                            for k in range(8):
-                                z = bz * 8 + k - lz
-                                if 0 <= z < size:
-                                    box[x, y, z] = data[pos, i, j, k]
-        # running window sums along x, then y, then z
-        sx = np.zeros((edge, size, size), np.int32)
-        for y in range(size):
-            for z in range(size):
-                acc = 0
-                for x in range(w):
-                    acc += box[x, y, z]
-                sx[0, y, z] = acc
-                for x in range(1, edge):
-                    acc += box[x + w - 1, y, z] - box[x - 1, y, z]
-                    sx[x, y, z] = acc
-        sy = np.zeros((edge, edge, size), np.int32)
-        for x in range(edge):
-            for z in range(size):
-                acc = 0
-                for y in range(w):
-                    acc += sx[x, y, z]
-                sy[x, 0, z] = acc
-                for y in range(1, edge):
-                    acc += sx[x, y + w - 1, z] - sx[x, y - 1, z]
-                    sy[x, y, z] = acc
-        lab = np.empty((edge, edge, edge), np.int8)
-        for x in range(edge):
-            for y in range(edge):
+                            for z in range(z0, z1):
+                                box[x, y, z] = data[pos, i, j, z + lz - bz * 8]
+        # window sums along z (the contiguous axis: a running sum per row)
+        sz = np.empty((size, size, edge), np.int16)
+        for x in range(size):
+            for y in range(size):
+                row = box[x, y]
                 acc = 0
                 for z in range(w):
-                    acc += sy[x, y, z]
+                    acc += row[z]
+                o = sz[x, y]
+                o[0] = acc
+                for z in range(1, edge):
+                    acc += row[z + w - 1] - row[z - 1]
+                    o[z] = acc
+        # along y, then x: whole rows at a time
+        sy = np.zeros((size, edge, edge), np.int16)
+        for x in range(size):
+            first = sy[x, 0]
+            for y in range(w):
+                src = sz[x, y]
                 for z in range(edge):
-                    if z > 0:
-                        acc += sy[x, y, z + w - 1] - sy[x, y, z - 1]
-                    lab[x, y, z] = -1 if acc > threshold else (1 if acc == 0 else 0)
+                    first[z] += src[z]
+            for y in range(1, edge):
+                prev = sy[x, y - 1]
+                add = sz[x, y + w - 1]
+                sub = sz[x, y - 1]
+                o = sy[x, y]
+                for z in range(edge):
+                    o[z] = prev[z] + add[z] - sub[z]
+        lab = np.empty((edge, edge, edge), np.int8)
+        cnt = np.zeros((edge, edge), np.int16)
+        for x in range(w):
+            src = sy[x]
+            for y in range(edge):
+                for z in range(edge):
+                    cnt[y, z] += src[y, z]
+        for x in range(edge):
+            if x > 0:
+                add = sy[x + w - 1]
+                sub = sy[x - 1]
+                for y in range(edge):
+                    for z in range(edge):
+                        cnt[y, z] += add[y, z] - sub[y, z]
+            lx_ = lab[x]
+            for y in range(edge):
+                for z in range(edge):
+                    a = cnt[y, z]
+                    lx_[y, z] = -1 if a > threshold else (1 if a == 0 else 0)
         if margin == 0:
             out[t] = lab
             continue
-        # erosion of the inside set by a (2m+1)³ cube: separable running counts of
-        # inside nodes; the box border counts as not inside
-        span = 2 * margin + 1
-        c0 = np.zeros((edge, edge, edge), np.int32)
-        for y in range(edge):
-            for z in range(edge):
-                for x in range(margin, edge - margin):
+        # erosion of the inside set by a (2m+1)³ cube, separable: inside counts over
+        # z-windows per row, then over y and x windows of whole rows; a node stays
+        # inside when its cube holds span³ inside nodes (the box border is never
+        # reached: the result is cropped by the margin)
+        iz = np.zeros((edge, edge, e2), np.int8)
+        for x in range(edge):
+            for y in range(edge):
+                row = lab[x, y]
+                o = iz[x, y]
+                for z in range(e2):
                     n = 0
-                    for d in range(-margin, margin + 1):
-                        n += 1 if lab[x + d, y, z] == -1 else 0
-                    c0[x, y, z] = n
-        c1 = np.zeros((edge, edge, edge), np.int32)
-        for x in range(margin, edge - margin):
-            for z in range(edge):
-                for y in range(margin, edge - margin):
-                    n = 0
-                    for d in range(-margin, margin + 1):
-                        n += 1 if c0[x, y + d, z] == span else 0
-                    c1[x, y, z] = n
+                    for d in range(span):
+                        n += 1 if row[z + d] == -1 else 0
+                    o[z] = 1 if n == span else 0
+        iy = np.zeros((edge, e2, e2), np.int8)
+        for x in range(edge):
+            for y in range(e2):
+                o = iy[x, y]
+                for d in range(span):
+                    src = iz[x, y + d]
+                    for z in range(e2):
+                        o[z] += src[z]
         for x in range(e2):
+            acc = np.zeros((e2, e2), np.int8)
+            for d in range(span):
+                src = iy[x + d]
+                for y in range(e2):
+                    for z in range(e2):
+                        acc[y, z] += 1 if src[y, z] == span else 0
             for y in range(e2):
                 for z in range(e2):
                     v = lab[x + margin, y + margin, z + margin]
-                    if v == -1:
-                        n = 0
-                        for d in range(-margin, margin + 1):
-                            n += 1 if c1[x + margin, y + margin, z + margin + d] == span else 0
-                        if n < span:
-                            v = 0
+                    if v == -1 and acc[y, z] < span:
+                        v = 0
                     out[t, x, y, z] = v
     return out
 
@@ -769,14 +794,16 @@ def _bias_tanh_dot_bf16_py(h, bias, w, b2, out):  # pragma: no cover - compiled 
 
 
 if HAVE_NUMBA:
-    # error_model="numpy": no zero-division checks, which would keep the loops scalar
-    _tanh32 = numba.njit(inline="always", error_model="numpy")(_tanh32_py)
+    # error_model="numpy": no zero-division checks, which would keep the loops scalar;
+    # "contract": the polynomial's multiply-adds as FMAs (the loops are bound by the
+    # number of vector operations: ~0.4× the time)
+    _tanh32 = numba.njit(inline="always", error_model="numpy", fastmath={"contract"})(_tanh32_py)
     _bf16_to_f32 = numba.njit(inline="always")(_bf16_to_f32_py)
     _f32_to_bf16 = numba.njit(inline="always")(_f32_to_bf16_py)
-    tanh32_array = numba.njit(cache=True, error_model="numpy")(_tanh32_array_py)
+    tanh32_array = numba.njit(cache=True, error_model="numpy", fastmath={"contract"})(_tanh32_array_py)
     relu_max_pool = numba.njit(cache=True, nogil=True, error_model="numpy")(_relu_max_pool_py)
     gather_relu_rows = numba.njit(cache=True, nogil=True)(_gather_relu_rows_py)
-    bias_tanh_bf16 = numba.njit(cache=True, nogil=True, error_model="numpy")(_bias_tanh_bf16_py)
+    bias_tanh_bf16 = numba.njit(cache=True, nogil=True, error_model="numpy", fastmath={"contract"})(_bias_tanh_bf16_py)
     # reassociation lets the dot product vectorise (its order is fixed by the build)
     bias_tanh_dot_bf16 = numba.njit(cache=True, nogil=True, error_model="numpy", fastmath={"reassoc", "contract"})(
         _bias_tanh_dot_bf16_py

@@ -50,13 +50,37 @@ def occupancy_grid(fine_cells: np.ndarray) -> BlockGrid:
     fine_cells = np.asarray(fine_cells, np.int64).reshape(-1, 3)
     if fine_cells.shape[0] == 0:
         return BlockGrid.empty(0, np.uint8)
-    # one sort (of the blocks), not two: duplicate cells just set the same byte
     bcoords = fine_cells >> 3
-    keys, inverse = np.unique(pack_keys(bcoords), return_inverse=True)
+    keys, inverse = _block_index(bcoords)
     local = fine_cells - (bcoords << 3)
     data = np.zeros((keys.shape[0], BLOCK, BLOCK, BLOCK), np.uint8)
     data[inverse, local[:, 0], local[:, 1], local[:, 2]] = 1
     return BlockGrid(keys, data, 0)
+
+
+def _block_index(bcoords: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Sorted distinct block keys of ``bcoords`` (N, 3) and each row's index into them.
+
+    What ``np.unique(pack_keys(bcoords), return_inverse=True)`` gives (the reference
+    in the tests), without its sort where the blocks' bounding box is small enough for
+    a dense table (at most 8 N + 2²⁰ blocks, as for the density cells): keys sort like
+    the box's linear index, z fastest.
+    """
+    n = bcoords.shape[0]
+    lo = bcoords.min(axis=0)
+    dims = bcoords.max(axis=0) + 1 - lo
+    total = int(np.prod(dims.astype(np.float64)))
+    if total > 8 * n + (1 << 20):
+        keys, inverse = np.unique(pack_keys(bcoords), return_inverse=True)
+        return keys, inverse.reshape(-1)
+    rel = bcoords - lo
+    linear = (rel[:, 0] * dims[1] + rel[:, 1]) * dims[2] + rel[:, 2]
+    present = np.zeros(total, np.bool_)
+    present[linear] = True
+    cells = np.flatnonzero(present)
+    slot = np.cumsum(present, dtype=np.int64) - 1
+    coords = np.stack(np.unravel_index(cells, tuple(int(d) for d in dims)), axis=-1) + lo
+    return pack_keys(coords), slot[linear]
 
 
 def candidate_tiles(occupancy: BlockGrid, tile: int, margin: int = _HALF) -> np.ndarray:

@@ -205,3 +205,20 @@ print("SLP", int(max(seen)), "after", numba.config.SLP_VECTORIZE)
 def test_feature_inside_wants_cubic_boxes():
     with pytest.raises(ValueError, match="cubic|E, E, E"):
         pruning.feature_inside(np.zeros((1, 22, 22, 30), np.float32), 8, 0.6)
+
+
+@pytest.mark.parametrize("spread", [30, 10**6])
+def test_occupancy_block_index_matches_unique(spread):
+    # dense table (a compact cloud) and sorted keys (two far-apart clusters) give the same
+    from o3d_fluidsurf.blocks import pack_keys
+
+    rng = np.random.default_rng(spread % 97)
+    a = rng.integers(-spread // 2, spread // 2, (3000, 3))
+    b = rng.integers(0, 20, (500, 3)) + spread * 7
+    coords = np.concatenate([a, b, a[:10]])
+    keys, inverse = pruning._block_index(coords)
+    want_keys, want_inverse = np.unique(pack_keys(coords), return_inverse=True)
+    np.testing.assert_array_equal(keys, want_keys)
+    np.testing.assert_array_equal(inverse, want_inverse.reshape(-1))
+    occ = pruning.occupancy_grid(coords * 3 + 1)
+    assert np.all(np.diff(occ.keys) > 0) and int(occ.data.sum()) == len(np.unique(coords * 3 + 1, axis=0))
