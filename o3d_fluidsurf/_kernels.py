@@ -133,8 +133,8 @@ def _density_py(xs, ys, zs, sorted_keys, queries, group_starts, radius, m, table
     ``table`` of run starts over the cells ``lo + [0, dims)`` (the cells in key order,
     the neighbours included; empty: none) the ranges are read from it instead. Groups are
     independent: the loop runs in parallel and the result does not depend on the
-    thread count. The inner sum is vectorised (its order is fixed by the build, not
-    by the threads).
+    thread count. The inner sums are vectorised, over slices (:func:`_row_sum_py`);
+    their order is fixed by the build, not by the threads.
     """
     R2 = radius * radius
     c = 315.0 / (64.0 * math.pi * radius**9)
@@ -170,15 +170,29 @@ def _density_py(xs, ys, zs, sorted_keys, queries, group_starts, radius, m, table
             pz = zs[p]
             acc = 0.0
             for r in range(nr):
-                for q in range(starts[r], ends[r]):
-                    dx = px - xs[q]
-                    dy = py - ys[q]
-                    dz = pz - zs[q]
-                    d = R2 - (dx * dx + dy * dy + dz * dz)
-                    d = d if d > 0.0 else 0.0
-                    acc += d * d * d
+                acc += _row_sum(px, py, pz, xs, ys, zs, starts[r], ends[r], R2)
             rho[t] = c * acc
     return rho
+
+
+def _row_sum_py(px, py, pz, xs, ys, zs, q0, q1, R2):  # pragma: no cover - compiled below
+    """Σ of ``(R² − r²)³₊`` between p and the particles ``[q0, q1)``.
+
+    On slices from 0: the same loop over ``xs[q]`` from a runtime offset stays scalar in
+    numba (measured: 2.5× slower at 1 M particles), over the slices it vectorises.
+    """
+    xv = xs[q0:q1]
+    yv = ys[q0:q1]
+    zv = zs[q0:q1]
+    acc = 0.0
+    for q in range(xv.shape[0]):
+        dx = px - xv[q]
+        dy = py - yv[q]
+        dz = pz - zv[q]
+        d = R2 - (dx * dx + dy * dy + dz * dz)
+        d = d if d > 0.0 else 0.0
+        acc += d * d * d
+    return acc
 
 
 def _splat_fine_py(g, w, pkeys, pstarts, bkeys, radius):  # pragma: no cover - compiled below
@@ -344,7 +358,8 @@ if HAVE_NUMBA:
     _splat_range = numba.njit(cache=True, nogil=True)(_splat_range_py)
     splat = _serialised(numba.njit(cache=True, nogil=True, parallel=True)(_splat_py))
     touches = _serialised(numba.njit(cache=True, nogil=True, parallel=True)(_touches_py))
-    # reassociation lets the inner sum vectorise; no other fast-math liberties
+    # reassociation lets the inner sums vectorise; no other fast-math liberties
+    _row_sum = numba.njit(inline="always", fastmath={"reassoc", "nsz", "contract"})(_row_sum_py)
     density = _serialised(
         numba.njit(cache=True, nogil=True, parallel=True, fastmath={"reassoc", "nsz", "contract"})(_density_py)
     )
