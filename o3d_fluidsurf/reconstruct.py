@@ -195,7 +195,13 @@ class _Reconstruction:
 
             # Only particles that reach a feature cell some inferred node looks at need a
             # density; deep inside and far outside, the features are never read.
-            active = (labels2 == pruning.INFER).reshape(len(tiles), -1).any(axis=1)
+            # per tile and stagger (fine node parity): does any node need the network
+            t_ = len(tiles)
+            if p.doubling:
+                infer_any = (labels2 == pruning.INFER).reshape(t_, tile, 2, tile, 2, tile, 2).any(axis=(1, 3, 5))
+            else:
+                infer_any = (labels2 == pruning.INFER).reshape(t_, 1, 1, 1, -1).any(axis=-1)
+            active = infer_any.reshape(t_, -1).any(axis=1)
             keys = self._feature_blocks(tiles[active])
             self._check_budget(
                 estimate_memory(len(u), len(tiles), p, feature_blocks=len(keys)),
@@ -214,12 +220,15 @@ class _Reconstruction:
 
             band = p.band * dx
             labels = labels2 if p.doubling else labels2[:, ::2, ::2, ::2]
-            values = np.where(labels == pruning.INSIDE, -band, band).astype(np.float32)
+            values = np.where(labels == pruning.INSIDE, np.float32(-band), np.float32(band))
             staggers = list(itertools.product((0, 1), repeat=3)) if p.doubling else [(0, 0, 0)]
             # every stagger's jobs in one queue: no barrier between staggers (the jobs
             # of different staggers write different nodes), interleaved so that the eight
             # staggers of a region run one after another and share its features in cache
-            per_stagger = [self._stagger_jobs(feats, abc, tiles, labels, values, band) for abc in staggers]
+            per_stagger = [
+                self._stagger_jobs(feats, abc, tiles, labels, values, band, infer_any[:, abc[0], abc[1], abc[2]])
+                for abc in staggers
+            ]
             tasks = [task for group in itertools.zip_longest(*per_stagger) for task in group if task is not None]
             if self.pool is None:
                 counts = [task() for task in tasks]
@@ -289,18 +298,18 @@ class _Reconstruction:
             keys.append(np.unique(pack_keys(cand[ok])))
         return np.unique(np.concatenate(keys))
 
-    def _stagger_jobs(self, feats, abc, tiles, labels, values, band) -> list[Callable[[], tuple[int, int, int]]]:
+    def _stagger_jobs(self, feats, abc, tiles, labels, values, band, need) -> list[Callable[[], tuple[int, int, int]]]:
         """The network's jobs on one stagger, to run in any order: each writes its nodes
         into ``labels`` and ``values`` and returns (nodes inferred, nodes computed, FLOPs).
 
         ``feats`` is the fine grid of :func:`fine_features` (doubling) or the coarse
-        grid of :func:`cell_features`.
+        grid of :func:`cell_features`; ``need`` (T,) bool, the tiles with a node of this
+        stagger to infer (by the occupancy labels).
         """
         p = self.params
         tile = p.tile_nodes
         a, b, c = abc
         view = (slice(None), slice(a, None, 2), slice(b, None, 2), slice(c, None, 2)) if p.doubling else (slice(None),) * 4
-        need = (labels[view] == pruning.INFER).reshape(len(tiles), -1).any(axis=1)
         todo = np.flatnonzero(need)
         if todo.size == 0:
             return []
