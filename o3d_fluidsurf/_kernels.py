@@ -773,18 +773,6 @@ def _relu_max_pool_py(a, out):  # pragma: no cover - compiled below
     return out
 
 
-def _gather_relu_rows_py(e, rows, out):  # pragma: no cover - compiled below
-    """``out[i] = max(0, e[rows[i]])`` on integer views; rows past ``len(rows)`` are left as they are."""
-    zero = e.dtype.type(0)
-    C = e.shape[1]
-    for t in range(rows.shape[0]):
-        src = e[rows[t]]
-        dst = out[t]
-        for c in range(C):
-            dst[c] = max(src[c], zero)
-    return out
-
-
 def _bias_tanh_bf16_py(h, bias, out):  # pragma: no cover - compiled below
     """``out = bf16(tanh(h + bias))``: h, out (n, C) int16 views of bfloat16, bias (C,) float32."""
     n, C = h.shape
@@ -817,11 +805,10 @@ if HAVE_NUMBA:
     _f32_to_bf16 = numba.njit(inline="always")(_f32_to_bf16_py)
     tanh32_array = numba.njit(cache=True, error_model="numpy", fastmath={"contract"})(_tanh32_array_py)
     relu_max_pool = numba.njit(cache=True, nogil=True, error_model="numpy")(_relu_max_pool_py)
-    gather_relu_rows = numba.njit(cache=True, nogil=True)(_gather_relu_rows_py)
     bias_tanh_bf16 = numba.njit(cache=True, nogil=True, error_model="numpy", fastmath={"contract"})(_bias_tanh_bf16_py)
     # reassociation lets the dot product vectorise (its order is fixed by the build)
     bias_tanh_dot_bf16 = numba.njit(cache=True, nogil=True, error_model="numpy", fastmath={"reassoc", "contract"})(
         _bias_tanh_dot_bf16_py
     )
 else:  # pragma: no cover
-    tanh32_array = relu_max_pool = gather_relu_rows = bias_tanh_bf16 = bias_tanh_dot_bf16 = None
+    tanh32_array = relu_max_pool = bias_tanh_bf16 = bias_tanh_dot_bf16 = None

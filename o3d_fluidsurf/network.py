@@ -175,10 +175,11 @@ class CompiledHead:
 
     torch runs the head as seven passes over the nodes (the masked row gather, linear0,
     the conversion to float32, tanh, linear1, tanh, linear2), and the small float32
-    products are slow on the CPU. Here: one compiled pass gathers the rows of the nodes
-    asked for with conv3's ReLU; linear0 and linear1 are plain bfloat16 products
-    (AMX); their bias and tanh (a rational approximation, |error| < 4·10⁻⁷) are one
-    compiled pass each, the second one ending in linear2's dot product in float32.
+    products are slow on the CPU. Here: the rows of the nodes asked for are gathered
+    by index (a boolean mask costs ~4× more); linear0 and linear1 are plain bfloat16
+    products (AMX); their bias and tanh (a rational approximation, |error| < 4·10⁻⁷)
+    are one compiled pass each, the second one ending in linear2's dot product in
+    float32.
     Against the torch path this also rounds linear1's weights and inputs to bfloat16.
 
     Built by :func:`o3d_fluidsurf.inference.prepare_model` from the model's weights
@@ -200,16 +201,16 @@ class CompiledHead:
 
         b, c3 = x.shape[0], x.shape[1]
         nodes = x.shape[2:]
+        _relu_(x)
         flat = x.permute(0, 2, 3, 4, 1).reshape(-1, c3)  # a view when x is channels-last
-        if mask is None:
-            rows = np.arange(flat.shape[0], dtype=np.int64)
-        else:
-            rows = np.flatnonzero(mask.reshape(-1).cpu().numpy())
-        n = rows.shape[0]
+        n = flat.shape[0] if mask is None else int(mask.sum())
         padded = head_rows(n)  # one matmul shape per 1024 rows (see dense_values)
-        g = torch.zeros((padded, c3), dtype=torch.int16)
-        _kernels.gather_relu_rows(flat.view(torch.int16).numpy(), rows, g.numpy())
-        h = torch.mm(g.view(torch.bfloat16), self.w0t)
+        rows = torch.zeros(padded, dtype=torch.int64)  # padding rows repeat row 0, dropped below
+        if mask is None:
+            rows[:n] = torch.arange(n)
+        else:
+            rows[:n] = torch.from_numpy(np.flatnonzero(mask.reshape(-1).cpu().numpy()))
+        h = torch.mm(flat.index_select(0, rows), self.w0t)
         t = torch.empty_like(h)
         _kernels.bias_tanh_bf16(h.view(torch.int16).numpy(), self.b0, t.view(torch.int16).numpy())
         h1 = torch.mm(t, self.w1t)

@@ -130,13 +130,6 @@ def test_compiled_tanh_and_conversions():
     _kernels.bias_tanh_dot_bf16(h1.view(torch.int16).numpy(), bias[:32].copy(), w, np.float32(0.25), y)
     ref = np.tanh(h1.double().numpy() + bias[:32]) @ w + 0.25
     np.testing.assert_allclose(y, ref, atol=1e-5)
-    # rows gathered with a ReLU
-    e = torch.randn(50, 64).to(torch.bfloat16)
-    rows = np.array([3, 0, 49, 3], np.int64)
-    g = torch.zeros(8, 64, dtype=torch.int16)
-    _kernels.gather_relu_rows(e.view(torch.int16).numpy(), rows, g.numpy())
-    assert torch.equal(g.view(torch.bfloat16)[:4], torch.relu(e[torch.from_numpy(rows)]))
-    assert not g[4:].any()
 
 
 def test_pooling_on_integer_view_is_exact():
