@@ -141,6 +141,26 @@ def _touch_mask(u: np.ndarray, keys: np.ndarray) -> np.ndarray:
     return out
 
 
+def _half_crops(infer: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Per box, the part of it to run the network on: along each axis the lower or the
+    upper half when the nodes to infer lie in it, else the whole.
+
+    infer : (S, t, t, t) bool (t even). Returns offsets and shapes, (S, 3) int64 each.
+    """
+    s, t = infer.shape[0], infer.shape[1]
+    half = t // 2
+    lo = np.zeros((s, 3), np.int64)
+    shape = np.full((s, 3), t, np.int64)
+    for axis in range(3):
+        other = tuple(a for a in (1, 2, 3) if a != axis + 1)
+        line = infer.any(axis=other)  # (S, t)
+        low, high = line[:, :half].any(axis=1), line[:, half:].any(axis=1)
+        only_low, only_high = low & ~high, high & ~low
+        shape[only_low | only_high, axis] = half
+        lo[only_high, axis] = half
+    return lo, shape
+
+
 class _Reconstruction:
     """One run of the pipeline; keeps the per-stage timings."""
 
@@ -315,16 +335,17 @@ class _Reconstruction:
             return []
         k = self._feature_margin()
         shift = np.asarray(abc, np.int64)
-        jobs = self._jobs(tiles, todo)
         lv, vv = labels[view], values[view]  # this stagger's nodes, tile by tile (views)
+        jobs = self._jobs(tiles, todo, lv)
         step = 2 if p.doubling else 1
 
-        def one(job: tuple[np.ndarray, np.ndarray]) -> tuple[int, int, int]:
+        def one(job: tuple[np.ndarray, np.ndarray, np.ndarray, tuple[int, int, int]]) -> tuple[int, int, int]:
             # A job is S regions of g³ tiles (g = 1, or 2 for a block of 8 tiles), each
-            # region given by its lowest coarse node and its member tiles (−1: absent).
+            # region given by its lowest coarse node and its member tiles (−1: absent),
+            # and the part of each region the network runs on (offsets, one shape).
             # Coarse nodes [o, o + E) need the cells [o − 4, o + E + 3), k more on each
             # side for the feature rule's margin.
-            org, mem = job
+            org, mem, crop_lo, crop = job
             g = mem.shape[1]
             edge = g * tile
             lows = org - 4 - k
@@ -345,9 +366,9 @@ class _Reconstruction:
                 run = np.flatnonzero(infer.reshape(len(org), -1).any(axis=1))
                 phi = np.zeros(0, np.float32)
                 if run.size:
-                    phi = self._network(big if run.size == len(org) else big[run], k, edge, infer[run])
+                    phi = self._network(big if run.size == len(org) else big[run], k, edge, infer[run], crop_lo[run], crop)
                 n = job_store(labels, values, mem, tile, a, b, c, step, sub_labels, phi, np.float32(self.dx), np.float32(band))
-                return int(n), int(run.size) * edge**3, self._flops(edge, run.size, int(n))
+                return int(n), int(run.size) * int(np.prod(crop)), self._flops(crop, run.size, int(n))
             # the numpy twin (the reference of the compiled pair above)
             sub_labels = np.full((len(org), edge, edge, edge), pruning.OUTSIDE, np.int8)
             sub_values = np.zeros((len(org), edge, edge, edge), np.float32)
@@ -365,7 +386,7 @@ class _Reconstruction:
             sub_values[sub_labels == pruning.INSIDE] = -band
             run = np.flatnonzero(infer.reshape(len(org), -1).any(axis=1))
             if run.size:
-                phi = self._network(big[run], k, edge, infer[run])
+                phi = self._network(big[run], k, edge, infer[run], crop_lo[run], crop)
                 sub_run = sub_values[run]
                 sub_run[infer[run]] = np.clip(phi * np.float32(self.dx), -band, band)
                 sub_values[run] = sub_run
@@ -374,32 +395,57 @@ class _Reconstruction:
                 labels[(members,) + view[1:]] = sub_labels[part]
                 values[(members,) + view[1:]] = sub_values[part]
             n = int(infer.sum())
-            return n, int(run.size) * edge**3, self._flops(edge, run.size, n)
+            return n, int(run.size) * int(np.prod(crop)), self._flops(crop, run.size, n)
 
         return [functools.partial(one, job) for job in jobs]
 
-    def _flops(self, edge: int, regions: int, head_nodes: int) -> int:
+    def _flops(self, crop: tuple[int, int, int], regions: int, head_nodes: int) -> int:
         """FLOPs (2 per multiply-add) of one job's network call: ``regions`` boxes of
-        ``edge + 7`` cells, the head on ``head_nodes`` nodes (padded, as it runs)."""
+        ``crop + 7`` cells, the head on ``head_nodes`` nodes (padded, as it runs)."""
         if not regions:
             return 0
-        trunk = dense_macs(self.net.channels, self.net.hidden, (edge + SHRINK,) * 3, head_nodes=0)
-        head = dense_macs(self.net.channels, self.net.hidden, (edge + SHRINK,) * 3, head_nodes=head_rows(head_nodes))
+        box = tuple(int(e) + SHRINK for e in crop)
+        trunk = dense_macs(self.net.channels, self.net.hidden, box, head_nodes=0)
+        head = dense_macs(self.net.channels, self.net.hidden, box, head_nodes=head_rows(head_nodes))
         return 2 * (regions * sum(trunk.values()) + head["linear0"] + head["linear1"] + head["linear2"])
 
-    def _network(self, big: np.ndarray, k: int, edge: int, want: np.ndarray) -> np.ndarray:
-        """φ/Δx of the nodes ``want`` of the boxes ``big`` (widened by ``k`` cells for the feature rule)."""
-        cells = big[:, k : k + edge + SHRINK, k : k + edge + SHRINK, k : k + edge + SHRINK]
-        return run_dense(self.net, cells, device=self.device, precision=self.precision, mask=want)
+    def _network(
+        self, big: np.ndarray, k: int, edge: int, want: np.ndarray, lo: np.ndarray, crop: tuple[int, int, int]
+    ) -> np.ndarray:
+        """φ/Δx of the nodes ``want`` of the boxes ``big`` (widened by ``k`` cells for the feature rule).
 
-    def _jobs(self, tiles: np.ndarray, todo: np.ndarray) -> list[tuple[np.ndarray, np.ndarray]]:
-        """Batches of the tiles ``todo`` for the network, as (lowest coarse nodes, member tiles).
+        The network runs on the nodes ``lo[i] + [0, crop)`` of box ``i`` (every wanted
+        node lies there): the values come in the same order as over the whole box.
+        """
+        if tuple(crop) == (edge, edge, edge):
+            cells = big[:, k : k + edge + SHRINK, k : k + edge + SHRINK, k : k + edge + SHRINK]
+            return run_dense(self.net, cells, device=self.device, precision=self.precision, mask=want)
+        cx, cy, cz = (int(e) for e in crop)
+        cells = np.empty((len(big), cx + SHRINK, cy + SHRINK, cz + SHRINK), np.float32)
+        sub = np.empty((len(big), cx, cy, cz), np.bool_)
+        for i, (x, y, z) in enumerate(lo.tolist()):
+            cells[i] = big[i, k + x : k + x + cx + SHRINK, k + y : k + y + cy + SHRINK, k + z : k + z + cz + SHRINK]
+            sub[i] = want[i, x : x + cx, y : y + cy, z : z + cz]
+        return run_dense(self.net, cells, device=self.device, precision=self.precision, mask=sub)
+
+    def _jobs(
+        self, tiles: np.ndarray, todo: np.ndarray, stagger_labels: np.ndarray
+    ) -> list[tuple[np.ndarray, np.ndarray, np.ndarray, tuple[int, int, int]]]:
+        """Batches of the tiles ``todo`` for the network, as (lowest coarse nodes, member
+        tiles, crop offsets, crop shape).
 
         The dense form's cost per node falls with the region's size (its 7-cell margin
         is shared): on 16³ nodes it is 0.49–0.65× that on 8³ (measured,
         ``docs/performance.md``; 24³ gains nothing more). So aligned 2×2×2 blocks of tiles of which at least
         :data:`_BLOCK_MIN_TILES` need the network run as one region; the rest run tile
         by tile. The regions give the same values (the dense form is exact).
+
+        A tile run on its own whose nodes to infer (by the occupancy labels of this
+        stagger, ``stagger_labels``, (T, t, t, t)) lie in one half of it along an axis
+        runs on that half only: the dense form's cost follows its box, and about half
+        of these tiles are cut by the fluid's surface or the band's edge (at 1 M
+        particles the trunk's work on them falls by ~30 %, by the layer sizes). Tiles
+        of one crop shape share jobs.
         """
         p = self.params
         t = p.tile_nodes
@@ -419,12 +465,21 @@ class _Reconstruction:
                 members[slot[inverse[big]], sub[:, 0], sub[:, 1], sub[:, 2]] = todo[big]
                 origins = unpack_keys(keys[groups]) * (2 * t)
                 step = max(1, p.batch_tiles // 8)
-                jobs += [(origins[s : s + step], members[s : s + step]) for s in range(0, groups.size, step)]
+                full = (2 * t,) * 3
+                zero = np.zeros((groups.size, 3), np.int64)
+                jobs += [
+                    (origins[s : s + step], members[s : s + step], zero[s : s + step], full)
+                    for s in range(0, groups.size, step)
+                ]
                 singles = todo[~big]
+        lo, shape = _half_crops(stagger_labels[singles] == pruning.INFER)
         step = p.batch_tiles
-        for s in range(0, singles.size, step):
-            idx = singles[s : s + step]
-            jobs.append((tiles[idx] * t, idx[:, None, None, None]))
+        for cls in np.unique(shape, axis=0):
+            members_c = np.flatnonzero((shape == cls).all(axis=1))
+            for s in range(0, members_c.size, step):
+                sel = members_c[s : s + step]
+                idx = singles[sel]
+                jobs.append((tiles[idx] * t, idx[:, None, None, None], lo[sel], tuple(int(v) for v in cls)))
         return jobs
 
     def _assemble(self, tiles, values, band, origin, inferred, labels) -> FluidSurface:

@@ -6,6 +6,7 @@ weights); surface quality is measured with the shipped model in test_model.py.
 
 from __future__ import annotations
 
+import sys
 import numpy as np
 import open3d as o3d
 import pytest
@@ -196,16 +197,20 @@ def test_compiled_job_kernels_match_numpy(doubling, monkeypatch, shipped_model_p
     params = fs.ReconstructionParams(doubling=doubling)
     model = fs.load_model(shipped_model_path)
     kinds = set()
+    crops = set()
     jobs = rec_mod._Reconstruction._jobs
 
-    def spy(self, tiles, todo):
-        out = jobs(self, tiles, todo)
-        kinds.update(mem.shape[1] for _, mem in out)
+    def spy(self, tiles, todo, stagger_labels):
+        out = jobs(self, tiles, todo, stagger_labels)
+        kinds.update(mem.shape[1] for _, mem, _, _ in out)
+        crops.update(crop for _, mem, _, crop in out if mem.shape[1] == 1)
         return out
 
     monkeypatch.setattr(rec_mod._Reconstruction, "_jobs", spy)
     a = fs.reconstruct(pts, 0.03, params=params, model=model, threads=1)
     assert kinds == {1, 2}  # single tiles and blocks of 2×2×2 tiles
+    if doubling:
+        assert (8, 8, 8) in crops and len(crops) > 1  # whole tiles and halves of tiles
     monkeypatch.setattr(rec_mod, "HAVE_NUMBA", False)
     b = fs.reconstruct(pts, 0.03, params=params, model=model, threads=1)
     np.testing.assert_array_equal(a.grid.keys, b.grid.keys)
@@ -234,3 +239,41 @@ def test_budget_checked_again_with_the_feature_blocks(random_model):
     assert rec_mod.estimate_memory(len(pts), tiles, params, feature_blocks=8 * tiles) > first
     with pytest.raises(MemoryBudgetError, match="feature blocks"):
         fs.reconstruct(pts, dx, model=random_model, params=fs.ReconstructionParams(memory_budget_bytes=first + 1))
+
+
+def test_half_crops():
+    rec_mod = sys.modules["o3d_fluidsurf.reconstruct"]
+    infer = np.zeros((4, 8, 8, 8), bool)
+    infer[0, 1, 2, 3] = True  # lower half on every axis
+    infer[1, 5:, :, 6] = True  # upper x, whole y, upper z
+    infer[2, 3:5, 0, 0] = True  # straddles the middle in x
+    lo, shape = rec_mod._half_crops(infer)
+    np.testing.assert_array_equal(shape, [[4, 4, 4], [4, 8, 4], [8, 4, 4], [8, 8, 8]])
+    np.testing.assert_array_equal(lo, [[0, 0, 0], [4, 0, 4], [0, 0, 0], [0, 0, 0]])
+    for i in range(4):  # every node to infer lies in its crop
+        sel = infer[i, lo[i, 0] : lo[i, 0] + shape[i, 0], lo[i, 1] : lo[i, 1] + shape[i, 1], lo[i, 2] : lo[i, 2] + shape[i, 2]]
+        assert sel.sum() == infer[i].sum()
+
+
+@pytest.mark.parametrize("precision", ["float32", "bfloat16"])
+def test_cropped_tiles_give_the_values_of_whole_tiles(monkeypatch, shipped_model_path, precision):
+    # the network on half tiles (a smaller dense-form box) against whole tiles
+    rec_mod = sys.modules["o3d_fluidsurf.reconstruct"]
+    rng = np.random.default_rng(21)
+    pts = np.concatenate([ball_particles(12000, 0.4, seed=5), rng.uniform(-0.7, 0.7, (30, 3))])
+    params = fs.ReconstructionParams(precision=precision)
+    model = fs.load_model(shipped_model_path)
+    a = fs.reconstruct(pts, 0.03, params=params, model=model, threads=2)
+    whole = rec_mod._half_crops
+
+    def no_crop(infer):
+        lo, shape = whole(infer)
+        return np.zeros_like(lo), np.full_like(shape, infer.shape[1])
+
+    monkeypatch.setattr(rec_mod, "_half_crops", no_crop)
+    b = fs.reconstruct(pts, 0.03, params=params, model=model, threads=2)
+    assert a.stats["nodes_computed"] < b.stats["nodes_computed"]
+    assert a.stats["nodes_inferred"] == b.stats["nodes_inferred"]
+    np.testing.assert_array_equal(a.grid.keys, b.grid.keys)
+    # the same arithmetic in boxes of another size: oneDNN's sums in another order
+    np.testing.assert_allclose(a.grid.data, b.grid.data, rtol=0, atol=(2e-6 if precision == "float32" else 2e-3) * 0.03)
