@@ -812,3 +812,25 @@ if HAVE_NUMBA:
     )
 else:  # pragma: no cover
     tanh32_array = relu_max_pool = bias_tanh_bf16 = bias_tanh_dot_bf16 = None
+
+
+def _stagger_flags_py(labels, value):  # pragma: no cover - compiled below
+    """``out[t, a, b, c]``: whether tile ``t`` has a node ``(x, y, z)`` of parity ``(a, b, c)``
+    labelled ``value``. labels (T, E, E, E) int8 → (T, 2, 2, 2) bool (one pass; numpy's
+    reduction over the strided parity axes is ~20× slower, measured)."""
+    nt, ex, ey, ez = labels.shape
+    out = np.zeros((nt, 2, 2, 2), np.bool_)
+    for t in numba.prange(nt):
+        for x in range(ex):
+            for y in range(ey):
+                row = labels[t, x, y]
+                for z in range(ez):
+                    if row[z] == value:
+                        out[t, x & 1, y & 1, z & 1] = True
+    return out
+
+
+if HAVE_NUMBA:
+    stagger_flags = _serialised(numba.njit(cache=True, nogil=True, parallel=True)(_stagger_flags_py))
+else:  # pragma: no cover
+    stagger_flags = None

@@ -12,7 +12,7 @@ import math
 import numpy as np
 
 from ._types import NeighborMethod
-from .blocks import KEY_LIMIT, BlockGrid, pack_keys, unpack_keys
+from .blocks import KEY_LIMIT, BlockGrid, column_max, column_min, pack_keys, unpack_keys
 from .errors import InputError, MemoryBudgetError
 from .neighbors import radius_pairs
 
@@ -145,8 +145,8 @@ def _cell_table(sorted_cells: np.ndarray, pad: int) -> tuple[np.ndarray, np.ndar
     empty = (np.zeros(0, np.int64), np.zeros(3, np.int64), np.zeros(3, np.int64))
     if n == 0:
         return empty
-    lo = sorted_cells.min(axis=0) - pad
-    dims = sorted_cells.max(axis=0) + pad + 1 - lo
+    lo = column_min(sorted_cells) - pad
+    dims = column_max(sorted_cells) + pad + 1 - lo
     total = int(np.prod(dims.astype(np.float64)))
     if total > 8 * n + (1 << 20):
         return empty

@@ -86,7 +86,9 @@ def grid_origin(positions: np.ndarray, voxel_size: float) -> np.ndarray:
     -------
     origin_cells : (3,) int64, the origin in units of ``voxel_size``.
     """
-    return np.floor(positions.min(axis=0) / voxel_size).astype(np.int64)
+    from .blocks import column_min
+
+    return np.floor(column_min(positions) / voxel_size).astype(np.int64)
 
 
 def suggest_voxel_size(points: Any, ppc: float = 2.0, *, sample: int = 20000, seed: int = 0) -> float:

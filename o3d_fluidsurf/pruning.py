@@ -11,7 +11,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from .blocks import BLOCK, BlockGrid, pack_keys, unpack_keys
+from .blocks import BLOCK, BlockGrid, column_max, column_min, pack_keys, unpack_keys
 
 __all__ = [
     "WINDOW_FINE",
@@ -67,8 +67,8 @@ def _block_index(bcoords: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     the box's linear index, z fastest.
     """
     n = bcoords.shape[0]
-    lo = bcoords.min(axis=0)
-    dims = bcoords.max(axis=0) + 1 - lo
+    lo = column_min(bcoords)
+    dims = column_max(bcoords) + 1 - lo
     total = int(np.prod(dims.astype(np.float64)))
     if total > 8 * n + (1 << 20):
         keys, inverse = np.unique(pack_keys(bcoords), return_inverse=True)

@@ -16,7 +16,7 @@ import torch
 from . import pruning
 from ._kernels import HAVE_NUMBA, kernel_threads, set_thread_count, thread_count
 from ._types import Device
-from .blocks import BLOCK, KEY_LIMIT, BlockGrid, pack_keys, unpack_keys
+from .blocks import BLOCK, KEY_LIMIT, BlockGrid, column_max, column_min, pack_keys, unpack_keys
 from .errors import InputTypeError, MemoryBudgetError
 from .features import KERNEL_RADIUS, cell_features, fine_features, particle_density
 from .inference import prepare_model, resolve_device, resolve_precision, run_dense, torch_threads
@@ -141,6 +141,17 @@ def _touch_mask(u: np.ndarray, keys: np.ndarray) -> np.ndarray:
     return out
 
 
+def _stagger_flags(labels: np.ndarray, value: int) -> np.ndarray:
+    """(T, 2, 2, 2) bool: whether tile ``t`` of ``labels`` (T, E, E, E) has a node of each
+    parity (stagger) labelled ``value``: compiled, or numpy (the reference)."""
+    from ._kernels import HAVE_NUMBA, stagger_flags
+
+    if HAVE_NUMBA:
+        return stagger_flags(np.ascontiguousarray(labels), np.int8(value))
+    t, e = labels.shape[0], labels.shape[1]
+    return (labels == value).reshape(t, e // 2, 2, e // 2, 2, e // 2, 2).any(axis=(1, 3, 5))
+
+
 def _half_crops(infer: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """Per box, the part of it to run the network on: along each axis the lower or the
     upper half when the nodes to infer lie in it, else the whole.
@@ -218,7 +229,7 @@ class _Reconstruction:
             # per tile and stagger (fine node parity): does any node need the network
             t_ = len(tiles)
             if p.doubling:
-                infer_any = (labels2 == pruning.INFER).reshape(t_, tile, 2, tile, 2, tile, 2).any(axis=(1, 3, 5))
+                infer_any = _stagger_flags(labels2, pruning.INFER)
             else:
                 infer_any = (labels2 == pruning.INFER).reshape(t_, 1, 1, 1, -1).any(axis=-1)
             active = infer_any.reshape(t_, -1).any(axis=1)
@@ -277,7 +288,7 @@ class _Reconstruction:
             )
 
     def _check_extent(self, fine_cells: np.ndarray) -> None:
-        extent = fine_cells.max(axis=0) - fine_cells.min(axis=0)
+        extent = column_max(fine_cells) - column_min(fine_cells)
         if int(extent.max()) >= (KEY_LIMIT - 4) * BLOCK:
             raise MemoryBudgetError(
                 f"the particles span {int(extent.max()):,} fine cells along one axis at voxel_size={self.dx:g}, "

@@ -277,3 +277,18 @@ def test_cropped_tiles_give_the_values_of_whole_tiles(monkeypatch, shipped_model
     np.testing.assert_array_equal(a.grid.keys, b.grid.keys)
     # the same arithmetic in boxes of another size: oneDNN's sums in another order
     np.testing.assert_allclose(a.grid.data, b.grid.data, rtol=0, atol=(2e-6 if precision == "float32" else 2e-3) * 0.03)
+
+
+def test_stagger_flags_compiled_matches_numpy(monkeypatch):
+    rec_mod = sys.modules["o3d_fluidsurf.reconstruct"]
+    rng = np.random.default_rng(3)
+    labels = rng.choice(np.array([-1, 0, 1], np.int8), size=(7, 16, 16, 16), p=[0.45, 0.002, 0.548])
+    labels[2] = 1
+    fast = rec_mod._stagger_flags(labels, 0)
+    monkeypatch.setattr(rec_mod, "HAVE_NUMBA", False)
+    import o3d_fluidsurf._kernels as K
+
+    monkeypatch.setattr(K, "HAVE_NUMBA", False)
+    ref = rec_mod._stagger_flags(labels, 0)
+    np.testing.assert_array_equal(fast, ref)
+    assert fast[0].any() and not fast[2].any()
