@@ -22,6 +22,7 @@ from .features import KERNEL_RADIUS, cell_features, fine_features, particle_dens
 from .inference import prepare_model, resolve_device, resolve_precision, run_dense, torch_threads
 from .network import SHRINK, FluidSDFNet, dense_macs, head_rows, load_model
 from .params import ReconstructionParams
+from ._memory import small_pages as _small_pages
 from .particles import as_positions, check_voxel_size, grid_origin, suggest_voxel_size
 from .surface import FluidSurface
 
@@ -105,7 +106,7 @@ def reconstruct(
     # each op on one core, instead of every op split over all cores, which keeps the
     # cores busy between ops and does not stall when another process takes a core.
     workers = (threads or torch.get_num_threads()) if torch_device.type == "cpu" else 1
-    with torch_threads(threads), kernel_threads(threads):
+    with torch_threads(threads), kernel_threads(threads), _small_pages():
         net = prepare_model(load_model(model), precision, torch_device)
         rec = _Reconstruction(positions, dx, params, net, torch_device, precision, progress, t_start)
         if workers <= 1:

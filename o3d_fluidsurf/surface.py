@@ -178,9 +178,11 @@ class FluidSurface:
 
     def to_mesh(self, iso: float = 0.0, clean: bool = True) -> "o3d.geometry.TriangleMesh":
         """Marching cubes of the ``iso`` level over the band → welded, outward-facing mesh."""
+        from ._memory import small_pages
         from .mesh import extract_mesh
 
-        return extract_mesh(self, iso=iso, clean=clean)
+        with small_pages():  # see there: fresh huge pages cost more than they save here
+            return extract_mesh(self, iso=iso, clean=clean)
 
     def __repr__(self) -> str:
         return (

@@ -292,3 +292,22 @@ def test_stagger_flags_compiled_matches_numpy(monkeypatch):
     ref = rec_mod._stagger_flags(labels, 0)
     np.testing.assert_array_equal(fast, ref)
     assert fast[0].any() and not fast[2].any()
+
+
+def test_numpy_huge_pages_restored_after_reconstruct():
+    rec_mod = sys.modules["o3d_fluidsurf.reconstruct"]
+    setter = np.core.multiarray._set_madvise_hugepage
+    before = setter(True)
+    try:
+        seen = []
+        with rec_mod._small_pages():
+            seen.append(setter(False))  # off inside
+            with rec_mod._small_pages():  # nested (another thread's reconstruction)
+                pass
+            seen.append(setter(False))  # still off after the inner one ends
+        assert seen == [False, False]
+        assert setter(True) is True  # restored
+        fs.reconstruct(ball_particles(500, 0.3, seed=1), 0.05, threads=1)
+        assert setter(True) is True
+    finally:
+        setter(before)
