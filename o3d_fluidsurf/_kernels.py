@@ -572,8 +572,9 @@ def _window_min_py(cells, out_edge, threshold):  # pragma: no cover - compiled b
     """Whether ``min`` of every ``w³`` window (``w = edge − out_edge + 1``) of each box is ``≥ threshold``.
 
     The same as "no cell of the window is below the threshold": the below-threshold
-    cells are counted by running window sums along z, then y, then x (O(1) per cell
-    and axis, whatever ``w``). Returns (T, out_edge, …) bool.
+    cells are counted by running window sums along z (per row), then along y and x a
+    whole z-row or plane at a time, so that those vectorise (O(1) per cell and axis,
+    whatever ``w``). Returns (T, out_edge, …) bool.
     """
     nt, e = cells.shape[0], cells.shape[1]
     w = e - out_edge + 1
@@ -582,35 +583,49 @@ def _window_min_py(cells, out_edge, threshold):  # pragma: no cover - compiled b
     if cells.shape[2] != e or cells.shape[3] != e:
         raise ValueError("window_min needs cubic boxes")
     for t in numba.prange(nt):
-        cz = np.empty((e, e, o), np.int32)
+        cz = np.empty((e, e, o), np.int16)
         for x in range(e):
             for y in range(e):
+                row = cells[t, x, y]
                 acc = 0
                 for z in range(w):
-                    acc += 1 if cells[t, x, y, z] < threshold else 0
-                cz[x, y, 0] = acc
+                    acc += 1 if row[z] < threshold else 0
+                dst = cz[x, y]
+                dst[0] = acc
                 for z in range(1, o):
-                    acc += (1 if cells[t, x, y, z + w - 1] < threshold else 0) - (1 if cells[t, x, y, z - 1] < threshold else 0)
-                    cz[x, y, z] = acc
-        cy = np.empty((e, o, o), np.int32)
+                    acc += (1 if row[z + w - 1] < threshold else 0) - (1 if row[z - 1] < threshold else 0)
+                    dst[z] = acc
+        cy = np.zeros((e, o, o), np.int16)
         for x in range(e):
-            for z in range(o):
-                acc = 0
-                for y in range(w):
-                    acc += cz[x, y, z]
-                cy[x, 0, z] = acc
-                for y in range(1, o):
-                    acc += cz[x, y + w - 1, z] - cz[x, y - 1, z]
-                    cy[x, y, z] = acc
-        for y in range(o):
-            for z in range(o):
-                acc = 0
-                for x in range(w):
-                    acc += cy[x, y, z]
-                out[t, 0, y, z] = acc == 0
-                for x in range(1, o):
-                    acc += cy[x + w - 1, y, z] - cy[x - 1, y, z]
-                    out[t, x, y, z] = acc == 0
+            first = cy[x, 0]
+            for y in range(w):
+                src = cz[x, y]
+                for z in range(o):
+                    first[z] += src[z]
+            for y in range(1, o):
+                prev = cy[x, y - 1]
+                add = cz[x, y + w - 1]
+                sub = cz[x, y - 1]
+                dst = cy[x, y]
+                for z in range(o):
+                    dst[z] = prev[z] + add[z] - sub[z]
+        plane = np.zeros((o, o), np.int16)
+        for x in range(w):
+            src = cy[x]
+            for y in range(o):
+                for z in range(o):
+                    plane[y, z] += src[y, z]
+        for x in range(o):
+            if x > 0:
+                add = cy[x + w - 1]
+                sub = cy[x - 1]
+                for y in range(o):
+                    for z in range(o):
+                        plane[y, z] += add[y, z] - sub[y, z]
+            dst = out[t, x]
+            for y in range(o):
+                for z in range(o):
+                    dst[y, z] = plane[y, z] == 0
     return out
 
 
