@@ -119,8 +119,12 @@ def run_dense(
         cell; with ``mask``, ``(mask.sum(),)`` float32 in ``np.nonzero(mask)`` order.
     """
     precision = resolve_precision(precision, device)
-    x = torch.from_numpy(np.ascontiguousarray(cells, dtype=np.float32)).to(device).unsqueeze(1)
     dtype = torch.bfloat16 if precision == "bfloat16" else torch.float32
+    if dtype == torch.bfloat16 and cells.dtype == np.float32 and min(cells.strides, default=1) > 0:
+        # a view into larger boxes converts to bfloat16 in one pass, without a float32 copy
+        x = torch.from_numpy(cells).to(device).unsqueeze(1)
+    else:
+        x = torch.from_numpy(np.ascontiguousarray(cells, dtype=np.float32)).to(device).unsqueeze(1)
     if model.conv0.weight.dtype != dtype:
         model = prepare_model(model, precision, device)
     if dtype == torch.bfloat16:
