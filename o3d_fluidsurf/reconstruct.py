@@ -189,6 +189,7 @@ class _Reconstruction:
         self.compiled_jobs = HAVE_NUMBA
         self.computed = 0  # nodes the network evaluated (whole tiles), ≥ nodes inferred
         self.flops = 0  # multiply-adds × 2 of those evaluations (network_flops in the stats)
+        self._macs_cache: dict[tuple[int, int, int], tuple[int, int]] = {}
         self.t_last = t_start
         self.bar = None
         if progress:
@@ -416,10 +417,19 @@ class _Reconstruction:
         ``crop + 7`` cells, the head on ``head_nodes`` nodes (padded, as it runs)."""
         if not regions:
             return 0
-        box = tuple(int(e) + SHRINK for e in crop)
-        trunk = dense_macs(self.net.channels, self.net.hidden, box, head_nodes=0)
-        head = dense_macs(self.net.channels, self.net.hidden, box, head_nodes=head_rows(head_nodes))
-        return 2 * (regions * sum(trunk.values()) + head["linear0"] + head["linear1"] + head["linear2"])
+        trunk, per_row = self._macs(tuple(int(e) for e in crop))
+        return 2 * (regions * trunk + head_rows(head_nodes) * per_row)
+
+    def _macs(self, crop: tuple[int, int, int]) -> tuple[int, int]:
+        """Multiply-adds of the trunk on one box of ``crop + 7`` cells, and of the head per row
+        (kept per crop shape: a reconstruction has a few)."""
+        got = self._macs_cache.get(crop)
+        if got is None:
+            box = tuple(e + SHRINK for e in crop)
+            trunk = dense_macs(self.net.channels, self.net.hidden, box, head_nodes=0)
+            head = dense_macs(self.net.channels, self.net.hidden, box, head_nodes=1)
+            got = self._macs_cache[crop] = (sum(trunk.values()), head["linear0"] + head["linear1"] + head["linear2"])
+        return got
 
     def _network(
         self, big: np.ndarray, k: int, edge: int, want: np.ndarray, lo: np.ndarray, crop: tuple[int, int, int]
