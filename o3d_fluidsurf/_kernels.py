@@ -288,13 +288,19 @@ def _gather_strided_py(keys, data, fill, lows, size, stride):  # pragma: no cove
                     z1 = min(size, -((lz - 16 * bz - 16) // stride))
                     key = (((bx + _OFFSET) << (2 * _BITS)) | ((by + _OFFSET) << _BITS)) | (bz + _OFFSET)
                     pos = np.searchsorted(keys, key)
-                    hit = pos < nk and keys[pos] == key
-                    for x in range(x0, x1):
-                        gx = lx + stride * x - 16 * bx
-                        for y in range(y0, y1):
-                            gy = ly + stride * y - 16 * by
-                            for z in range(z0, z1):
-                                out[t, x, y, z] = data[pos, gx, gy, lz + stride * z - 16 * bz] if hit else fill
+                    if pos < nk and keys[pos] == key:
+                        gz0 = lz - 16 * bz
+                        for x in range(x0, x1):
+                            gx = lx + stride * x - 16 * bx
+                            for y in range(y0, y1):
+                                gy = ly + stride * y - 16 * by
+                                for z in range(z0, z1):
+                                    out[t, x, y, z] = data[pos, gx, gy, gz0 + stride * z]
+                    else:
+                        for x in range(x0, x1):
+                            for y in range(y0, y1):
+                                for z in range(z0, z1):
+                                    out[t, x, y, z] = fill
     return out
 
 
