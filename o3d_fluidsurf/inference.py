@@ -60,6 +60,9 @@ def prepare_model(model: FluidSDFNet, precision: Precision, device: torch.device
     bfloat16 gets a converted copy in channels-last layout (oneDNN's fast path for
     small 3-D convolutions; ~1.5–2× over bfloat16 in the default layout, measured
     with ``pipelines/benchmark.py --network``); the caller's model is left unchanged.
+    On the CPU with numba, the copy also carries a :class:`~o3d_fluidsurf.network.CompiledHead`
+    (``model.compiled_head``), which :meth:`~o3d_fluidsurf.network.FluidSDFNet.dense_values`
+    then uses with its compiled pooling.
     """
     if precision == "bfloat16":
         model = copy.deepcopy(model).to(device=device)
