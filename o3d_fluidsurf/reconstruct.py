@@ -232,8 +232,8 @@ class _Reconstruction:
             t_ = len(tiles)
             if p.doubling:
                 infer_any = _stagger_flags(labels2, pruning.INFER)
-            else:
-                infer_any = (labels2 == pruning.INFER).reshape(t_, 1, 1, 1, -1).any(axis=-1)
+            else:  # only the coarse nodes (even fine nodes) are inferred
+                infer_any = (labels2[:, ::2, ::2, ::2] == pruning.INFER).reshape(t_, 1, 1, 1, -1).any(axis=-1)
             active = infer_any.reshape(t_, -1).any(axis=1)
             keys = self._feature_blocks(tiles[active])
             self._check_budget(
