@@ -413,7 +413,8 @@ def _tile_labels_py(keys, data, lows, size, edge, threshold, margin):  # pragma:
     eroded by ``margin`` (Chebyshev); the result is cropped by ``margin``.
 
     The running sums along x and y (and the erosion's along x and y) advance whole
-    z-rows at a time, so that they vectorise; counts fit int16 (at most 16³).
+    z-rows at a time, so that they vectorise; the window counts fit int16 (at most 16³),
+    the erosion's are int32 (up to 2·margin + 1 for any margin).
 
     Returns (T, edge − 2·margin, …) int8.
     """
@@ -511,7 +512,7 @@ def _tile_labels_py(keys, data, lows, size, edge, threshold, margin):  # pragma:
                     for d in range(span):
                         n += 1 if row[z + d] == -1 else 0
                     o[z] = 1 if n == span else 0
-        iy = np.zeros((edge, e2, e2), np.int8)
+        iy = np.zeros((edge, e2, e2), np.int32)  # counts up to span = 2m + 1
         for x in range(edge):
             for y in range(e2):
                 o = iy[x, y]
@@ -520,7 +521,7 @@ def _tile_labels_py(keys, data, lows, size, edge, threshold, margin):  # pragma:
                     for z in range(e2):
                         o[z] += src[z]
         for x in range(e2):
-            acc = np.zeros((e2, e2), np.int8)
+            acc = np.zeros((e2, e2), np.int32)
             for d in range(span):
                 src = iy[x + d]
                 for y in range(e2):
@@ -578,9 +579,9 @@ def _window_min_py(cells, out_edge, threshold):  # pragma: no cover - compiled b
     """Whether ``min`` of every ``w³`` window (``w = edge − out_edge + 1``) of each box is ``≥ threshold``.
 
     The same as "no cell of the window is below the threshold": the below-threshold
-    cells are counted by running window sums along z (per row), then along y and x a
-    whole z-row or plane at a time, so that those vectorise (O(1) per cell and axis,
-    whatever ``w``). Returns (T, out_edge, …) bool.
+    cells are counted by running window sums along z (per row, int16: at most w), then
+    along y and x a whole z-row or plane at a time (int32: up to w³), so that those
+    vectorise (O(1) per cell and axis, whatever ``w``). Returns (T, out_edge, …) bool.
     """
     nt, e = cells.shape[0], cells.shape[1]
     w = e - out_edge + 1
@@ -601,7 +602,7 @@ def _window_min_py(cells, out_edge, threshold):  # pragma: no cover - compiled b
                 for z in range(1, o):
                     acc += (1 if row[z + w - 1] < threshold else 0) - (1 if row[z - 1] < threshold else 0)
                     dst[z] = acc
-        cy = np.zeros((e, o, o), np.int16)
+        cy = np.zeros((e, o, o), np.int32)  # counts up to w², then w³: int32 for wide margins
         for x in range(e):
             first = cy[x, 0]
             for y in range(w):
@@ -615,7 +616,7 @@ def _window_min_py(cells, out_edge, threshold):  # pragma: no cover - compiled b
                 dst = cy[x, y]
                 for z in range(o):
                     dst[z] = prev[z] + add[z] - sub[z]
-        plane = np.zeros((o, o), np.int16)
+        plane = np.zeros((o, o), np.int32)
         for x in range(w):
             src = cy[x]
             for y in range(o):

@@ -6,7 +6,10 @@ import contextlib
 import threading
 from collections.abc import Iterator
 
-import numpy as np
+try:  # numpy ≥ 2 (1.26 has it too); numpy.core is its deprecated alias there
+    from numpy._core import multiarray as _multiarray
+except ImportError:  # pragma: no cover - older numpy
+    from numpy.core import multiarray as _multiarray
 
 __all__ = ["small_pages"]
 
@@ -25,7 +28,7 @@ def small_pages() -> Iterator[None]:
     7.68 s against 8.27 s for reconstruct + mesh); the network's own memory is
     torch's and is unaffected.
     """
-    setter = getattr(np.core.multiarray, "_set_madvise_hugepage", None)
+    setter = getattr(_multiarray, "_set_madvise_hugepage", None)
     if setter is None:  # pragma: no cover - other numpy builds
         yield
         return

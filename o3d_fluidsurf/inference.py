@@ -64,6 +64,7 @@ def prepare_model(model: FluidSDFNet, precision: Precision, device: torch.device
     (``model.compiled_head``), which :meth:`~o3d_fluidsurf.network.FluidSDFNet.dense_values`
     then uses with its compiled pooling.
     """
+    device = torch.device(device)
     if precision == "bfloat16":
         model = copy.deepcopy(model).to(device=device)
         # the convolutions and linear0 (~90 % of the products) in bfloat16; the rest of
@@ -123,7 +124,7 @@ def run_dense(
     """
     precision = resolve_precision(precision, device)
     dtype = torch.bfloat16 if precision == "bfloat16" else torch.float32
-    if dtype == torch.bfloat16 and cells.dtype == np.float32 and min(cells.strides, default=1) > 0:
+    if dtype == torch.bfloat16 and cells.dtype == np.float32 and cells.flags.writeable and min(cells.strides, default=1) > 0:
         # a view into larger boxes converts to bfloat16 in one pass, without a float32 copy
         x = torch.from_numpy(cells).to(device).unsqueeze(1)
     else:

@@ -63,14 +63,14 @@ def _block_index(bcoords: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
 
     What ``np.unique(pack_keys(bcoords), return_inverse=True)`` gives (the reference
     in the tests), without its sort where the blocks' bounding box is small enough for
-    a dense table (at most 8 N + 2²⁰ blocks, as for the density cells): keys sort like
-    the box's linear index, z fastest.
+    a dense table (at most 2 N + 2²⁰ blocks: near 8 N the table was 2.6× slower than
+    the sort, measured): keys sort like the box's linear index, z fastest.
     """
     n = bcoords.shape[0]
     lo = column_min(bcoords)
     dims = column_max(bcoords) + 1 - lo
     total = int(np.prod(dims.astype(np.float64)))
-    if total > 8 * n + (1 << 20):
+    if total > 2 * n + (1 << 20):
         keys, inverse = np.unique(pack_keys(bcoords), return_inverse=True)
         return keys, inverse.reshape(-1)
     rel = bcoords - lo

@@ -187,7 +187,7 @@ class _Reconstruction:
         self.pool: ThreadPoolExecutor | None = None  # runs the network's batches, when set
         # the per-job label gather and store compiled (numba) or in numpy (the reference)
         self.compiled_jobs = HAVE_NUMBA
-        self.computed = 0  # nodes the network evaluated (whole tiles), ≥ nodes inferred
+        self.computed = 0  # nodes the network evaluated (whole boxes or half tiles), ≥ nodes inferred
         self.flops = 0  # multiply-adds × 2 of those evaluations (network_flops in the stats)
         self._macs_cache: dict[tuple[int, int, int], tuple[int, int]] = {}
         self.t_last = t_start
@@ -337,7 +337,8 @@ class _Reconstruction:
 
         ``feats`` is the fine grid of :func:`fine_features` (doubling) or the coarse
         grid of :func:`cell_features`; ``need`` (T,) bool, the tiles with a node of this
-        stagger to infer (by the occupancy labels).
+        stagger labelled to infer by pruning's occupancy rule (the feature rule, applied
+        in the jobs, may prune more).
         """
         p = self.params
         tile = p.tile_nodes

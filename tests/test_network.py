@@ -221,3 +221,18 @@ def test_bad_widths_rejected():
         FluidSDFNet((4, 8, 8), (4, 4))
     with pytest.raises(ModelError):
         load_model(3.5)
+
+
+def test_run_dense_takes_a_device_name_and_read_only_views():
+    import warnings
+
+    net = FluidSDFNet().eval()
+    big = np.random.default_rng(8).uniform(0, 1, (2, 17, 17, 17)).astype(np.float32)
+    big.flags.writeable = False
+    view = big[:, 1:16, 1:16, 1:16]
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        out = run_dense(net, view, device="cpu", precision="bfloat16")
+    ref = run_dense(net, np.ascontiguousarray(view), device=torch.device("cpu"), precision="bfloat16")
+    assert out.shape == (2, 8, 8, 8)
+    np.testing.assert_array_equal(out, ref)

@@ -222,3 +222,20 @@ def test_occupancy_block_index_matches_unique(spread):
     np.testing.assert_array_equal(inverse, want_inverse.reshape(-1))
     occ = pruning.occupancy_grid(coords * 3 + 1)
     assert np.all(np.diff(occ.keys) > 0) and int(occ.data.sum()) == len(np.unique(coords * 3 + 1, axis=0))
+
+
+def test_wide_margins_do_not_overflow_the_counts():
+    # erosion counts reach 2·margin + 1 and feature-rule counts w³: wide margins must not wrap
+    g = np.arange(168)
+    X, Y, Z = np.meshgrid(g, g, g, indexing="ij")
+    occ = pruning.occupancy_grid(np.stack([X.ravel(), Y.ravel(), Z.ravel()], -1))
+    tiles = np.array([[5, 5, 5], [4, 5, 5]])
+    for margin in (63, 64):
+        a = pruning.label_tiles(occ, tiles, 16, 2000 / 4096, margin, compiled=True)
+        b = pruning.label_tiles(occ, tiles, 16, 2000 / 4096, margin, compiled=False)
+        np.testing.assert_array_equal(a, b)
+        assert (a == pruning.INSIDE).any()
+    cells = np.ones((1, 42, 42, 42), np.float32)
+    cells.reshape(-1)[:65536] = 0.0  # exactly 2¹⁶ cells below the threshold in the one window
+    for compiled in (True, False):
+        assert not pruning.feature_inside(cells, 1, 0.6, compiled=compiled).any()
