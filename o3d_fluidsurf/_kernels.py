@@ -403,6 +403,58 @@ def kernel_threads(threads: int | None) -> Iterator[None]:
         numba.set_num_threads(before)
 
 
+def _window_sums_py(box, w, o):  # pragma: no cover - compiled below
+    """Sums of every ``w³`` window of ``box`` (E, E, E) int16 with ``E = o + w − 1`` → (o, o, o) int32.
+
+    Running sums along z per row (int16: at most ``w·max``), then along y and x a whole
+    z-row or plane at a time, so that those vectorise (int32, any ``w``); O(1) per
+    cell and axis, whatever ``w``.
+    """
+    e = box.shape[0]
+    sz = np.empty((e, e, o), np.int16)
+    for x in range(e):
+        for y in range(e):
+            row = box[x, y]
+            acc = 0
+            for z in range(w):
+                acc += row[z]
+            dst = sz[x, y]
+            dst[0] = acc
+            for z in range(1, o):
+                acc += row[z + w - 1] - row[z - 1]
+                dst[z] = acc
+    sy = np.zeros((e, o, o), np.int32)
+    for x in range(e):
+        first = sy[x, 0]
+        for y in range(w):
+            src = sz[x, y]
+            for z in range(o):
+                first[z] += src[z]
+        for y in range(1, o):
+            prev = sy[x, y - 1]
+            add = sz[x, y + w - 1]
+            sub = sz[x, y - 1]
+            dst = sy[x, y]
+            for z in range(o):
+                dst[z] = prev[z] + add[z] - sub[z]
+    out = np.zeros((o, o, o), np.int32)
+    first = out[0]
+    for x in range(w):
+        src = sy[x]
+        for y in range(o):
+            for z in range(o):
+                first[y, z] += src[y, z]
+    for x in range(1, o):
+        prev = out[x - 1]
+        add = sy[x + w - 1]
+        sub = sy[x - 1]
+        dst = out[x]
+        for y in range(o):
+            for z in range(o):
+                dst[y, z] = prev[y, z] + add[y, z] - sub[y, z]
+    return out
+
+
 def _tile_labels_py(keys, data, lows, size, edge, threshold, margin):  # pragma: no cover - compiled below
     """Prune labels of whole tiles in one pass (see :func:`o3d_fluidsurf.pruning.label_tiles`).
 
@@ -412,9 +464,8 @@ def _tile_labels_py(keys, data, lows, size, edge, threshold, margin):  # pragma:
     classified (> threshold inside, 0 outside, else infer) and the inside region is
     eroded by ``margin`` (Chebyshev); the result is cropped by ``margin``.
 
-    The running sums along x and y (and the erosion's along x and y) advance whole
-    z-rows at a time, so that they vectorise; the window counts fit int16 (at most 16³),
-    the erosion's are int32 (up to 2·margin + 1 for any margin).
+    The window counts come from :func:`_window_sums_py`; the erosion's running counts
+    along y and x likewise advance whole z-rows at a time (int32: up to 2·margin + 1).
 
     Returns (T, edge − 2·margin, …) int8.
     """
@@ -448,53 +499,15 @@ def _tile_labels_py(keys, data, lows, size, edge, threshold, margin):  # pragma:
                                 continue
                             for z in range(z0, z1):
                                 box[x, y, z] = data[pos, i, j, z + lz - bz * 8]
-        # window sums along z (the contiguous axis: a running sum per row)
-        sz = np.empty((size, size, edge), np.int16)
-        for x in range(size):
-            for y in range(size):
-                row = box[x, y]
-                acc = 0
-                for z in range(w):
-                    acc += row[z]
-                o = sz[x, y]
-                o[0] = acc
-                for z in range(1, edge):
-                    acc += row[z + w - 1] - row[z - 1]
-                    o[z] = acc
-        # along y, then x: whole rows at a time
-        sy = np.zeros((size, edge, edge), np.int16)
-        for x in range(size):
-            first = sy[x, 0]
-            for y in range(w):
-                src = sz[x, y]
-                for z in range(edge):
-                    first[z] += src[z]
-            for y in range(1, edge):
-                prev = sy[x, y - 1]
-                add = sz[x, y + w - 1]
-                sub = sz[x, y - 1]
-                o = sy[x, y]
-                for z in range(edge):
-                    o[z] = prev[z] + add[z] - sub[z]
+        cnt = _window_sums(box, w, edge)
         lab = np.empty((edge, edge, edge), np.int8)
-        cnt = np.zeros((edge, edge), np.int16)
-        for x in range(w):
-            src = sy[x]
-            for y in range(edge):
-                for z in range(edge):
-                    cnt[y, z] += src[y, z]
         for x in range(edge):
-            if x > 0:
-                add = sy[x + w - 1]
-                sub = sy[x - 1]
-                for y in range(edge):
-                    for z in range(edge):
-                        cnt[y, z] += add[y, z] - sub[y, z]
-            lx_ = lab[x]
             for y in range(edge):
+                src = cnt[x, y]
+                dst = lab[x, y]
                 for z in range(edge):
-                    a = cnt[y, z]
-                    lx_[y, z] = -1 if a > threshold else (1 if a == 0 else 0)
+                    a = src[z]
+                    dst[z] = -1 if a > threshold else (1 if a == 0 else 0)
         if margin == 0:
             out[t] = lab
             continue
@@ -537,6 +550,7 @@ def _tile_labels_py(keys, data, lows, size, edge, threshold, margin):  # pragma:
 
 
 if HAVE_NUMBA:
+    _window_sums = numba.njit(inline="always")(_window_sums_py)
     tile_labels = _serialised(numba.njit(cache=True, nogil=True, parallel=True)(_tile_labels_py))
 else:  # pragma: no cover
     tile_labels = None
@@ -579,9 +593,8 @@ def _window_min_py(cells, out_edge, threshold):  # pragma: no cover - compiled b
     """Whether ``min`` of every ``w³`` window (``w = edge − out_edge + 1``) of each box is ``≥ threshold``.
 
     The same as "no cell of the window is below the threshold": the below-threshold
-    cells are counted by running window sums along z (per row, int16: at most w), then
-    along y and x a whole z-row or plane at a time (int32: up to w³), so that those
-    vectorise (O(1) per cell and axis, whatever ``w``). Returns (T, out_edge, …) bool.
+    cells are counted by :func:`_window_sums_py` (O(1) per cell and axis, whatever
+    ``w``). Returns (T, out_edge, …) bool.
     """
     nt, e = cells.shape[0], cells.shape[1]
     w = e - out_edge + 1
@@ -590,49 +603,20 @@ def _window_min_py(cells, out_edge, threshold):  # pragma: no cover - compiled b
     if cells.shape[2] != e or cells.shape[3] != e:
         raise ValueError("window_min needs cubic boxes")
     for t in numba.prange(nt):
-        cz = np.empty((e, e, o), np.int16)
+        below = np.empty((e, e, e), np.int16)
         for x in range(e):
             for y in range(e):
-                row = cells[t, x, y]
-                acc = 0
-                for z in range(w):
-                    acc += 1 if row[z] < threshold else 0
-                dst = cz[x, y]
-                dst[0] = acc
-                for z in range(1, o):
-                    acc += (1 if row[z + w - 1] < threshold else 0) - (1 if row[z - 1] < threshold else 0)
-                    dst[z] = acc
-        cy = np.zeros((e, o, o), np.int32)  # counts up to w², then w³: int32 for wide margins
-        for x in range(e):
-            first = cy[x, 0]
-            for y in range(w):
-                src = cz[x, y]
-                for z in range(o):
-                    first[z] += src[z]
-            for y in range(1, o):
-                prev = cy[x, y - 1]
-                add = cz[x, y + w - 1]
-                sub = cz[x, y - 1]
-                dst = cy[x, y]
-                for z in range(o):
-                    dst[z] = prev[z] + add[z] - sub[z]
-        plane = np.zeros((o, o), np.int32)
-        for x in range(w):
-            src = cy[x]
-            for y in range(o):
-                for z in range(o):
-                    plane[y, z] += src[y, z]
+                src = cells[t, x, y]
+                dst = below[x, y]
+                for z in range(e):
+                    dst[z] = 1 if src[z] < threshold else 0
+        cnt = _window_sums(below, w, o)
         for x in range(o):
-            if x > 0:
-                add = cy[x + w - 1]
-                sub = cy[x - 1]
-                for y in range(o):
-                    for z in range(o):
-                        plane[y, z] += add[y, z] - sub[y, z]
-            dst = out[t, x]
             for y in range(o):
+                src = cnt[x, y]
+                dst = out[t, x, y]
                 for z in range(o):
-                    dst[y, z] = plane[y, z] == 0
+                    dst[z] = src[z] == 0
     return out
 
 

@@ -11,7 +11,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-__all__ = ["BLOCK", "BlockGrid", "pack_keys", "unpack_keys", "column_min", "column_max"]
+__all__ = ["BLOCK", "BlockGrid", "pack_keys", "unpack_keys", "column_min", "column_max", "bounding_box", "linear_index"]
 
 #: Edge of one block in grid points (OpenVDB leaf nodes are 8³ too).
 BLOCK = 8
@@ -34,6 +34,20 @@ def column_max(a: np.ndarray) -> np.ndarray:
     """``a.max(axis=0)``, as :func:`column_min`."""
     a = np.asarray(a)
     return np.array([a[:, i].max() for i in range(a.shape[1])], dtype=a.dtype)
+
+
+def bounding_box(coords: np.ndarray, pad: int = 0) -> tuple[np.ndarray, np.ndarray, int]:
+    """Box of (N ≥ 1, 3) int64 ``coords`` widened by ``pad`` on each side → (lo, dims, cells in it)."""
+    lo = column_min(coords) - pad
+    dims = column_max(coords) + pad + 1 - lo
+    return lo.astype(np.int64), dims.astype(np.int64), int(np.prod(dims.astype(np.float64)))
+
+
+def linear_index(coords: np.ndarray, lo: np.ndarray, dims: np.ndarray) -> np.ndarray:
+    """Index of each (N, 3) coordinate in the box ``lo + [0, dims)``, z fastest: the order
+    of :func:`pack_keys`. (N,) int64."""
+    rel = coords - lo
+    return (rel[:, 0] * dims[1] + rel[:, 1]) * dims[2] + rel[:, 2]
 
 
 def pack_keys(coords: np.ndarray) -> np.ndarray:

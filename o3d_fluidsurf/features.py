@@ -12,7 +12,7 @@ import math
 import numpy as np
 
 from ._types import NeighborMethod
-from .blocks import KEY_LIMIT, BlockGrid, column_max, column_min, pack_keys, unpack_keys
+from .blocks import KEY_LIMIT, BlockGrid, bounding_box, linear_index, pack_keys, unpack_keys
 from .errors import InputError, MemoryBudgetError
 from .neighbors import radius_pairs
 
@@ -145,16 +145,12 @@ def _cell_table(sorted_cells: np.ndarray, pad: int) -> tuple[np.ndarray, np.ndar
     empty = (np.zeros(0, np.int64), np.zeros(3, np.int64), np.zeros(3, np.int64))
     if n == 0:
         return empty
-    lo = column_min(sorted_cells) - pad
-    dims = column_max(sorted_cells) + pad + 1 - lo
-    total = int(np.prod(dims.astype(np.float64)))
+    lo, dims, total = bounding_box(sorted_cells, pad)
     if total > 8 * n + (1 << 20):
         return empty
-    rel = sorted_cells - lo
-    linear = (rel[:, 0] * dims[1] + rel[:, 1]) * dims[2] + rel[:, 2]
     table = np.zeros(total + 1, np.int32 if n < 2**31 - 1 else np.int64)
-    np.cumsum(np.bincount(linear, minlength=total), out=table[1:])
-    return table, lo.astype(np.int64), dims.astype(np.int64)
+    np.cumsum(np.bincount(linear_index(sorted_cells, lo, dims), minlength=total), out=table[1:])
+    return table, lo, dims
 
 
 def cell_features(

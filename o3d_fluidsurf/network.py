@@ -121,7 +121,7 @@ class FluidSDFNet(nn.Module):
         x = _relu_(F.conv3d(x, self.conv2.weight, self.conv2.bias, dilation=2))
         x = F.conv3d(x, self.conv3.weight, self.conv3.bias, dilation=2)
         if compiled:
-            return head(x, mask)  # its row gather applies conv3's ReLU
+            return head(x, mask)  # it applies conv3's ReLU
         x = _relu_(x).movedim(1, -1)  # (B, n, n, n, C): channels last for the per-node head
         rows = None
         if mask is not None:
@@ -161,9 +161,7 @@ def _relu_max_pool_compiled(x: torch.Tensor) -> torch.Tensor:
     from . import _kernels
 
     as_int = _INT_VIEW[x.dtype]
-    cl = x.permute(0, 2, 3, 4, 1)
-    if not cl.is_contiguous():
-        cl = cl.contiguous()
+    cl = x.permute(0, 2, 3, 4, 1).contiguous()  # no copy when x is channels-last
     b, X, Y, Z, c = cl.shape
     out = torch.empty((b, X - 1, Y - 1, Z - 1, c), dtype=as_int)
     _kernels.relu_max_pool(cl.view(as_int).numpy(), out.numpy())

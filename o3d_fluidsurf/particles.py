@@ -7,6 +7,7 @@ from typing import Any
 
 import numpy as np
 
+from .blocks import column_min
 from .errors import InputError, InputTypeError
 
 __all__ = ["as_positions", "check_voxel_size", "suggest_voxel_size", "grid_origin"]
@@ -86,8 +87,6 @@ def grid_origin(positions: np.ndarray, voxel_size: float) -> np.ndarray:
     -------
     origin_cells : (3,) int64, the origin in units of ``voxel_size``.
     """
-    from .blocks import column_min
-
     return np.floor(column_min(positions) / voxel_size).astype(np.int64)
 
 

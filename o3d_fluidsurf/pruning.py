@@ -11,7 +11,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from .blocks import BLOCK, BlockGrid, column_max, column_min, pack_keys, unpack_keys
+from .blocks import BLOCK, BlockGrid, bounding_box, linear_index, pack_keys, unpack_keys
 
 __all__ = [
     "WINDOW_FINE",
@@ -67,14 +67,11 @@ def _block_index(bcoords: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     the sort, measured): keys sort like the box's linear index, z fastest.
     """
     n = bcoords.shape[0]
-    lo = column_min(bcoords)
-    dims = column_max(bcoords) + 1 - lo
-    total = int(np.prod(dims.astype(np.float64)))
+    lo, dims, total = bounding_box(bcoords)
     if total > 2 * n + (1 << 20):
         keys, inverse = np.unique(pack_keys(bcoords), return_inverse=True)
         return keys, inverse.reshape(-1)
-    rel = bcoords - lo
-    linear = (rel[:, 0] * dims[1] + rel[:, 1]) * dims[2] + rel[:, 2]
+    linear = linear_index(bcoords, lo, dims)
     present = np.zeros(total, np.bool_)
     present[linear] = True
     cells = np.flatnonzero(present)
