@@ -779,6 +779,28 @@ def _relu_max_pool_py(a, out):  # pragma: no cover - compiled below
     return out
 
 
+def _relu_rows_py(src, mask, out):  # pragma: no cover - compiled below
+    """Pack the rows of ``src`` (M, C) that ``mask`` (M,) bool selects, ReLU'd, into ``out``
+    (P, C) in order; ``out``'s rows past their count are zeroed. Integer views (as in
+    :func:`_relu_max_pool_py`). An empty ``mask`` (shape (0,)) selects every row. → count."""
+    m, c = src.shape
+    every = mask.shape[0] == 0
+    r = 0
+    for i in range(m):
+        if every or mask[i]:
+            s = src[i]
+            d = out[r]
+            for k in range(c):
+                v = s[k]
+                d[k] = v if v > 0 else 0
+            r += 1
+    for i in range(r, out.shape[0]):
+        d = out[i]
+        for k in range(c):
+            d[k] = 0
+    return r
+
+
 def _bias_tanh_bf16_py(h, bias, out):  # pragma: no cover - compiled below
     """``out = bf16(tanh(h + bias))``: h, out (n, C) int16 views of bfloat16, bias (C,) float32."""
     n, C = h.shape
@@ -811,13 +833,14 @@ if HAVE_NUMBA:
     _f32_to_bf16 = numba.njit(inline="always")(_f32_to_bf16_py)
     tanh32_array = numba.njit(cache=True, error_model="numpy", fastmath={"contract"})(_tanh32_array_py)
     relu_max_pool = numba.njit(cache=True, nogil=True, error_model="numpy")(_relu_max_pool_py)
+    relu_rows = numba.njit(cache=True, nogil=True, error_model="numpy")(_relu_rows_py)
     bias_tanh_bf16 = numba.njit(cache=True, nogil=True, error_model="numpy", fastmath={"contract"})(_bias_tanh_bf16_py)
     # reassociation lets the dot product vectorise (its order is fixed by the build)
     bias_tanh_dot_bf16 = numba.njit(cache=True, nogil=True, error_model="numpy", fastmath={"reassoc", "contract"})(
         _bias_tanh_dot_bf16_py
     )
 else:  # pragma: no cover
-    tanh32_array = relu_max_pool = bias_tanh_bf16 = bias_tanh_dot_bf16 = None
+    tanh32_array = relu_max_pool = relu_rows = bias_tanh_bf16 = bias_tanh_dot_bf16 = None
 
 
 def _stagger_flags_py(labels, value):  # pragma: no cover - compiled below

@@ -173,8 +173,10 @@ class CompiledHead:
 
     torch runs the head as seven passes over the nodes (the masked row gather, linear0,
     the conversion to float32, tanh, linear1, tanh, linear2), and the small float32
-    products are slow on the CPU. Here: the rows of the nodes asked for are gathered
-    by index (a boolean mask costs ~4× more); linear0 and linear1 are plain bfloat16
+    products are slow on the CPU. Here: conv3's ReLU and the gather of the rows of the
+    nodes asked for are one compiled pass (it was three: torch's ReLU, an index list
+    and index_select; the head now takes ~0.8× the time on 100 jobs captured at 1 M
+    particles); linear0 and linear1 are plain bfloat16
     products (AMX); their bias and tanh (a rational approximation, |error| < 4·10⁻⁷)
     are one compiled pass each, the second one ending in linear2's dot product in
     float32.
@@ -199,20 +201,22 @@ class CompiledHead:
 
         b, c3 = x.shape[0], x.shape[1]
         nodes = x.shape[2:]
-        _relu_(x)
         flat = x.permute(0, 2, 3, 4, 1).reshape(-1, c3)  # a view when x is channels-last
-        n = flat.shape[0] if mask is None else int(mask.sum())
-        padded = head_rows(n)  # one matmul shape per 1024 rows (see dense_values)
-        rows = torch.zeros(padded, dtype=torch.int64)  # padding rows repeat row 0, dropped below
         if mask is None:
-            rows[:n] = torch.arange(n)
+            pick = np.zeros(0, np.bool_)
+            n = flat.shape[0]
         else:
-            rows[:n] = torch.from_numpy(np.flatnonzero(mask.reshape(-1).cpu().numpy()))
-        h = torch.mm(flat.index_select(0, rows), self.w0t)
+            pick = np.ascontiguousarray(mask.reshape(-1).cpu().numpy())
+            n = int(np.count_nonzero(pick))
+        # conv3's ReLU and the selection of the rows in one pass, into rows rounded up
+        # to one matmul shape per 1024 (see dense_values); the padding rows are zero
+        g = torch.empty((head_rows(n), c3), dtype=torch.bfloat16)
+        _kernels.relu_rows(flat.view(torch.int16).numpy(), pick, g.view(torch.int16).numpy())
+        h = torch.mm(g, self.w0t)
         t = torch.empty_like(h)
         _kernels.bias_tanh_bf16(h.view(torch.int16).numpy(), self.b0, t.view(torch.int16).numpy())
         h1 = torch.mm(t, self.w1t)
-        out = np.empty(padded, np.float32)
+        out = np.empty(g.shape[0], np.float32)
         _kernels.bias_tanh_dot_bf16(h1.view(torch.int16).numpy(), self.b1, self.w2, self.b2, out)
         phi = torch.from_numpy(out[:n])
         return phi if mask is not None else phi.reshape((b,) + tuple(nodes))

@@ -132,6 +132,25 @@ def test_compiled_tanh_and_conversions():
     np.testing.assert_allclose(y, ref, atol=1e-5)
 
 
+def test_relu_rows_packs_the_selected_rows():
+    from o3d_fluidsurf import _kernels
+
+    g = torch.Generator().manual_seed(8)
+    x = torch.randn(37, 64, generator=g).to(torch.bfloat16)
+    x[3] = -0.0
+    mask = torch.rand(37, generator=g) < 0.5
+    n = int(mask.sum())
+    out = torch.full((n + 5, 64), 7.0, dtype=torch.bfloat16)  # padding rows must come back zero
+    got = _kernels.relu_rows(x.view(torch.int16).numpy(), mask.numpy(), out.view(torch.int16).numpy())
+    assert got == n
+    assert torch.equal(out[:n], torch.relu(x[mask]))
+    assert torch.equal(out[n:], torch.zeros(5, 64, dtype=torch.bfloat16))
+    # an empty mask takes every row
+    every = torch.empty((40, 64), dtype=torch.bfloat16)
+    assert _kernels.relu_rows(x.view(torch.int16).numpy(), np.zeros(0, np.bool_), every.view(torch.int16).numpy()) == 37
+    assert torch.equal(every[:37], torch.relu(x)) and not every[37:].view(torch.int16).any()
+
+
 def test_pooling_on_integer_view_is_exact():
     from o3d_fluidsurf.network import _max_pool_2_stride_1, _relu_max_pool_2_stride_1
 
