@@ -206,10 +206,11 @@ def _splat_fine_py(g, w, pkeys, pstarts, bkeys, radius):  # pragma: no cover - c
     blocks around it is tried, in a fixed order, and summed into a local block, so
     blocks run in parallel and the sums do not depend on the thread count.
 
-    Returns (len(bkeys), 16, 16, 16) float32 of ``Σ_p w_p · max(radius² − |G − g_p|², 0)³``.
+    Returns (2, 2, 2, len(bkeys), 8, 8, 8) float32 of ``Σ_p w_p · max(radius² − |G − g_p|², 0)³``
+    at ``G = 16 b + 2 (i, j, k) + (a, b', c)`` in ``[a, b', c, block, i, j, k]``.
     """
     nb = bkeys.shape[0]
-    out = np.empty((nb, 16, 16, 16), np.float32)
+    out = np.empty((2, 2, 2, nb, 8, 8, 8), np.float32)
     R2 = radius * radius
     npk = pkeys.shape[0]
     mask = (1 << _BITS) - 1
@@ -261,10 +262,12 @@ def _splat_fine_py(g, w, pkeys, pstarts, bkeys, radius):  # pragma: no cover - c
                                     d = base - e * e
                                     d = d if d > 0.0 else 0.0
                                     row[k] += wq * (d * d * d)
+        # stagger-major: each stagger's 8³ block contiguous, so that gathering one
+        # stagger reads only its own values (not every other one of each cache line)
         for i in range(16):
             for j in range(16):
                 for k in range(16):
-                    out[bi, i, j, k] = acc[i, j, k]
+                    out[i & 1, j & 1, k & 1, bi, i >> 1, j >> 1, k >> 1] = acc[i, j, k]
     return out
 
 

@@ -8,6 +8,7 @@ kernel's ``1/Δx³`` normalisation cancels and the features do not depend on the
 from __future__ import annotations
 
 import math
+from dataclasses import dataclass
 
 import numpy as np
 
@@ -23,6 +24,8 @@ __all__ = [
     "cell_features",
     "cell_features_reference",
     "fine_features",
+    "stagger_features",
+    "StaggeredFeatures",
     "FINE_BLOCK",
 ]
 
@@ -243,32 +246,68 @@ def _cell_features_compiled(u: np.ndarray, inv_rho: np.ndarray, blocks: np.ndarr
     return BlockGrid(keys, data.astype(np.float32), 0.0)
 
 
-def fine_features(
-    u: np.ndarray, inv_rho: np.ndarray, *, blocks: np.ndarray | None = None, compiled: bool | None = None
-) -> BlockGrid:
-    """The features of all eight staggers (SPEC §5) at once, interleaved on the fine lattice.
+@dataclass(frozen=True)
+class StaggeredFeatures:
+    """The cell features of all eight staggers (SPEC §5), block by block.
 
-    Fine point ``G`` (per axis) is cell ``c = (G − a) / 2`` of stagger ``a = G mod 2``;
-    its centre lies at ``(G + 1) / 2`` cell units, and its value is the one
-    :func:`cell_features` gives that cell for the particles shifted by ``−a/2``. So
-    ``grid.gather_boxes(2·lows + (a, b, c), size, stride=2)`` reads the cells
-    ``[lows, lows + size)`` of stagger ``(a, b, c)``. One pass over the particles
-    serves all eight staggers.
+    Attributes
+    ----------
+    keys : (K,) int64, sorted packed coordinates (:func:`~o3d_fluidsurf.blocks.pack_keys`)
+        of 8³ blocks of coarse cells.
+    data : (2, 2, 2, K, 8, 8, 8) float32, ``data[a, b, c, k]`` the features of block
+        ``keys[k]`` on stagger ``(a, b, c)``: each stagger's blocks are contiguous.
+    fill : float, the features of every cell outside the stored blocks (0).
+    """
+
+    keys: np.ndarray
+    data: np.ndarray
+    fill: float = 0.0
+
+    def __len__(self) -> int:
+        return int(self.keys.shape[0])
+
+    @property
+    def coords(self) -> np.ndarray:
+        """(K, 3) int64 block coordinates."""
+        return unpack_keys(self.keys)
+
+    def stagger(self, abc: tuple[int, int, int]) -> BlockGrid:
+        """The features of stagger ``abc`` ∈ {0, 1}³ as a grid of 8³ blocks (a view, no copy)."""
+        a, b, c = (int(v) for v in abc)
+        if not all(v in (0, 1) for v in (a, b, c)):
+            raise InputError(f"abc must be a stagger in {{0, 1}}³, got {abc!r}")
+        return BlockGrid(self.keys, self.data[a, b, c], self.fill)
+
+    def interleaved(self) -> BlockGrid:
+        """All staggers on the fine lattice: 16³ blocks where fine point ``G = 2c + a``
+        (per axis) holds cell ``c`` of stagger ``a`` (what :func:`fine_features` returns)."""
+        k = len(self)
+        fine = self.data.reshape(2, 2, 2, k, 8, 8, 8).transpose(3, 4, 0, 5, 1, 6, 2)
+        return BlockGrid(self.keys, np.ascontiguousarray(fine).reshape(k, FINE_BLOCK, FINE_BLOCK, FINE_BLOCK), self.fill)
+
+
+def stagger_features(
+    u: np.ndarray, inv_rho: np.ndarray, *, blocks: np.ndarray | None = None, compiled: bool | None = None
+) -> StaggeredFeatures:
+    """The features of all eight staggers (SPEC §5) in one pass over the particles.
+
+    Stagger ``(a, b, c)`` holds :func:`cell_features` of the particles shifted by
+    ``−(a, b, c)/2`` cells: its cell ``c`` is centred at ``c + ½ + (a, b, c)/2``.
 
     Parameters
     ----------
     u : (N, 3) float64, particle positions in cell units.
     inv_rho : (N,) float64, ``1 / ρ_p`` (0 for particles that need not be summed).
-    blocks : (K, 3) int64 or None, coordinates of 8³ coarse blocks; fine block ``b``
-        (16³ points) holds coarse block ``b`` of every stagger. None: every block
-        within reach of a particle.
-    compiled : bool or None, the numba kernel (None: when numba is installed); False
-        interleaves eight numpy :func:`cell_features` splats (the reference).
+    blocks : (K, 3) int64 or None, coordinates of the 8³ coarse blocks to compute (on
+        every stagger). None: every block within reach of a particle.
+    compiled : bool or None, the numba kernel (one splat on the fine lattice of all
+        staggers; None: when numba is installed); False runs eight numpy
+        :func:`cell_features` splats (the reference).
 
     Returns
     -------
-    features : BlockGrid of float32 16³ blocks, fill 0, with the blocks asked for
-        (all of them, zeros included) or, with ``blocks=None``, the non-zero ones.
+    StaggeredFeatures with the blocks asked for (all of them, zeros included) or, with
+    ``blocks=None``, the blocks non-zero on some stagger.
     """
     from . import _kernels
 
@@ -280,18 +319,17 @@ def fine_features(
     g = 2.0 * u[live] - 1.0  # the fine frame: point G at G + 1 half-cells
     if blocks is None:
         if g.shape[0] == 0:
-            return BlockGrid.empty(0.0, block=FINE_BLOCK)
+            return StaggeredFeatures(np.zeros(0, np.int64), np.zeros((2, 2, 2, 0, 8, 8, 8), np.float32))
         starts = unpack_keys(np.unique(pack_keys(np.floor_divide(np.floor(g).astype(np.int64), FINE_BLOCK))))
         around = np.array(list(np.ndindex(3, 3, 3)), np.int64) - 1
         keys = np.unique(pack_keys((starts[:, None, :] + around[None]).reshape(-1, 3)))
     else:
         keys = np.unique(pack_keys(np.asarray(blocks, np.int64).reshape(-1, 3)))
     if not compiled:
-        data = np.zeros((keys.shape[0], FINE_BLOCK, FINE_BLOCK, FINE_BLOCK), np.float32)
+        data = np.zeros((2, 2, 2, keys.shape[0], 8, 8, 8), np.float32)
         for abc in np.ndindex(2, 2, 2):
             shifted = cell_features(u - 0.5 * np.asarray(abc, np.float64), inv_rho, blocks=unpack_keys(keys), compiled=False)
-            a, b, c = abc
-            data[:, a::2, b::2, c::2] = shifted.data
+            data[abc] = shifted.data
     else:
         pkeys_all = pack_keys(np.floor_divide(np.floor(g).astype(np.int64), FINE_BLOCK))
         order = np.argsort(pkeys_all, kind="stable")
@@ -302,9 +340,33 @@ def fine_features(
         w = inv_rho[live][order] * (315.0 / (64.0 * math.pi * KERNEL_RADIUS**9) / 64.0)
         data = _kernels.splat_fine(np.ascontiguousarray(g[order]), np.ascontiguousarray(w), pk[pstarts[:-1]], pstarts, keys, radius)
     if blocks is None:
-        nonzero = data.reshape(len(keys), -1).any(axis=1)
-        return BlockGrid(keys[nonzero], data[nonzero], 0.0)
-    return BlockGrid(keys, data, 0.0)
+        nonzero = data.reshape(8, len(keys), -1).any(axis=(0, 2))
+        return StaggeredFeatures(keys[nonzero], np.ascontiguousarray(data[:, :, :, nonzero]))
+    return StaggeredFeatures(keys, data)
+
+
+def fine_features(
+    u: np.ndarray, inv_rho: np.ndarray, *, blocks: np.ndarray | None = None, compiled: bool | None = None
+) -> BlockGrid:
+    """The features of all eight staggers (SPEC §5) at once, interleaved on the fine lattice.
+
+    Fine point ``G`` (per axis) is cell ``c = (G − a) / 2`` of stagger ``a = G mod 2``;
+    its centre lies at ``(G + 1) / 2`` cell units, and its value is the one
+    :func:`cell_features` gives that cell for the particles shifted by ``−a/2``. So
+    ``grid.gather_boxes(2·lows + (a, b, c), size, stride=2)`` reads the cells
+    ``[lows, lows + size)`` of stagger ``(a, b, c)``. :func:`stagger_features` computes
+    the same values with each stagger's blocks apart (what the reconstruction reads).
+
+    Parameters
+    ----------
+    u, inv_rho, blocks, compiled : as in :func:`stagger_features`.
+
+    Returns
+    -------
+    features : BlockGrid of float32 16³ blocks, fill 0, with the blocks asked for
+        (all of them, zeros included) or, with ``blocks=None``, the non-zero ones.
+    """
+    return stagger_features(u, inv_rho, blocks=blocks, compiled=compiled).interleaved()
 
 
 def cell_features_reference(u: np.ndarray, inv_rho: np.ndarray, cells: np.ndarray) -> np.ndarray:

@@ -18,7 +18,7 @@ from ._kernels import HAVE_NUMBA, kernel_threads, set_thread_count, thread_count
 from ._types import Device
 from .blocks import BLOCK, KEY_LIMIT, BlockGrid, column_max, column_min, pack_keys, unpack_keys
 from .errors import InputTypeError, MemoryBudgetError
-from .features import KERNEL_RADIUS, cell_features, fine_features, particle_density
+from .features import KERNEL_RADIUS, cell_features, particle_density, stagger_features
 from .inference import prepare_model, resolve_device, resolve_precision, run_dense, torch_threads
 from .network import SHRINK, FluidSDFNet, dense_macs, head_rows, load_model
 from .params import ReconstructionParams
@@ -245,8 +245,8 @@ class _Reconstruction:
             inv_rho = np.divide(1.0, rho, out=np.zeros_like(rho), where=need)
             self._tick("neighbours")
             if p.doubling:
-                # the features of all eight staggers in one pass, on the fine lattice
-                feats = fine_features(u, inv_rho, blocks=unpack_keys(keys))
+                # the features of all eight staggers in one pass over the particles
+                feats = stagger_features(u, inv_rho, blocks=unpack_keys(keys))
             else:
                 feats = cell_features(u, inv_rho, blocks=unpack_keys(keys))
             self._tick("features", advance=False)
@@ -335,8 +335,8 @@ class _Reconstruction:
         """The network's jobs on one stagger, to run in any order: each writes its nodes
         into ``labels`` and ``values`` and returns (nodes inferred, nodes computed, FLOPs).
 
-        ``feats`` is the fine grid of :func:`fine_features` (doubling) or the coarse
-        grid of :func:`cell_features`; ``need`` (T,) bool, the tiles with a node of this
+        ``feats`` is the :class:`~o3d_fluidsurf.features.StaggeredFeatures` of
+        :func:`stagger_features` (doubling) or the grid of :func:`cell_features`; ``need`` (T,) bool, the tiles with a node of this
         stagger labelled to infer by pruning's occupancy rule (the feature rule, applied
         in the jobs, may prune more).
         """
@@ -348,8 +348,8 @@ class _Reconstruction:
         if todo.size == 0:
             return []
         k = self._feature_margin()
-        shift = np.asarray(abc, np.int64)
         lv, vv = labels[view], values[view]  # this stagger's nodes, tile by tile (views)
+        grid = feats.stagger(abc) if p.doubling else feats
         jobs = self._jobs(tiles, todo, lv)
         step = 2 if p.doubling else 1
 
@@ -365,10 +365,7 @@ class _Reconstruction:
             lows = org - 4 - k
             # on the network's worker threads the kernels run on the calling thread
             par = self.pool is None
-            if p.doubling:  # stagger (a, b, c) of the fine lattice: cell c at fine point 2c + (a, b, c)
-                big = feats.gather_boxes(2 * lows + shift, edge + SHRINK + 2 * k, stride=2, parallel=par)
-            else:
-                big = feats.gather_boxes(lows, edge + SHRINK + 2 * k, parallel=par)
+            big = grid.gather_boxes(lows, edge + SHRINK + 2 * k, parallel=par)
             deep = pruning.feature_inside(big, edge, p.prune_feature_min, parallel=par) if k else None
             if self.compiled_jobs:
                 # label gather and store compiled: no GIL held between the two workers

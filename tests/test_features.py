@@ -4,6 +4,8 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
+
+import o3d_fluidsurf as fs
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
@@ -12,6 +14,7 @@ from o3d_fluidsurf.features import (
     cell_features,
     cell_features_reference,
     fine_features,
+    stagger_features,
     particle_density,
     poly6,
 )
@@ -90,6 +93,37 @@ def test_compiled_splat_matches_numpy_splat():
     b = cell_features(u, inv_rho, compiled=False)
     np.testing.assert_array_equal(a.keys, b.keys)
     np.testing.assert_allclose(a.data, b.data, atol=1e-7)
+
+
+@pytest.mark.parametrize("restricted", [False, True])
+def test_stagger_features_hold_each_staggers_cell_features(restricted):
+    # the compiled splat's stagger-major blocks against eight numpy splats, and the
+    # interleaved fine grid against the same values
+    rng = np.random.default_rng(9)
+    u = rng.normal(scale=4.0, size=(1500, 3))
+    inv_rho = 1.0 / particle_density(u)
+    inv_rho[::5] = 0.0
+    blocks = np.array([[0, 0, 0], [-1, 0, 0], [0, -1, 1], [6, 6, 6]]) if restricted else None
+    sf = stagger_features(u, inv_rho, blocks=blocks)
+    ref = stagger_features(u, inv_rho, blocks=sf.coords, compiled=False)
+    assert sf.data.shape == (2, 2, 2, len(sf), 8, 8, 8) and sf.data.dtype == np.float32
+    np.testing.assert_array_equal(sf.keys, ref.keys)
+    np.testing.assert_allclose(sf.data, ref.data, atol=1e-7)
+    if restricted:
+        assert len(sf) == 4 and not sf.data[:, :, :, -1].any()
+    else:  # only blocks that are non-zero on some stagger
+        assert sf.data.reshape(8, len(sf), -1).any(axis=(0, 2)).all()
+    fine = fine_features(u, inv_rho, blocks=blocks)
+    np.testing.assert_array_equal(fine.data, sf.interleaved().data)
+    lows = rng.integers(-10, 6, (4, 3))
+    for abc in [(0, 0, 0), (0, 1, 1), (1, 1, 0)]:
+        got = sf.stagger(abc).gather_boxes(lows, 11)
+        np.testing.assert_array_equal(got, fine.gather_boxes(2 * lows + np.asarray(abc), 11, stride=2))
+        if not restricted:
+            want = cell_features(u - 0.5 * np.asarray(abc), inv_rho).gather_boxes(lows, 11)
+            np.testing.assert_allclose(got, want, atol=1e-7)
+    with pytest.raises(fs.InputError, match="abc"):
+        sf.stagger((2, 0, 0))
 
 
 @pytest.mark.parametrize("restricted", [False, True])
