@@ -48,7 +48,8 @@ class ReconstructionParams:
         Edge of one inference tile; the network's dense form runs on
         ``(tile_nodes + 7)³`` cells to produce ``tile_nodes³`` nodes.
     batch_tiles : int, count
-        Tiles per network call.
+        Tiles' worth of nodes per network call (``batch_tiles · tile_nodes³``; boxes
+        cropped to their nodes to infer share calls up to that many nodes).
     neighbor_method : {"cells", "open3d", "scipy", "brute"}
         Radius search used for the particle densities ρ_p (``"cells"``: compiled cell
         list, fastest measured here; the others are checked against it in the tests).

@@ -153,23 +153,31 @@ def _stagger_flags(labels: np.ndarray, value: int) -> np.ndarray:
     return (labels == value).reshape(t, e // 2, 2, e // 2, 2, e // 2, 2).any(axis=(1, 3, 5))
 
 
-def _half_crops(infer: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """Per box, the part of it to run the network on: along each axis the lower or the
-    upper half when the nodes to infer lie in it, else the whole.
+#: Crops of the boxes the network runs on are multiples of this many nodes per axis: a
+#: few shapes (oneDNN builds a primitive per shape), most of the saving.
+_CROP_QUANTUM = 4
 
-    infer : (S, t, t, t) bool (t even). Returns offsets and shapes, (S, 3) int64 each.
+
+def _crops(infer: np.ndarray, quantum: int = _CROP_QUANTUM) -> tuple[np.ndarray, np.ndarray]:
+    """Per box, the part of it to run the network on: along each axis the span of the
+    nodes to infer, rounded up to a multiple of ``quantum`` (and moved back inside the
+    box where the rounding would pass its end). A box with nothing to infer keeps the whole.
+
+    infer : (S, t, t, t) bool (t a multiple of ``quantum``). Returns offsets and shapes,
+    (S, 3) int64 each; every node to infer lies in ``lo + [0, shape)``.
     """
     s, t = infer.shape[0], infer.shape[1]
-    half = t // 2
     lo = np.zeros((s, 3), np.int64)
     shape = np.full((s, 3), t, np.int64)
     for axis in range(3):
         other = tuple(a for a in (1, 2, 3) if a != axis + 1)
         line = infer.any(axis=other)  # (S, t)
-        low, high = line[:, :half].any(axis=1), line[:, half:].any(axis=1)
-        only_low, only_high = low & ~high, high & ~low
-        shape[only_low | only_high, axis] = half
-        lo[only_high, axis] = half
+        has = line.any(axis=1)
+        first = np.argmax(line, axis=1)
+        last = t - 1 - np.argmax(line[:, ::-1], axis=1)
+        size = -(-(last - first + 1) // quantum) * quantum
+        lo[has, axis] = np.minimum(first, t - size)[has]
+        shape[has, axis] = size[has]
     return lo, shape
 
 
@@ -460,17 +468,19 @@ class _Reconstruction:
         :data:`_BLOCK_MIN_TILES` need the network run as one region; the rest run tile
         by tile. The regions give the same values (the dense form is exact).
 
-        A tile run on its own whose nodes to infer (by the occupancy labels of this
-        stagger, ``stagger_labels``, (T, t, t, t)) lie in one half of it along an axis
-        runs on that half only: the dense form's cost follows its box, and about half
-        of these tiles are cut by the fluid's surface or the band's edge (at 1 M
-        particles the trunk's work on them falls by ~30 %, by the layer sizes). Tiles
-        of one crop shape share jobs.
+        Each box (region or tile) runs the network on the span of its nodes to infer
+        only, per axis, rounded up to a multiple of :data:`_CROP_QUANTUM` (by the
+        occupancy labels of this stagger, ``stagger_labels``, (T, t, t, t); the feature
+        rule can only prune more): the dense form's cost follows its box, and the boxes
+        cut by the fluid's surface or the band's edges are partly empty (at 1 M
+        particles the nodes computed fell from 10.37 M with half tiles only to 10.07 M). Boxes of
+        one crop shape share jobs of about ``batch_tiles`` tiles' worth of nodes.
         """
         p = self.params
         t = p.tile_nodes
-        jobs: list[tuple[np.ndarray, np.ndarray]] = []
+        jobs: list[tuple[np.ndarray, np.ndarray, np.ndarray, tuple[int, int, int]]] = []
         singles = todo
+        per_job = max(1, p.batch_tiles) * t**3  # nodes of one job's boxes before cropping
         if t == 8 and todo.size >= _BLOCK_MIN_TILES:
             sup = np.floor_divide(tiles[todo], 2)
             keys, inverse, counts = np.unique(pack_keys(sup), return_inverse=True, return_counts=True)
@@ -484,22 +494,32 @@ class _Reconstruction:
                 sub = tiles[todo[big]] - 2 * sup[big]
                 members[slot[inverse[big]], sub[:, 0], sub[:, 1], sub[:, 2]] = todo[big]
                 origins = unpack_keys(keys[groups]) * (2 * t)
-                step = max(1, p.batch_tiles // 8)
-                full = (2 * t,) * 3
-                zero = np.zeros((groups.size, 3), np.int64)
-                jobs += [
-                    (origins[s : s + step], members[s : s + step], zero[s : s + step], full)
-                    for s in range(0, groups.size, step)
-                ]
+                region = np.zeros((groups.size, 2 * t, 2 * t, 2 * t), np.bool_)
+                for i, j, l in itertools.product(range(2), repeat=3):
+                    m = members[:, i, j, l]
+                    ok = np.flatnonzero(m >= 0)
+                    region[ok, i * t : (i + 1) * t, j * t : (j + 1) * t, l * t : (l + 1) * t] = (
+                        stagger_labels[m[ok]] == pruning.INFER
+                    )
+                lo, shape = _crops(region)
+                jobs += self._batched(origins, members, lo, shape, per_job)
                 singles = todo[~big]
-        lo, shape = _half_crops(stagger_labels[singles] == pruning.INFER)
-        step = p.batch_tiles
+        lo, shape = _crops(stagger_labels[singles] == pruning.INFER)
+        jobs += self._batched(tiles[singles] * t, singles[:, None, None, None], lo, shape, per_job)
+        return jobs
+
+    @staticmethod
+    def _batched(
+        origins: np.ndarray, members: np.ndarray, lo: np.ndarray, shape: np.ndarray, per_job: int
+    ) -> list[tuple[np.ndarray, np.ndarray, np.ndarray, tuple[int, int, int]]]:
+        """Jobs of boxes of one crop shape each, about ``per_job`` nodes of crops per job."""
+        jobs = []
         for cls in np.unique(shape, axis=0):
-            members_c = np.flatnonzero((shape == cls).all(axis=1))
-            for s in range(0, members_c.size, step):
-                sel = members_c[s : s + step]
-                idx = singles[sel]
-                jobs.append((tiles[idx] * t, idx[:, None, None, None], lo[sel], tuple(int(v) for v in cls)))
+            sel = np.flatnonzero((shape == cls).all(axis=1))
+            step = max(1, per_job // int(np.prod(cls)))
+            for s in range(0, sel.size, step):
+                part = sel[s : s + step]
+                jobs.append((origins[part], members[part], lo[part], tuple(int(v) for v in cls)))
         return jobs
 
     def _assemble(self, tiles, values, band, origin, inferred, labels) -> FluidSurface:

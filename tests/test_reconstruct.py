@@ -241,37 +241,53 @@ def test_budget_checked_again_with_the_feature_blocks(random_model):
         fs.reconstruct(pts, dx, model=random_model, params=fs.ReconstructionParams(memory_budget_bytes=first + 1))
 
 
-def test_half_crops():
+def test_crops():
     rec_mod = sys.modules["o3d_fluidsurf.reconstruct"]
-    infer = np.zeros((4, 8, 8, 8), bool)
-    infer[0, 1, 2, 3] = True  # lower half on every axis
-    infer[1, 5:, :, 6] = True  # upper x, whole y, upper z
-    infer[2, 3:5, 0, 0] = True  # straddles the middle in x
-    lo, shape = rec_mod._half_crops(infer)
-    np.testing.assert_array_equal(shape, [[4, 4, 4], [4, 8, 4], [8, 4, 4], [8, 8, 8]])
-    np.testing.assert_array_equal(lo, [[0, 0, 0], [4, 0, 4], [0, 0, 0], [0, 0, 0]])
-    for i in range(4):  # every node to infer lies in its crop
-        sel = infer[i, lo[i, 0] : lo[i, 0] + shape[i, 0], lo[i, 1] : lo[i, 1] + shape[i, 1], lo[i, 2] : lo[i, 2] + shape[i, 2]]
-        assert sel.sum() == infer[i].sum()
+    infer = np.zeros((5, 8, 8, 8), bool)
+    infer[0, 1, 2, 3] = True  # one node: 4 on every axis, from it
+    infer[1, 5:, :, 6] = True  # x 5..7 (moved back to 4..7), whole y, z from 6 moved back to 4
+    infer[2, 3:5, 0, 0] = True  # straddles the middle in x: still 4 wide
+    infer[3, 0, 0, 0] = infer[3, 7, 0, 7] = True  # spans x and z
+    lo, shape = rec_mod._crops(infer)
+    np.testing.assert_array_equal(shape, [[4, 4, 4], [4, 8, 4], [4, 4, 4], [8, 4, 8], [8, 8, 8]])
+    np.testing.assert_array_equal(lo, [[1, 2, 3], [4, 0, 4], [3, 0, 0], [0, 0, 0], [0, 0, 0]])
+    rng = np.random.default_rng(2)
+    boxes = np.zeros((40, 16, 16, 16), bool)
+    for b in boxes:  # random sub-boxes of a region, some sparse
+        a, e = np.sort(rng.integers(0, 17, (2, 3)), axis=0)
+        e = np.maximum(e, a + 1)
+        b[a[0] : e[0], a[1] : e[1], a[2] : e[2]] = rng.random((e - a).tolist()) < 0.3
+    for cases in (infer, boxes):
+        lo, shape = rec_mod._crops(cases)
+        assert (shape % 4 == 0).all() and (lo >= 0).all() and (lo + shape <= cases.shape[1]).all()
+        for i in range(len(cases)):  # every node to infer lies in its crop
+            sel = cases[i, lo[i, 0] : lo[i, 0] + shape[i, 0], lo[i, 1] : lo[i, 1] + shape[i, 1], lo[i, 2] : lo[i, 2] + shape[i, 2]]
+            assert sel.sum() == cases[i].sum()
+            if cases[i].any():  # and the crop is the span rounded up to 4
+                span = [np.ptp(np.nonzero(cases[i])[a]) + 1 for a in range(3)]
+                np.testing.assert_array_equal(shape[i], -(-np.asarray(span) // 4) * 4)
 
 
 @pytest.mark.parametrize("precision", ["float32", "bfloat16"])
-def test_cropped_tiles_give_the_values_of_whole_tiles(monkeypatch, shipped_model_path, precision):
-    # the network on half tiles (a smaller dense-form box) against whole tiles
+def test_cropped_boxes_give_the_values_of_whole_boxes(monkeypatch, shipped_model_path, precision):
+    # the network on cropped tiles and regions (smaller dense-form boxes) against whole ones
     rec_mod = sys.modules["o3d_fluidsurf.reconstruct"]
     rng = np.random.default_rng(21)
     pts = np.concatenate([ball_particles(12000, 0.4, seed=5), rng.uniform(-0.7, 0.7, (30, 3))])
     params = fs.ReconstructionParams(precision=precision)
     model = fs.load_model(shipped_model_path)
     a = fs.reconstruct(pts, 0.03, params=params, model=model, threads=2)
-    whole = rec_mod._half_crops
+    whole = rec_mod._crops
+    shapes = set()
 
     def no_crop(infer):
         lo, shape = whole(infer)
+        shapes.update(map(tuple, shape.tolist()))
         return np.zeros_like(lo), np.full_like(shape, infer.shape[1])
 
-    monkeypatch.setattr(rec_mod, "_half_crops", no_crop)
+    monkeypatch.setattr(rec_mod, "_crops", no_crop)
     b = fs.reconstruct(pts, 0.03, params=params, model=model, threads=2)
+    assert any(max(sh) == 16 and min(sh) < 16 for sh in shapes)  # cropped regions were there
     assert a.stats["nodes_computed"] < b.stats["nodes_computed"]
     assert a.stats["nodes_inferred"] == b.stats["nodes_inferred"]
     np.testing.assert_array_equal(a.grid.keys, b.grid.keys)
