@@ -697,6 +697,58 @@ else:  # pragma: no cover
     job_labels = job_store = None
 
 
+def _block_flags_py(values, band):  # pragma: no cover - compiled below
+    """``out[t, i, j, k]``: whether 8³ block ``(i, j, k)`` of tile ``t`` of ``values``
+    (T, E, E, E) float32, ``E = 8·n``, holds a value below ``band`` → (T, n, n, n) bool."""
+    nt, e = values.shape[0], values.shape[1]
+    n = e // 8
+    out = np.zeros((nt, n, n, n), np.bool_)
+    for t in numba.prange(nt):
+        for x in range(e):
+            for y in range(e):
+                row = values[t, x, y]
+                for z in range(e):
+                    if row[z] < band:
+                        out[t, x >> 3, y >> 3, z >> 3] = True
+    return out
+
+
+def _take_blocks_py(values, tiles, sub):  # pragma: no cover - compiled below
+    """The 8³ blocks ``sub[m]`` (M, 3) of tiles ``tiles[m]`` of ``values`` (T, E, E, E) → (M, 8, 8, 8)."""
+    m = tiles.shape[0]
+    out = np.empty((m, 8, 8, 8), values.dtype)
+    for q in numba.prange(m):
+        t = tiles[q]
+        x0, y0, z0 = 8 * sub[q, 0], 8 * sub[q, 1], 8 * sub[q, 2]
+        for x in range(8):
+            for y in range(8):
+                src = values[t, x0 + x, y0 + y]
+                dst = out[q, x, y]
+                for z in range(8):
+                    dst[z] = src[z0 + z]
+    return out
+
+
+def _label_counts_py(labels):  # pragma: no cover - compiled below
+    """Counts of the labels −1, 0 and +1 in ``labels`` (T, X, Y, Z) int8 (any strides) → (3,) int64."""
+    out = np.zeros(3, np.int64)
+    for t in range(labels.shape[0]):
+        for x in range(labels.shape[1]):
+            for y in range(labels.shape[2]):
+                row = labels[t, x, y]
+                for z in range(row.shape[0]):
+                    out[row[z] + 1] += 1
+    return out
+
+
+if HAVE_NUMBA:
+    block_flags = _serialised(numba.njit(cache=True, nogil=True, parallel=True)(_block_flags_py))
+    take_blocks = _serialised(numba.njit(cache=True, nogil=True, parallel=True)(_take_blocks_py))
+    label_counts = numba.njit(cache=True, nogil=True)(_label_counts_py)
+else:  # pragma: no cover
+    block_flags = take_blocks = label_counts = None
+
+
 # --- the network's elementwise stages (stage 5), on one worker thread each -------------
 #
 # torch runs each of these as separate passes over memory (the max-pool as three

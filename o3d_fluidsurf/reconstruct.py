@@ -264,8 +264,7 @@ class _Reconstruction:
             values = np.where(labels == pruning.INSIDE, np.float32(-band), np.float32(band))
             staggers = list(itertools.product((0, 1), repeat=3)) if p.doubling else [(0, 0, 0)]
             # every stagger's jobs in one queue: no barrier between staggers (the jobs
-            # of different staggers write different nodes), interleaved so that the eight
-            # staggers of a region run one after another and share its features in cache
+            # of different staggers write different nodes), interleaved by stagger
             per_stagger = [
                 self._stagger_jobs(feats, abc, tiles, labels, values, band, infer_any[:, abc[0], abc[1], abc[2]])
                 for abc in staggers
@@ -344,9 +343,9 @@ class _Reconstruction:
         into ``labels`` and ``values`` and returns (nodes inferred, nodes computed, FLOPs).
 
         ``feats`` is the :class:`~o3d_fluidsurf.features.StaggeredFeatures` of
-        :func:`stagger_features` (doubling) or the grid of :func:`cell_features`; ``need`` (T,) bool, the tiles with a node of this
-        stagger labelled to infer by pruning's occupancy rule (the feature rule, applied
-        in the jobs, may prune more).
+        :func:`stagger_features` (doubling) or the grid of :func:`cell_features`;
+        ``need`` (T,) bool, the tiles with a node of this stagger labelled to infer by
+        pruning's occupancy rule (the feature rule, applied in the jobs, may prune more).
         """
         p = self.params
         tile = p.tile_nodes
@@ -473,8 +472,9 @@ class _Reconstruction:
         occupancy labels of this stagger, ``stagger_labels``, (T, t, t, t); the feature
         rule can only prune more): the dense form's cost follows its box, and the boxes
         cut by the fluid's surface or the band's edges are partly empty (at 1 M
-        particles the nodes computed fell from 10.37 M with half tiles only to 10.07 M). Boxes of
-        one crop shape share jobs of about ``batch_tiles`` tiles' worth of nodes.
+        particles the nodes computed fell from 10.37 M with half tiles only to
+        10.07 M). Boxes of one crop shape share jobs of about ``batch_tiles`` tiles'
+        worth of nodes.
         """
         p = self.params
         t = p.tile_nodes
@@ -526,16 +526,30 @@ class _Reconstruction:
         p = self.params
         edge = values.shape[1]
         per = edge // BLOCK
-        blocks = values.reshape(len(tiles), per, BLOCK, per, BLOCK, per, BLOCK).transpose(0, 1, 3, 5, 2, 4, 6)
-        blocks = blocks.reshape(-1, BLOCK, BLOCK, BLOCK)
         r = np.arange(per)
         rel = np.stack(np.meshgrid(r, r, r, indexing="ij"), axis=-1).reshape(-1, 3)
         coords = (tiles[:, None, :] * per + rel[None]).reshape(-1, 3)
-        kept = np.flatnonzero((blocks < band).any(axis=(1, 2, 3)))
-        bkeys = pack_keys(coords[kept])
-        order = np.argsort(bkeys, kind="stable")
-        # one gather of the kept blocks in key order (BlockGrid keeps its keys sorted)
-        grid = BlockGrid(bkeys[order], blocks[kept[order]], band)
+        if HAVE_NUMBA:
+            from ._kernels import block_flags, label_counts, take_blocks
+
+            # the blocks below +band, straight from the tiles into key order (no copy of
+            # every tile, no (T, E, E, E) temporaries: fresh memory costs page faults)
+            kept = np.flatnonzero(block_flags(values, np.float32(band)).reshape(-1))
+            bkeys = pack_keys(coords[kept])
+            order = np.argsort(bkeys, kind="stable")
+            sel = kept[order]
+            data = take_blocks(values, sel // per**3, rel[sel % per**3])
+            n_inside, _, n_outside = (int(v) for v in label_counts(labels))
+        else:
+            blocks = values.reshape(len(tiles), per, BLOCK, per, BLOCK, per, BLOCK).transpose(0, 1, 3, 5, 2, 4, 6)
+            blocks = blocks.reshape(-1, BLOCK, BLOCK, BLOCK)
+            kept = np.flatnonzero((blocks < band).any(axis=(1, 2, 3)))
+            bkeys = pack_keys(coords[kept])
+            order = np.argsort(bkeys, kind="stable")
+            data = blocks[kept[order]]  # one gather of the kept blocks in key order
+            n_inside = int((labels == pruning.INSIDE).sum())
+            n_outside = int((labels == pruning.OUTSIDE).sum())
+        grid = BlockGrid(bkeys[order], data, band)  # BlockGrid keeps its keys sorted
         keep = kept
         h = self.dx / 2 if p.doubling else self.dx
         origin_index = origin * (2 if p.doubling else 1)
@@ -546,8 +560,8 @@ class _Reconstruction:
             "nodes_inferred": int(inferred),
             "nodes_computed": int(self.computed),
             "network_flops": int(self.flops),
-            "nodes_pruned_inside": int((labels == pruning.INSIDE).sum()),
-            "nodes_pruned_outside": int((labels == pruning.OUTSIDE).sum()),
+            "nodes_pruned_inside": n_inside,
+            "nodes_pruned_outside": n_outside,
             "blocks": int(keep.size),
             "timings_s": self.timings,  # the final tick still lands here
             "params": p.as_dict(),
