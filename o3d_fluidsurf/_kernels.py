@@ -856,6 +856,34 @@ def _relu_rows_py(src, mask, out):  # pragma: no cover - compiled below
     return r
 
 
+def _crop_bf16_py(big, k, lo, want, cells, mask):  # pragma: no cover - compiled below
+    """The network's inputs cut from the feature boxes, converted to bfloat16 in the same pass.
+
+    big : (S, E, E, E) float32 boxes; box ``s``'s crop starts at cell ``k + lo[s]``.
+    want : (S, e, e, e) bool, the nodes to infer of each whole box.
+    cells : (S, cx + 7, cy + 7, cz + 7) int16 (bfloat16 bits, rounded to nearest even like
+        torch's conversion), mask : (S, cx, cy, cz) bool — filled here.
+    """
+    ns = big.shape[0]
+    lx, ly, lz = cells.shape[1], cells.shape[2], cells.shape[3]
+    cx, cy, cz = mask.shape[1], mask.shape[2], mask.shape[3]
+    for s in range(ns):
+        x0, y0, z0 = lo[s, 0], lo[s, 1], lo[s, 2]
+        for x in range(lx):
+            for y in range(ly):
+                src = big[s, k + x0 + x, k + y0 + y]
+                dst = cells[s, x, y]
+                for z in range(lz):
+                    dst[z] = _f32_to_bf16(src[k + z0 + z])
+        for x in range(cx):
+            for y in range(cy):
+                src = want[s, x0 + x, y0 + y]
+                dst = mask[s, x, y]
+                for z in range(cz):
+                    dst[z] = src[z0 + z]
+    return cells
+
+
 def _bias_tanh_bf16_py(h, bias, out):  # pragma: no cover - compiled below
     """``out = bf16(tanh(h + bias))``: h, out (n, C) int16 views of bfloat16, bias (C,) float32."""
     n, C = h.shape
@@ -889,13 +917,14 @@ if HAVE_NUMBA:
     tanh32_array = numba.njit(cache=True, error_model="numpy", fastmath={"contract"})(_tanh32_array_py)
     relu_max_pool = numba.njit(cache=True, nogil=True, error_model="numpy")(_relu_max_pool_py)
     relu_rows = numba.njit(cache=True, nogil=True, error_model="numpy")(_relu_rows_py)
+    crop_bf16 = numba.njit(cache=True, nogil=True, error_model="numpy")(_crop_bf16_py)
     bias_tanh_bf16 = numba.njit(cache=True, nogil=True, error_model="numpy", fastmath={"contract"})(_bias_tanh_bf16_py)
     # reassociation lets the dot product vectorise (its order is fixed by the build)
     bias_tanh_dot_bf16 = numba.njit(cache=True, nogil=True, error_model="numpy", fastmath={"reassoc", "contract"})(
         _bias_tanh_dot_bf16_py
     )
 else:  # pragma: no cover
-    tanh32_array = relu_max_pool = relu_rows = bias_tanh_bf16 = bias_tanh_dot_bf16 = None
+    tanh32_array = relu_max_pool = relu_rows = crop_bf16 = bias_tanh_bf16 = bias_tanh_dot_bf16 = None
 
 
 def _stagger_flags_py(labels, value):  # pragma: no cover - compiled below

@@ -195,6 +195,11 @@ class _Reconstruction:
         self.pool: ThreadPoolExecutor | None = None  # runs the network's batches, when set
         # the per-job label gather and store compiled (numba) or in numpy (the reference)
         self.compiled_jobs = HAVE_NUMBA
+        # bfloat16 on the CPU with the compiled head: the network's inputs cut and
+        # converted by a compiled pass (else numpy copies and run_dense, the reference)
+        self.compiled_input = (
+            HAVE_NUMBA and precision == "bfloat16" and device.type == "cpu" and getattr(net, "compiled_head", None) is not None
+        )
         self.computed = 0  # nodes the network evaluated (whole boxes or half tiles), ≥ nodes inferred
         self.flops = 0  # multiply-adds × 2 of those evaluations (network_flops in the stats)
         self._macs_cache: dict[tuple[int, int, int], tuple[int, int]] = {}
@@ -444,10 +449,21 @@ class _Reconstruction:
         The network runs on the nodes ``lo[i] + [0, crop)`` of box ``i`` (every wanted
         node lies there): the values come in the same order as over the whole box.
         """
+        cx, cy, cz = (int(e) for e in crop)
+        if self.compiled_input:
+            # cut and converted to bfloat16 in one compiled pass: torch's conversion of a
+            # strided view and the per-box copies cost ~35 ns per node at 1 M (measured)
+            from ._kernels import crop_bf16
+
+            x = torch.empty((len(big), 1, cx + SHRINK, cy + SHRINK, cz + SHRINK), dtype=torch.bfloat16)
+            sub = np.empty((len(big), cx, cy, cz), np.bool_)
+            crop_bf16(big, int(k), np.ascontiguousarray(lo, np.int64), want, x.view(torch.int16).numpy()[:, 0], sub)
+            with torch.inference_mode():
+                x = x.contiguous(memory_format=torch.channels_last_3d)
+                return self.net.dense_values(x, torch.from_numpy(sub)).numpy()
         if tuple(crop) == (edge, edge, edge):
             cells = big[:, k : k + edge + SHRINK, k : k + edge + SHRINK, k : k + edge + SHRINK]
             return run_dense(self.net, cells, device=self.device, precision=self.precision, mask=want)
-        cx, cy, cz = (int(e) for e in crop)
         cells = np.empty((len(big), cx + SHRINK, cy + SHRINK, cz + SHRINK), np.float32)
         sub = np.empty((len(big), cx, cy, cz), np.bool_)
         for i, (x, y, z) in enumerate(lo.tolist()):

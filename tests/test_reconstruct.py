@@ -327,3 +327,33 @@ def test_numpy_huge_pages_restored_after_reconstruct():
         assert setter(True) is True
     finally:
         setter(before)
+
+
+def test_compiled_network_input_matches_run_dense(monkeypatch, shipped_model_path):
+    # bfloat16 on the CPU: the crops cut and converted by one compiled pass against
+    # numpy copies and run_dense's conversion — the same values, bit for bit
+    rec_mod = sys.modules["o3d_fluidsurf.reconstruct"]
+    rng = np.random.default_rng(22)
+    pts = np.concatenate([ball_particles(6000, 0.35, seed=6), rng.uniform(-0.6, 0.6, (25, 3))])
+    params = fs.ReconstructionParams(precision="bfloat16")
+    model = fs.load_model(shipped_model_path)
+    used = []
+    init = rec_mod._Reconstruction.__init__
+
+    def spy(self, *args, **kwargs):
+        init(self, *args, **kwargs)
+        used.append(self.compiled_input)
+
+    monkeypatch.setattr(rec_mod._Reconstruction, "__init__", spy)
+    a = fs.reconstruct(pts, 0.03, params=params, model=model, threads=2)
+
+    def reference(self, *args, **kwargs):
+        init(self, *args, **kwargs)
+        self.compiled_input = False
+        used.append(False)
+
+    monkeypatch.setattr(rec_mod._Reconstruction, "__init__", reference)
+    b = fs.reconstruct(pts, 0.03, params=params, model=model, threads=2)
+    assert used == [True, False]
+    np.testing.assert_array_equal(a.grid.keys, b.grid.keys)
+    np.testing.assert_array_equal(a.grid.data, b.grid.data)
