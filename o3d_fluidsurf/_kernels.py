@@ -856,32 +856,57 @@ def _relu_rows_py(src, mask, out):  # pragma: no cover - compiled below
     return r
 
 
-def _crop_bf16_py(big, k, lo, want, cells, mask):  # pragma: no cover - compiled below
-    """The network's inputs cut from the feature boxes, converted to bfloat16 in the same pass.
+def _conv0_relu_bf16_py(big, k, lo, want, w, bias, out, mask):  # pragma: no cover - compiled below
+    """The network's first layer, ``relu(conv0)``, on crops of the feature boxes, in bfloat16.
 
-    big : (S, E, E, E) float32 boxes; box ``s``'s crop starts at cell ``k + lo[s]``.
+    big : (S, E, E, E) float32 feature boxes; box ``s``'s crop starts at cell ``k + lo[s]``.
     want : (S, e, e, e) bool, the nodes to infer of each whole box.
-    cells : (S, cx + 7, cy + 7, cz + 7) int16 (bfloat16 bits, rounded to nearest even like
-        torch's conversion), mask : (S, cx, cy, cz) bool — filled here.
+    w : (8, C) float32, conv0's bfloat16 weights, taps in (dx, dy, dz) order; bias (C,) float32.
+    out : (S, X, Y, Z, C) int16, bfloat16 bits channels-last (X = crop + 6: the crop's
+        cells less one); mask : (S, X − 6, Y − 6, Z − 6) bool, the crop of ``want``.
+
+    As oneDNN computes it: inputs rounded to bfloat16, products and sums in float32
+    (here in tap order), the result rounded to bfloat16 (to nearest even). One pass
+    instead of torch's conversion, oneDNN's convolution (1 input channel: a poor fit
+    for AMX) and a ReLU pass.
     """
-    ns = big.shape[0]
-    lx, ly, lz = cells.shape[1], cells.shape[2], cells.shape[3]
-    cx, cy, cz = mask.shape[1], mask.shape[2], mask.shape[3]
+    ns = out.shape[0]
+    X, Y, Z, C = out.shape[1], out.shape[2], out.shape[3], out.shape[4]
+    row = np.empty((4, Z + 1), np.float32)
     for s in range(ns):
-        x0, y0, z0 = lo[s, 0], lo[s, 1], lo[s, 2]
-        for x in range(lx):
-            for y in range(ly):
-                src = big[s, k + x0 + x, k + y0 + y]
-                dst = cells[s, x, y]
-                for z in range(lz):
-                    dst[z] = _f32_to_bf16(src[k + z0 + z])
-        for x in range(cx):
-            for y in range(cy):
-                src = want[s, x0 + x, y0 + y]
+        x0, y0, z0 = k + lo[s, 0], k + lo[s, 1], k + lo[s, 2]
+        for x in range(X):
+            for y in range(Y):
+                for q in range(4):
+                    src = big[s, x0 + x + (q >> 1), y0 + y + (q & 1)]
+                    dst = row[q]
+                    for z in range(Z + 1):
+                        dst[z] = _bf16_to_f32(_f32_to_bf16(src[z0 + z]))
+                for z in range(Z):
+                    v0, v1 = row[0, z], row[0, z + 1]
+                    v2, v3 = row[1, z], row[1, z + 1]
+                    v4, v5 = row[2, z], row[2, z + 1]
+                    v6, v7 = row[3, z], row[3, z + 1]
+                    o = out[s, x, y, z]
+                    for c in range(C):
+                        a = v0 * w[0, c]
+                        a += v1 * w[1, c]
+                        a += v2 * w[2, c]
+                        a += v3 * w[3, c]
+                        a += v4 * w[4, c]
+                        a += v5 * w[5, c]
+                        a += v6 * w[6, c]
+                        a += v7 * w[7, c]
+                        a += bias[c]
+                        o[c] = _f32_to_bf16(a if a > 0 else np.float32(0.0))
+        mx, my, mz = mask.shape[1], mask.shape[2], mask.shape[3]
+        for x in range(mx):
+            for y in range(my):
+                src = want[s, lo[s, 0] + x, lo[s, 1] + y]
                 dst = mask[s, x, y]
-                for z in range(cz):
-                    dst[z] = src[z0 + z]
-    return cells
+                for z in range(mz):
+                    dst[z] = src[lo[s, 2] + z]
+    return out
 
 
 def _bias_tanh_bf16_py(h, bias, out):  # pragma: no cover - compiled below
@@ -917,14 +942,15 @@ if HAVE_NUMBA:
     tanh32_array = numba.njit(cache=True, error_model="numpy", fastmath={"contract"})(_tanh32_array_py)
     relu_max_pool = numba.njit(cache=True, nogil=True, error_model="numpy")(_relu_max_pool_py)
     relu_rows = numba.njit(cache=True, nogil=True, error_model="numpy")(_relu_rows_py)
-    crop_bf16 = numba.njit(cache=True, nogil=True, error_model="numpy")(_crop_bf16_py)
+    # no "contract": the products and sums rounded one by one, as in the AMX tiles
+    conv0_relu_bf16 = numba.njit(cache=True, nogil=True, error_model="numpy")(_conv0_relu_bf16_py)
     bias_tanh_bf16 = numba.njit(cache=True, nogil=True, error_model="numpy", fastmath={"contract"})(_bias_tanh_bf16_py)
     # reassociation lets the dot product vectorise (its order is fixed by the build)
     bias_tanh_dot_bf16 = numba.njit(cache=True, nogil=True, error_model="numpy", fastmath={"reassoc", "contract"})(
         _bias_tanh_dot_bf16_py
     )
 else:  # pragma: no cover
-    tanh32_array = relu_max_pool = relu_rows = crop_bf16 = bias_tanh_bf16 = bias_tanh_dot_bf16 = None
+    tanh32_array = relu_max_pool = relu_rows = conv0_relu_bf16 = bias_tanh_bf16 = bias_tanh_dot_bf16 = None
 
 
 def _stagger_flags_py(labels, value):  # pragma: no cover - compiled below

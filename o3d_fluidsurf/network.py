@@ -115,13 +115,10 @@ class FluidSDFNet(nn.Module):
             raise ModelError("compiled=True needs a model from prepare_model(model, 'bfloat16', cpu) with numba installed")
         x = _relu_(self.conv0(cells))
         if compiled:
-            x = _relu_max_pool_compiled(self.conv1(x))
-        else:
-            x = _relu_max_pool_2_stride_1(self.conv1(x))
+            return self._compiled_after_conv0(x, mask)
+        x = _relu_max_pool_2_stride_1(self.conv1(x))
         x = _relu_(F.conv3d(x, self.conv2.weight, self.conv2.bias, dilation=2))
         x = F.conv3d(x, self.conv3.weight, self.conv3.bias, dilation=2)
-        if compiled:
-            return head(x, mask)  # it applies conv3's ReLU
         x = _relu_(x).movedim(1, -1)  # (B, n, n, n, C): channels last for the per-node head
         rows = None
         if mask is not None:
@@ -137,6 +134,39 @@ class FluidSDFNet(nn.Module):
         x = torch.tanh_(self.linear1(x))
         out = self.linear2(x)[..., 0].float()
         return out if rows is None else out[:rows]
+
+    def _compiled_after_conv0(self, x: torch.Tensor, mask: torch.Tensor | None) -> torch.Tensor:
+        x = _relu_max_pool_compiled(self.conv1(x))
+        x = _relu_(F.conv3d(x, self.conv2.weight, self.conv2.bias, dilation=2))
+        x = F.conv3d(x, self.conv3.weight, self.conv3.bias, dilation=2)
+        return self.compiled_head(x, mask)  # it applies conv3's ReLU
+
+    def dense_values_boxes(
+        self, boxes: np.ndarray, k: int, lo: np.ndarray, want: np.ndarray, crop: Sequence[int]
+    ) -> np.ndarray:
+        """:meth:`dense_values` (compiled bfloat16 path) on crops of float32 feature boxes.
+
+        conv0 and its ReLU run as one compiled pass from the float32 features
+        (:class:`CompiledHead`), which also cuts the crops; the rest as in
+        :meth:`dense_values`. Within bfloat16 rounding of it (tested).
+
+        Parameters
+        ----------
+        boxes : (S, E, E, E) float32 features; box ``s``'s crop is its cells
+            ``k + lo[s] + [0, crop + 7)``.
+        lo : (S, 3) int64; want : (S, e, e, e) bool, the nodes asked for in each box
+            (all inside the crops); crop : (3,) nodes per axis.
+
+        Returns
+        -------
+        (want.sum(),) float32 ``φ/Δx`` in the order of ``want.nonzero()``.
+        """
+        head = getattr(self, "compiled_head", None)
+        if head is None:
+            raise ModelError("dense_values_boxes needs a model from prepare_model(model, 'bfloat16', cpu) with numba installed")
+        with torch.inference_mode():
+            x, mask = head.conv0(boxes, k, lo, want, crop)
+            return self._compiled_after_conv0(x, mask).numpy()
 
     def _head(self, x: torch.Tensor) -> torch.Tensor:
         # A bfloat16 trunk hands over to a float32 head here (see inference.prepare_model):
@@ -194,6 +224,27 @@ class CompiledHead:
             self.b1 = model.linear1.bias.detach().float().numpy().copy()
             self.w2 = model.linear2.weight.detach()[0].float().numpy().copy()
             self.b2 = np.float32(model.linear2.bias.detach().float().item())
+            # conv0 for dense_values_boxes: (8 taps in (dx, dy, dz) order, C0), bfloat16 values
+            w = model.conv0.weight.detach().to(torch.bfloat16)[:, 0]
+            self.w_conv0 = w.permute(1, 2, 3, 0).reshape(8, -1).float().numpy().copy()
+            self.b_conv0 = model.conv0.bias.detach().to(torch.bfloat16).float().numpy().copy()
+
+    def conv0(
+        self, boxes: np.ndarray, k: int, lo: np.ndarray, want: np.ndarray, crop: Sequence[int]
+    ) -> tuple[torch.Tensor, torch.Tensor]:
+        """``relu(conv0)`` of the crops (see :meth:`FluidSDFNet.dense_values_boxes`) →
+        ((S, C0, cx + 6, cy + 6, cz + 6) bfloat16 channels-last, (S, cx, cy, cz) bool mask)."""
+        from . import _kernels
+
+        cx, cy, cz = (int(v) for v in crop)
+        s, c0 = boxes.shape[0], self.w_conv0.shape[1]
+        out = torch.empty((s, cx + SHRINK - 1, cy + SHRINK - 1, cz + SHRINK - 1, c0), dtype=torch.bfloat16)
+        mask = np.empty((s, cx, cy, cz), np.bool_)
+        _kernels.conv0_relu_bf16(
+            np.ascontiguousarray(boxes, np.float32), int(k), np.ascontiguousarray(lo, np.int64),
+            np.ascontiguousarray(want, np.bool_), self.w_conv0, self.b_conv0, out.view(torch.int16).numpy(), mask,
+        )
+        return out.permute(0, 4, 1, 2, 3), torch.from_numpy(mask)
 
     def __call__(self, x: torch.Tensor, mask: torch.Tensor | None) -> torch.Tensor:
         """conv3's output before its ReLU, ``(B, C3, n, n, n)`` bfloat16 → φ/Δx (float32)."""

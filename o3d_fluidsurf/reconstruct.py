@@ -195,9 +195,9 @@ class _Reconstruction:
         self.pool: ThreadPoolExecutor | None = None  # runs the network's batches, when set
         # the per-job label gather and store compiled (numba) or in numpy (the reference)
         self.compiled_jobs = HAVE_NUMBA
-        # bfloat16 on the CPU with the compiled head: the network's inputs cut and
-        # converted by a compiled pass (else numpy copies and run_dense, the reference)
-        self.compiled_input = (
+        # bfloat16 on the CPU with the compiled head: conv0 and the crops compiled
+        # (else numpy copies and run_dense, the reference)
+        self.compiled_conv0 = (
             HAVE_NUMBA and precision == "bfloat16" and device.type == "cpu" and getattr(net, "compiled_head", None) is not None
         )
         self.computed = 0  # nodes the network evaluated (whole boxes or half tiles), ≥ nodes inferred
@@ -450,17 +450,10 @@ class _Reconstruction:
         node lies there): the values come in the same order as over the whole box.
         """
         cx, cy, cz = (int(e) for e in crop)
-        if self.compiled_input:
-            # cut and converted to bfloat16 in one compiled pass: torch's conversion of a
-            # strided view and the per-box copies cost ~35 ns per node at 1 M (measured)
-            from ._kernels import crop_bf16
-
-            x = torch.empty((len(big), 1, cx + SHRINK, cy + SHRINK, cz + SHRINK), dtype=torch.bfloat16)
-            sub = np.empty((len(big), cx, cy, cz), np.bool_)
-            crop_bf16(big, int(k), np.ascontiguousarray(lo, np.int64), want, x.view(torch.int16).numpy()[:, 0], sub)
-            with torch.inference_mode():
-                x = x.contiguous(memory_format=torch.channels_last_3d)
-                return self.net.dense_values(x, torch.from_numpy(sub)).numpy()
+        if self.compiled_conv0:
+            # conv0 from the float32 boxes, with the crops cut, in one compiled pass
+            # (see FluidSDFNet.dense_values_boxes): the same values as below
+            return self.net.dense_values_boxes(big, k, lo, want, crop)
         if tuple(crop) == (edge, edge, edge):
             cells = big[:, k : k + edge + SHRINK, k : k + edge + SHRINK, k : k + edge + SHRINK]
             return run_dense(self.net, cells, device=self.device, precision=self.precision, mask=want)

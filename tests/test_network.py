@@ -132,6 +132,43 @@ def test_compiled_tanh_and_conversions():
     np.testing.assert_allclose(y, ref, atol=1e-5)
 
 
+def test_compiled_conv0_matches_onednn():
+    # relu(conv0) from float32 boxes with crops, against oneDNN's bfloat16 conv0 on the
+    # same crops converted by torch
+    from o3d_fluidsurf.inference import prepare_model
+    from o3d_fluidsurf.network import _relu_
+
+    net = prepare_model(load_model(), "bfloat16", torch.device("cpu"))
+    rng = np.random.default_rng(9)
+    boxes = (rng.random((3, 21, 21, 21)) * 1.4).astype(np.float32)
+    boxes[0, :6] = 1.0
+    boxes[2, :, :, 10:] = 0.0
+    k, crop = 2, (4, 8, 8)
+    lo = np.array([[0, 0, 0], [4, 0, 4], [2, 3, 1]])
+    want = rng.random((3, 12, 12, 12)) < 0.5
+    x, mask = net.compiled_head.conv0(boxes, k, lo, want, crop)
+    assert x.shape == (3, 16, 10, 14, 14) and x.dtype == torch.bfloat16
+    assert x.is_contiguous(memory_format=torch.channels_last_3d)
+    for s in range(3):
+        a, b, c = (k + lo[s]).tolist()
+        cells = torch.from_numpy(boxes[s, a : a + 11, b : b + 15, c : c + 15].copy())[None, None].to(torch.bfloat16)
+        with torch.inference_mode():
+            ref = _relu_(net.conv0(cells.contiguous(memory_format=torch.channels_last_3d)))[0]
+        d = (x[s].float() - ref.float()).abs()
+        assert float(d.max()) <= float(ref.float().abs().max()) * 2**-8  # at most one bfloat16 step
+        assert float((d > 0).float().mean()) < 1e-3
+        sl = want[s, lo[s, 0] : lo[s, 0] + 4, lo[s, 1] : lo[s, 1] + 8, lo[s, 2] : lo[s, 2] + 8]
+        assert torch.equal(mask[s], torch.from_numpy(sl))
+    # and the whole network from the boxes: dense_values on the same crops
+    with torch.inference_mode():
+        got = net.dense_values_boxes(boxes, k, lo, want, crop)
+        cells = np.stack([boxes[s, k + lo[s, 0] : k + lo[s, 0] + 11, k + lo[s, 1] : k + lo[s, 1] + 15, k + lo[s, 2] : k + lo[s, 2] + 15] for s in range(3)])
+        xc = torch.from_numpy(cells)[:, None].to(torch.bfloat16).contiguous(memory_format=torch.channels_last_3d)
+        ref = net.dense_values(xc, mask)
+    np.testing.assert_allclose(got, ref.numpy(), rtol=0, atol=2e-2)
+    assert float(np.mean(np.abs(got - ref.numpy()))) < 1e-3
+
+
 def test_relu_rows_packs_the_selected_rows():
     from o3d_fluidsurf import _kernels
 

@@ -329,9 +329,9 @@ def test_numpy_huge_pages_restored_after_reconstruct():
         setter(before)
 
 
-def test_compiled_network_input_matches_run_dense(monkeypatch, shipped_model_path):
-    # bfloat16 on the CPU: the crops cut and converted by one compiled pass against
-    # numpy copies and run_dense's conversion — the same values, bit for bit
+def test_compiled_conv0_path_matches_run_dense(monkeypatch, shipped_model_path):
+    # bfloat16 on the CPU: conv0 and the crops in one compiled pass from the float32
+    # boxes against numpy copies, torch's conversion and oneDNN's conv0 (run_dense)
     rec_mod = sys.modules["o3d_fluidsurf.reconstruct"]
     rng = np.random.default_rng(22)
     pts = np.concatenate([ball_particles(6000, 0.35, seed=6), rng.uniform(-0.6, 0.6, (25, 3))])
@@ -342,18 +342,21 @@ def test_compiled_network_input_matches_run_dense(monkeypatch, shipped_model_pat
 
     def spy(self, *args, **kwargs):
         init(self, *args, **kwargs)
-        used.append(self.compiled_input)
+        used.append(self.compiled_conv0)
 
     monkeypatch.setattr(rec_mod._Reconstruction, "__init__", spy)
     a = fs.reconstruct(pts, 0.03, params=params, model=model, threads=2)
 
     def reference(self, *args, **kwargs):
         init(self, *args, **kwargs)
-        self.compiled_input = False
+        self.compiled_conv0 = False
         used.append(False)
 
     monkeypatch.setattr(rec_mod._Reconstruction, "__init__", reference)
     b = fs.reconstruct(pts, 0.03, params=params, model=model, threads=2)
     assert used == [True, False]
     np.testing.assert_array_equal(a.grid.keys, b.grid.keys)
-    np.testing.assert_array_equal(a.grid.data, b.grid.data)
+    # products in tap order as in the AMX tiles: the same bits here; allow a bfloat16
+    # rounding flip of conv0's output (its sums rounded in another order)
+    np.testing.assert_allclose(a.grid.data, b.grid.data, rtol=0, atol=2e-3 * 0.03)
+    assert np.mean(a.grid.data != b.grid.data) < 1e-3
