@@ -424,3 +424,16 @@ def test_bench_regions_prints_the_relative_costs(capsys):
     rows = [line.split() for line in out if line[:1].isdigit()]
     assert [r[0] for r in rows] == ["8³", "16³", "24³"]
     assert float(rows[0][-1]) == 1.0 and all(float(r[2]) > 0 for r in rows)
+
+
+def test_ab_versions_summary():
+    import ab_versions
+
+    s = ab_versions.summarise([2.0, 4.0, 3.0], [1.0, 4.0, 3.3])
+    assert s["before_median_s"] == 3.0 and s["after_median_s"] == 3.3
+    assert s["ratio_of_medians"] == pytest.approx(1.1)
+    assert s["median_pair_ratio"] == pytest.approx(1.0)  # ratios 0.5, 1.0, 1.1
+    with pytest.raises(ValueError, match="as many runs"):
+        ab_versions.summarise([1.0], [1.0, 2.0])
+    with pytest.raises(ValueError, match="positive"):
+        ab_versions.summarise([0.0], [1.0])
