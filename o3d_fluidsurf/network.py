@@ -20,7 +20,7 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
-from .errors import ModelError
+from .errors import InputError, ModelError
 
 __all__ = ["FluidSDFNet", "dense_macs", "save_checkpoint", "load_checkpoint", "load_model", "default_model_path"]
 
@@ -238,6 +238,15 @@ class CompiledHead:
 
         cx, cy, cz = (int(v) for v in crop)
         s, c0 = boxes.shape[0], self.w_conv0.shape[1]
+        lo = np.asarray(lo, np.int64).reshape(-1, 3)
+        # the compiled pass has no bounds checks: every crop must lie in its box and in want
+        if boxes.ndim != 4 or want.ndim != 4 or lo.shape[0] != s or want.shape[0] != s or min(cx, cy, cz) < 1:
+            raise InputError(
+                f"boxes (S, E, E, E), want (S, e, e, e) and lo (S, 3) must agree, got {boxes.shape}, {want.shape}, {lo.shape}"
+            )
+        need = np.asarray([cx, cy, cz]) + lo
+        if s and (lo.min() < 0 or (need > np.asarray(want.shape[1:])).any() or (k + need + SHRINK > np.asarray(boxes.shape[1:])).any()):
+            raise InputError(f"crops {crop} at offsets lo (k = {k}) pass the boxes {boxes.shape[1:]} or want {want.shape[1:]}")
         out = torch.empty((s, cx + SHRINK - 1, cy + SHRINK - 1, cz + SHRINK - 1, c0), dtype=torch.bfloat16)
         mask = np.empty((s, cx, cy, cz), np.bool_)
         _kernels.conv0_relu_bf16(
@@ -257,7 +266,10 @@ class CompiledHead:
             pick = np.zeros(0, np.bool_)
             n = flat.shape[0]
         else:
-            pick = np.ascontiguousarray(mask.reshape(-1).cpu().numpy())
+            if tuple(mask.shape) != (b,) + tuple(nodes):
+                # the compiled pass reads one flag per node: anything else would read past it
+                raise InputError(f"mask must have shape {(b,) + tuple(nodes)} (one flag per node), got {tuple(mask.shape)}")
+            pick = np.ascontiguousarray(mask.reshape(-1).cpu().numpy(), np.bool_)
             n = int(np.count_nonzero(pick))
         # conv3's ReLU and the selection of the rows in one pass, into rows rounded up
         # to one matmul shape per 1024 (see dense_values); the padding rows are zero

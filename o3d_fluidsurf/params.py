@@ -49,7 +49,8 @@ class ReconstructionParams:
         ``(tile_nodes + 7)³`` cells to produce ``tile_nodes³`` nodes.
     batch_tiles : int, count
         Tiles' worth of nodes per network call (``batch_tiles · tile_nodes³``; boxes
-        cropped to their nodes to infer share calls up to that many nodes).
+        cropped to their nodes to infer share calls up to that many nodes), and at most
+        this many boxes (tiles or regions) per call.
     neighbor_method : {"cells", "open3d", "scipy", "brute"}
         Radius search used for the particle densities ρ_p (``"cells"``: compiled cell
         list, fastest measured here; the others are checked against it in the tests).

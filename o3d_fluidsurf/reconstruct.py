@@ -200,7 +200,7 @@ class _Reconstruction:
         self.compiled_conv0 = (
             HAVE_NUMBA and precision == "bfloat16" and device.type == "cpu" and getattr(net, "compiled_head", None) is not None
         )
-        self.computed = 0  # nodes the network evaluated (whole boxes or half tiles), ≥ nodes inferred
+        self.computed = 0  # nodes the network evaluated (boxes cropped, see _crops), ≥ nodes inferred
         self.flops = 0  # multiply-adds × 2 of those evaluations (network_flops in the stats)
         self._macs_cache: dict[tuple[int, int, int], tuple[int, int]] = {}
         self.t_last = t_start
@@ -511,21 +511,22 @@ class _Reconstruction:
                         stagger_labels[m[ok]] == pruning.INFER
                     )
                 lo, shape = _crops(region)
-                jobs += self._batched(origins, members, lo, shape, per_job)
+                jobs += self._batched(origins, members, lo, shape, per_job, p.batch_tiles)
                 singles = todo[~big]
         lo, shape = _crops(stagger_labels[singles] == pruning.INFER)
-        jobs += self._batched(tiles[singles] * t, singles[:, None, None, None], lo, shape, per_job)
+        jobs += self._batched(tiles[singles] * t, singles[:, None, None, None], lo, shape, per_job, p.batch_tiles)
         return jobs
 
     @staticmethod
     def _batched(
-        origins: np.ndarray, members: np.ndarray, lo: np.ndarray, shape: np.ndarray, per_job: int
+        origins: np.ndarray, members: np.ndarray, lo: np.ndarray, shape: np.ndarray, per_job: int, max_boxes: int
     ) -> list[tuple[np.ndarray, np.ndarray, np.ndarray, tuple[int, int, int]]]:
-        """Jobs of boxes of one crop shape each, about ``per_job`` nodes of crops per job."""
+        """Jobs of boxes of one crop shape each, about ``per_job`` nodes of crops per job and
+        at most ``max_boxes`` boxes (each job gathers its boxes whole, crop or not)."""
         jobs = []
         for cls in np.unique(shape, axis=0):
             sel = np.flatnonzero((shape == cls).all(axis=1))
-            step = max(1, per_job // int(np.prod(cls)))
+            step = max(1, min(int(max_boxes), per_job // int(np.prod(cls))))
             for s in range(0, sel.size, step):
                 part = sel[s : s + step]
                 jobs.append((origins[part], members[part], lo[part], tuple(int(v) for v in cls)))

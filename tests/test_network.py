@@ -169,6 +169,28 @@ def test_compiled_conv0_matches_onednn():
     assert float(np.mean(np.abs(got - ref.numpy()))) < 1e-3
 
 
+def test_compiled_paths_check_shapes():
+    # the compiled passes have no bounds checks: wrong shapes must fail before them
+    from o3d_fluidsurf.errors import InputError
+    from o3d_fluidsurf.inference import prepare_model
+
+    net = prepare_model(load_model(), "bfloat16", torch.device("cpu"))
+    cells = torch.rand((2, 1, 15, 15, 15)).to(torch.bfloat16).contiguous(memory_format=torch.channels_last_3d)
+    for bad in [(1, 2, 2, 2), (2, 8, 8, 8, 1), (4, 8, 8, 8)]:
+        with pytest.raises(InputError, match="mask must have shape"):
+            net.dense_values(cells, torch.ones(bad, dtype=torch.bool))
+    boxes = np.zeros((2, 19, 19, 19), np.float32)
+    want = np.zeros((2, 8, 8, 8), bool)
+    ok = net.dense_values_boxes(boxes, 2, np.zeros((2, 3), np.int64), want, (8, 8, 8))
+    assert ok.shape == (0,)
+    with pytest.raises(InputError, match="pass the boxes"):
+        net.dense_values_boxes(boxes, 2, np.array([[0, 0, 0], [4, 0, 0]]), want, (8, 8, 8))
+    with pytest.raises(InputError, match="pass the boxes"):
+        net.dense_values_boxes(boxes, 5, np.zeros((2, 3), np.int64), want, (8, 8, 8))
+    with pytest.raises(InputError, match="must agree"):
+        net.dense_values_boxes(boxes, 2, np.zeros((3, 3), np.int64), want, (8, 8, 8))
+
+
 def test_relu_rows_packs_the_selected_rows():
     from o3d_fluidsurf import _kernels
 

@@ -360,3 +360,19 @@ def test_compiled_conv0_path_matches_run_dense(monkeypatch, shipped_model_path):
     # rounding flip of conv0's output (its sums rounded in another order)
     np.testing.assert_allclose(a.grid.data, b.grid.data, rtol=0, atol=2e-3 * 0.03)
     assert np.mean(a.grid.data != b.grid.data) < 1e-3
+
+
+def test_jobs_hold_at_most_batch_tiles_boxes():
+    # small crops share jobs by nodes, but every box is gathered whole: the count is capped
+    rec_mod = sys.modules["o3d_fluidsurf.reconstruct"]
+    n = 100
+    origins = np.zeros((n, 3), np.int64)
+    members = np.arange(n)[:, None, None, None]
+    lo = np.zeros((n, 3), np.int64)
+    shape = np.tile([4, 4, 4], (n, 1))
+    shape[:10] = 8
+    jobs = rec_mod._Reconstruction._batched(origins, members, lo, shape, 32 * 512, 32)
+    sizes = sorted((len(org), crop) for org, _, _, crop in jobs)
+    assert sum(s for s, _ in sizes) == n and max(s for s, _ in sizes) <= 32
+    assert all(crop in {(4, 4, 4), (8, 8, 8)} for _, crop in sizes)
+    assert [s for s, c in sizes if c == (8, 8, 8)] == [10]
