@@ -32,10 +32,13 @@ __all__ = ["reconstruct", "estimate_memory"]
 # numpy splat's batches (16384 × 216 × ~100 B) and one neighbour batch.
 _FIXED_BYTES = 600 * 1024**2
 # Aligned 2×2×2 blocks of tiles with at least this many needing the network run as one
-# region of 16³ nodes: 8 tiles' worth of work at 0.49–0.65× the cost per node (measured
-# at different times with pipelines/bench_regions.py), so from 6 tiles on it is cheaper
-# than running them one by one even at the worst of those ratios (8 × 0.65 = 5.2).
-_BLOCK_MIN_TILES = 6
+# region of 16³ nodes, cropped to its nodes to infer (see _crops). Even uncropped, the
+# region's box of 23³ cells is smaller than four tiles' boxes of 15³ (12,167 against
+# 13,500 cells), and a node in it costs 0.49–0.65× one in a tile (pipelines/bench_regions.py).
+# At 1 M particles 4 instead of 6 took 4 % fewer FLOPs and ~8 % less inference time
+# (three alternating runs each: 3.65, 3.45, 3.40 s against 3.79, 3.90, 3.78 s); 1 and 2
+# were no better, and can run two diagonal tiles in a box 1.8× theirs.
+_BLOCK_MIN_TILES = 4
 # Margin (fine cells) beyond a node's window within which particles still feed its
 # features: the kernel radius R = 3Δx = 6 fine cells.
 _FEATURE_REACH_FINE = int(2 * KERNEL_RADIUS)
