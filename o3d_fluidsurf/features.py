@@ -282,7 +282,7 @@ class StaggeredFeatures:
         """All staggers on the fine lattice: 16³ blocks where fine point ``G = 2c + a``
         (per axis) holds cell ``c`` of stagger ``a`` (what :func:`fine_features` returns)."""
         k = len(self)
-        fine = self.data.reshape(2, 2, 2, k, 8, 8, 8).transpose(3, 4, 0, 5, 1, 6, 2)
+        fine = self.data.transpose(3, 4, 0, 5, 1, 6, 2)  # [k, i, a, j, b, l, c]
         return BlockGrid(self.keys, np.ascontiguousarray(fine).reshape(k, FINE_BLOCK, FINE_BLOCK, FINE_BLOCK), self.fill)
 
 

@@ -250,7 +250,7 @@ class CompiledHead:
         out = torch.empty((s, cx + SHRINK - 1, cy + SHRINK - 1, cz + SHRINK - 1, c0), dtype=torch.bfloat16)
         mask = np.empty((s, cx, cy, cz), np.bool_)
         _kernels.conv0_relu_bf16(
-            np.ascontiguousarray(boxes, np.float32), int(k), np.ascontiguousarray(lo, np.int64),
+            np.ascontiguousarray(boxes, np.float32), int(k), np.ascontiguousarray(lo),
             np.ascontiguousarray(want, np.bool_), self.w_conv0, self.b_conv0, out.view(torch.int16).numpy(), mask,
         )
         return out.permute(0, 4, 1, 2, 3), torch.from_numpy(mask)

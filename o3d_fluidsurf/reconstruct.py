@@ -452,7 +452,6 @@ class _Reconstruction:
         The network runs on the nodes ``lo[i] + [0, crop)`` of box ``i`` (every wanted
         node lies there): the values come in the same order as over the whole box.
         """
-        cx, cy, cz = (int(e) for e in crop)
         if self.compiled_conv0:
             # conv0 from the float32 boxes, with the crops cut, in one compiled pass
             # (see FluidSDFNet.dense_values_boxes): the same values as below
@@ -460,6 +459,7 @@ class _Reconstruction:
         if tuple(crop) == (edge, edge, edge):
             cells = big[:, k : k + edge + SHRINK, k : k + edge + SHRINK, k : k + edge + SHRINK]
             return run_dense(self.net, cells, device=self.device, precision=self.precision, mask=want)
+        cx, cy, cz = (int(e) for e in crop)
         cells = np.empty((len(big), cx + SHRINK, cy + SHRINK, cz + SHRINK), np.float32)
         sub = np.empty((len(big), cx, cy, cz), np.bool_)
         for i, (x, y, z) in enumerate(lo.tolist()):
