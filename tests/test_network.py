@@ -58,7 +58,10 @@ def test_inference_form_equals_dense_form(dtype):
         mask = torch.rand(4, 8, 8, 8) < 0.3
         part = net.dense_values(x.clone(), mask, compiled=False)
     torch.testing.assert_close(full, ref, atol=0, rtol=0)
-    torch.testing.assert_close(part, ref[mask], atol=1e-6, rtol=1e-6)
+    # Fewer rows can change how oneDNN blocks linear0's sums; in bfloat16 (emulated where
+    # the CPU has no bfloat16 units) that may move its output by one bfloat16 step (2⁻⁸).
+    tol = 1e-6 if dtype == torch.float32 else 2e-3
+    torch.testing.assert_close(part, ref[mask], atol=tol, rtol=tol)
 
 
 @pytest.mark.parametrize("shape", [(3, 15, 15, 15), (2, 23, 23, 23), (2, 15, 19, 23)])

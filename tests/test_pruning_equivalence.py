@@ -35,12 +35,14 @@ def test_pruned_equals_unpruned_near_the_zero_level_set(ppc, shipped_model_path)
     b = pruned.grid.values_at(nodes + full.origin_index - pruned.origin_index)
     # the same up to float rounding: the head's matrix products run on different sets
     # of rows with and without pruning, and BLAS may order a row's sums by the set's size
-    np.testing.assert_allclose(a, b, rtol=0, atol=1e-6 * DX)
+    # (seen: 1.2e-6 Δx, 8 float32 steps, on an AVX2-only CPU; the issue's bound is 1e-4 Δx)
+    np.testing.assert_allclose(a, b, rtol=0, atol=1e-5 * DX)
     st = pruned.stats
     assert st["nodes_inferred"] < full.stats["nodes_inferred"]
     if ppc >= 2:
         assert st["nodes_pruned_inside"] > 0
-    # and the mesh is the same
+    # and the mesh is the same (a vertex moves by Δφ over φ's change along its edge:
+    # up to 2e-5 Δx seen on an AVX2-only CPU, where float32 sums are ordered differently)
     ma, mb = full.to_mesh(clean=False), pruned.to_mesh(clean=False)
     assert len(ma.vertices) == len(mb.vertices) and len(ma.triangles) == len(mb.triangles)
-    np.testing.assert_allclose(np.sort(np.asarray(ma.vertices), axis=0), np.sort(np.asarray(mb.vertices), axis=0), atol=1e-5 * DX)
+    np.testing.assert_allclose(np.sort(np.asarray(ma.vertices), axis=0), np.sort(np.asarray(mb.vertices), axis=0), atol=1e-4 * DX)
