@@ -932,6 +932,69 @@ def _bias_tanh_dot_bf16_py(h, bias, w, b2, out):  # pragma: no cover - compiled 
     return out
 
 
+def _conv0_relu_f32_py(big, k, lo, want, w, bias, out, mask):  # pragma: no cover - compiled below
+    """:func:`_conv0_relu_bf16_py` in float32: the same crops and layout, ``out`` (S, X, Y, Z, C)
+    float32 channels-last; products and sums in float32, in tap order."""
+    ns = out.shape[0]
+    X, Y, Z, C = out.shape[1], out.shape[2], out.shape[3], out.shape[4]
+    for s in range(ns):
+        x0, y0, z0 = k + lo[s, 0], k + lo[s, 1], k + lo[s, 2]
+        for x in range(X):
+            for y in range(Y):
+                r0 = big[s, x0 + x, y0 + y]
+                r1 = big[s, x0 + x, y0 + y + 1]
+                r2 = big[s, x0 + x + 1, y0 + y]
+                r3 = big[s, x0 + x + 1, y0 + y + 1]
+                for z in range(Z):
+                    v0, v1 = r0[z0 + z], r0[z0 + z + 1]
+                    v2, v3 = r1[z0 + z], r1[z0 + z + 1]
+                    v4, v5 = r2[z0 + z], r2[z0 + z + 1]
+                    v6, v7 = r3[z0 + z], r3[z0 + z + 1]
+                    o = out[s, x, y, z]
+                    for c in range(C):
+                        a = v0 * w[0, c]
+                        a += v1 * w[1, c]
+                        a += v2 * w[2, c]
+                        a += v3 * w[3, c]
+                        a += v4 * w[4, c]
+                        a += v5 * w[5, c]
+                        a += v6 * w[6, c]
+                        a += v7 * w[7, c]
+                        a += bias[c]
+                        o[c] = a if a > 0 else np.float32(0.0)
+        mx, my, mz = mask.shape[1], mask.shape[2], mask.shape[3]
+        for x in range(mx):
+            for y in range(my):
+                src = want[s, lo[s, 0] + x, lo[s, 1] + y]
+                dst = mask[s, x, y]
+                for z in range(mz):
+                    dst[z] = src[lo[s, 2] + z]
+    return out
+
+
+def _bias_tanh_f32_py(h, bias, out):  # pragma: no cover - compiled below
+    """``out = tanh(h + bias)``: h, out (n, C) float32, bias (C,) float32."""
+    n, C = h.shape
+    for t in range(n):
+        src = h[t]
+        dst = out[t]
+        for c in range(C):
+            dst[c] = _tanh32(src[c] + bias[c])
+    return out
+
+
+def _bias_tanh_dot_f32_py(h, bias, w, b2, out):  # pragma: no cover - compiled below
+    """``out = b2 + Σ_c w[c] tanh(h[:, c] + bias[c])``: h (n, C) float32, out (n,) float32."""
+    n, C = h.shape
+    for t in range(n):
+        src = h[t]
+        acc = np.float32(0.0)
+        for c in range(C):
+            acc += w[c] * _tanh32(src[c] + bias[c])
+        out[t] = acc + b2
+    return out
+
+
 if HAVE_NUMBA:
     # error_model="numpy": no zero-division checks, which would keep the loops scalar;
     # "contract": the polynomial's multiply-adds as FMAs (the loops are bound by the
@@ -949,8 +1012,14 @@ if HAVE_NUMBA:
     bias_tanh_dot_bf16 = numba.njit(cache=True, nogil=True, error_model="numpy", fastmath={"reassoc", "contract"})(
         _bias_tanh_dot_bf16_py
     )
+    conv0_relu_f32 = numba.njit(cache=True, nogil=True, error_model="numpy", fastmath={"contract"})(_conv0_relu_f32_py)
+    bias_tanh_f32 = numba.njit(cache=True, nogil=True, error_model="numpy", fastmath={"contract"})(_bias_tanh_f32_py)
+    bias_tanh_dot_f32 = numba.njit(cache=True, nogil=True, error_model="numpy", fastmath={"reassoc", "contract"})(
+        _bias_tanh_dot_f32_py
+    )
 else:  # pragma: no cover
     tanh32_array = relu_max_pool = relu_rows = conv0_relu_bf16 = bias_tanh_bf16 = bias_tanh_dot_bf16 = None
+    conv0_relu_f32 = bias_tanh_f32 = bias_tanh_dot_f32 = None
 
 
 def _stagger_flags_py(labels, value):  # pragma: no cover - compiled below

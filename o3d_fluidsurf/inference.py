@@ -60,11 +60,16 @@ def prepare_model(model: FluidSDFNet, precision: Precision, device: torch.device
     bfloat16 gets a converted copy in channels-last layout (oneDNN's fast path for
     small 3-D convolutions; ~1.5–2× over bfloat16 in the default layout, measured
     with ``pipelines/benchmark.py --network``); the caller's model is left unchanged.
-    On the CPU with numba, the copy also carries a :class:`~o3d_fluidsurf.network.CompiledHead`
-    (``model.compiled_head``), which :meth:`~o3d_fluidsurf.network.FluidSDFNet.dense_values`
-    then uses with its compiled pooling.
+    On the CPU with numba, bfloat16 and float32 alike get a channels-last copy that
+    carries a :class:`~o3d_fluidsurf.network.CompiledHead` (``model.compiled_head``),
+    which :meth:`~o3d_fluidsurf.network.FluidSDFNet.dense_values` then uses with its
+    compiled pooling; elsewhere float32 is the model itself, moved to ``device``.
     """
     device = torch.device(device)
+    from . import _kernels
+    from .network import CompiledHead
+
+    compiled = device.type == "cpu" and _kernels.HAVE_NUMBA
     if precision == "bfloat16":
         model = copy.deepcopy(model).to(device=device)
         # the convolutions and linear0 (~90 % of the products) in bfloat16; the rest of
@@ -72,11 +77,17 @@ def prepare_model(model: FluidSDFNet, precision: Precision, device: torch.device
         for conv in (model.conv0, model.conv1, model.conv2, model.conv3):
             conv.to(dtype=torch.bfloat16, memory_format=torch.channels_last_3d)
         model.linear0.to(torch.bfloat16)
-        from . import _kernels
-        from .network import CompiledHead
-
-        if device.type == "cpu" and _kernels.HAVE_NUMBA:
+        if compiled:
             model.compiled_head = CompiledHead(model)
+        return model.eval()
+    if compiled:
+        # float32 on the CPU (the default where it has no bfloat16 units): channels-last
+        # convolutions, ~1.3× oneDNN's speed in the default layout on an AVX2 CPU for
+        # the trunk, and the compiled head (see CompiledHead; measured, docs/performance.md)
+        model = copy.deepcopy(model).to(device=device)
+        for conv in (model.conv0, model.conv1, model.conv2, model.conv3):
+            conv.to(memory_format=torch.channels_last_3d)
+        model.compiled_head = CompiledHead(model)
         return model.eval()
     return model.to(device).eval()
 
@@ -131,7 +142,7 @@ def run_dense(
         x = torch.from_numpy(np.ascontiguousarray(cells, dtype=np.float32)).to(device).unsqueeze(1)
     if model.conv0.weight.dtype != dtype:
         model = prepare_model(model, precision, device)
-    if dtype == torch.bfloat16:
+    if dtype == torch.bfloat16 or getattr(model, "compiled_head", None) is not None:
         x = x.to(dtype).contiguous(memory_format=torch.channels_last_3d)
     nodes = (cells.shape[0],) + tuple(d - SHRINK for d in cells.shape[1:])
     if mask is not None:

@@ -96,12 +96,13 @@ class FluidSDFNet(nn.Module):
         ----------
         cells : (B, 1, L, L, L) features (float32, or bfloat16 for a converted trunk).
         mask : (B, L−7, L−7, L−7) bool or None.
-        compiled : bool or None. The compiled bfloat16 path (:class:`CompiledHead`): the
-            pooling in one pass (exact) and the head as two bfloat16 matrix products
-            with compiled bias, tanh and output passes (within bfloat16 rounding of the
-            torch path, tested). None: when the model was prepared for it
-            (:func:`o3d_fluidsurf.inference.prepare_model`, bfloat16 on the CPU with
-            numba). False: torch only, the reference.
+        compiled : bool or None. The compiled path (:class:`CompiledHead`): the
+            pooling in one pass (exact) and the head as two matrix products in the
+            trunk's dtype with compiled bias, tanh and output passes (in bfloat16 within
+            its rounding of the torch path, in float32 within ~10⁻⁶; tested). None: when
+            the model was prepared for it (:func:`o3d_fluidsurf.inference.prepare_model`
+            on the CPU with numba) and ``cells`` has the trunk's dtype. False: torch
+            only, the reference.
 
         Returns
         -------
@@ -110,9 +111,9 @@ class FluidSDFNet(nn.Module):
         """
         head = getattr(self, "compiled_head", None)
         if compiled is None:
-            compiled = head is not None and cells.dtype == torch.bfloat16 and cells.device.type == "cpu"
+            compiled = head is not None and cells.dtype == head.dtype and cells.device.type == "cpu"
         if compiled and head is None:
-            raise ModelError("compiled=True needs a model from prepare_model(model, 'bfloat16', cpu) with numba installed")
+            raise ModelError("compiled=True needs a model from prepare_model(model, precision, cpu) with numba installed")
         x = _relu_(self.conv0(cells))
         if compiled:
             return self._compiled_after_conv0(x, mask)
@@ -144,11 +145,11 @@ class FluidSDFNet(nn.Module):
     def dense_values_boxes(
         self, boxes: np.ndarray, k: int, lo: np.ndarray, want: np.ndarray, crop: Sequence[int]
     ) -> np.ndarray:
-        """:meth:`dense_values` (compiled bfloat16 path) on crops of float32 feature boxes.
+        """:meth:`dense_values` (compiled path, bfloat16 or float32) on crops of float32 feature boxes.
 
         conv0 and its ReLU run as one compiled pass from the float32 features
         (:class:`CompiledHead`), which also cuts the crops; the rest as in
-        :meth:`dense_values`. Within bfloat16 rounding of it (tested).
+        :meth:`dense_values`. Within the trunk dtype's rounding of it (tested).
 
         Parameters
         ----------
@@ -163,7 +164,7 @@ class FluidSDFNet(nn.Module):
         """
         head = getattr(self, "compiled_head", None)
         if head is None:
-            raise ModelError("dense_values_boxes needs a model from prepare_model(model, 'bfloat16', cpu) with numba installed")
+            raise ModelError("dense_values_boxes needs a model from prepare_model(model, precision, cpu) with numba installed")
         with torch.inference_mode():
             x, mask = head.conv0(boxes, k, lo, want, crop)
             return self._compiled_after_conv0(x, mask).numpy()
@@ -199,7 +200,7 @@ def _relu_max_pool_compiled(x: torch.Tensor) -> torch.Tensor:
 
 
 class CompiledHead:
-    """The head of a bfloat16 model, for :meth:`FluidSDFNet.dense_values` with ``compiled``.
+    """The head of a bfloat16 or float32 model, for :meth:`FluidSDFNet.dense_values` with ``compiled``.
 
     torch runs the head as seven passes over the nodes (the masked row gather, linear0,
     the conversion to float32, tanh, linear1, tanh, linear2), and the small float32
@@ -212,28 +213,38 @@ class CompiledHead:
     float32.
     Against the torch path this also rounds linear1's weights and inputs to bfloat16.
 
+    A float32 model (the path of CPUs without bfloat16 units) gets the same passes in
+    float32: there torch's tanh took ~2.4 ns per value (AVX2, measured), ours ~0.3, and
+    the head was the largest layer of the network. It differs from the torch path only
+    by the rational tanh and the order of sums.
+
     Built by :func:`o3d_fluidsurf.inference.prepare_model` from the model's weights
     at that moment (inference only: later changes to the weights are not seen).
     """
 
     def __init__(self, model: "FluidSDFNet") -> None:
+        # the trunk's dtype, as prepare_model left it, is the head's
+        dt = model.conv3.weight.dtype
+        if dt not in (torch.bfloat16, torch.float32):
+            raise ModelError(f"CompiledHead needs a bfloat16 or float32 trunk, got {dt}")
+        self.dtype = dt
         with torch.no_grad():
-            self.w0t = model.linear0.weight.detach().to(torch.bfloat16).t().contiguous()
+            self.w0t = model.linear0.weight.detach().to(dt).t().contiguous()
             self.b0 = model.linear0.bias.detach().float().numpy().copy()
-            self.w1t = model.linear1.weight.detach().to(torch.bfloat16).t().contiguous()
+            self.w1t = model.linear1.weight.detach().to(dt).t().contiguous()
             self.b1 = model.linear1.bias.detach().float().numpy().copy()
             self.w2 = model.linear2.weight.detach()[0].float().numpy().copy()
             self.b2 = np.float32(model.linear2.bias.detach().float().item())
-            # conv0 for dense_values_boxes: (8 taps in (dx, dy, dz) order, C0), bfloat16 values
-            w = model.conv0.weight.detach().to(torch.bfloat16)[:, 0]
+            # conv0 for dense_values_boxes: (8 taps in (dx, dy, dz) order, C0), in the trunk's dtype
+            w = model.conv0.weight.detach().to(dt)[:, 0]
             self.w_conv0 = w.permute(1, 2, 3, 0).reshape(8, -1).float().numpy().copy()
-            self.b_conv0 = model.conv0.bias.detach().to(torch.bfloat16).float().numpy().copy()
+            self.b_conv0 = model.conv0.bias.detach().to(dt).float().numpy().copy()
 
     def conv0(
         self, boxes: np.ndarray, k: int, lo: np.ndarray, want: np.ndarray, crop: Sequence[int]
     ) -> tuple[torch.Tensor, torch.Tensor]:
         """``relu(conv0)`` of the crops (see :meth:`FluidSDFNet.dense_values_boxes`) →
-        ((S, C0, cx + 6, cy + 6, cz + 6) bfloat16 channels-last, (S, cx, cy, cz) bool mask)."""
+        ((S, C0, cx + 6, cy + 6, cz + 6) channels-last in the trunk's dtype, (S, cx, cy, cz) bool mask)."""
         from . import _kernels
 
         cx, cy, cz = (int(v) for v in crop)
@@ -247,16 +258,20 @@ class CompiledHead:
         need = np.asarray([cx, cy, cz]) + lo
         if s and (lo.min() < 0 or (need > np.asarray(want.shape[1:])).any() or (k + need + SHRINK > np.asarray(boxes.shape[1:])).any()):
             raise InputError(f"crops {crop} at offsets lo (k = {k}) pass the boxes {boxes.shape[1:]} or want {want.shape[1:]}")
-        out = torch.empty((s, cx + SHRINK - 1, cy + SHRINK - 1, cz + SHRINK - 1, c0), dtype=torch.bfloat16)
+        out = torch.empty((s, cx + SHRINK - 1, cy + SHRINK - 1, cz + SHRINK - 1, c0), dtype=self.dtype)
         mask = np.empty((s, cx, cy, cz), np.bool_)
-        _kernels.conv0_relu_bf16(
+        if self.dtype == torch.bfloat16:
+            kernel, dst = _kernels.conv0_relu_bf16, out.view(torch.int16).numpy()
+        else:
+            kernel, dst = _kernels.conv0_relu_f32, out.numpy()
+        kernel(
             np.ascontiguousarray(boxes, np.float32), int(k), np.ascontiguousarray(lo),
-            np.ascontiguousarray(want, np.bool_), self.w_conv0, self.b_conv0, out.view(torch.int16).numpy(), mask,
+            np.ascontiguousarray(want, np.bool_), self.w_conv0, self.b_conv0, dst, mask,
         )
         return out.permute(0, 4, 1, 2, 3), torch.from_numpy(mask)
 
     def __call__(self, x: torch.Tensor, mask: torch.Tensor | None) -> torch.Tensor:
-        """conv3's output before its ReLU, ``(B, C3, n, n, n)`` bfloat16 → φ/Δx (float32)."""
+        """conv3's output before its ReLU, ``(B, C3, n, n, n)`` in the trunk's dtype → φ/Δx (float32)."""
         from . import _kernels
 
         b, c3 = x.shape[0], x.shape[1]
@@ -273,14 +288,21 @@ class CompiledHead:
             n = int(np.count_nonzero(pick))
         # conv3's ReLU and the selection of the rows in one pass, into rows rounded up
         # to one matmul shape per 1024 (see dense_values); the padding rows are zero
-        g = torch.empty((head_rows(n), c3), dtype=torch.bfloat16)
-        _kernels.relu_rows(flat.view(torch.int16).numpy(), pick, g.view(torch.int16).numpy())
+        as_int = _INT_VIEW[self.dtype]
+        g = torch.empty((head_rows(n), c3), dtype=self.dtype)
+        _kernels.relu_rows(flat.view(as_int).numpy(), pick, g.view(as_int).numpy())
         h = torch.mm(g, self.w0t)
-        t = torch.empty_like(h)
-        _kernels.bias_tanh_bf16(h.view(torch.int16).numpy(), self.b0, t.view(torch.int16).numpy())
-        h1 = torch.mm(t, self.w1t)
         out = np.empty(g.shape[0], np.float32)
-        _kernels.bias_tanh_dot_bf16(h1.view(torch.int16).numpy(), self.b1, self.w2, self.b2, out)
+        if self.dtype == torch.bfloat16:
+            t = torch.empty_like(h)
+            _kernels.bias_tanh_bf16(h.view(torch.int16).numpy(), self.b0, t.view(torch.int16).numpy())
+            h1 = torch.mm(t, self.w1t)
+            _kernels.bias_tanh_dot_bf16(h1.view(torch.int16).numpy(), self.b1, self.w2, self.b2, out)
+        else:
+            t = torch.empty_like(h)  # not in place: aliased, the pass ran 3× slower (measured)
+            _kernels.bias_tanh_f32(h.numpy(), self.b0, t.numpy())
+            h1 = torch.mm(t, self.w1t)
+            _kernels.bias_tanh_dot_f32(h1.numpy(), self.b1, self.w2, self.b2, out)
         phi = torch.from_numpy(out[:n])
         return phi if mask is not None else phi.reshape((b,) + tuple(nodes))
 

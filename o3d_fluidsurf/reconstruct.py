@@ -198,10 +198,10 @@ class _Reconstruction:
         self.pool: ThreadPoolExecutor | None = None  # runs the network's batches, when set
         # the per-job label gather and store compiled (numba) or in numpy (the reference)
         self.compiled_jobs = HAVE_NUMBA
-        # bfloat16 on the CPU with the compiled head: conv0 and the crops compiled
+        # on the CPU with the compiled head (bfloat16 or float32): conv0 and the crops compiled
         # (else numpy copies and run_dense, the reference)
         self.compiled_conv0 = (
-            HAVE_NUMBA and precision == "bfloat16" and device.type == "cpu" and getattr(net, "compiled_head", None) is not None
+            HAVE_NUMBA and device.type == "cpu" and getattr(net, "compiled_head", None) is not None
         )
         self.computed = 0  # nodes the network evaluated (boxes cropped, see _crops), ≥ nodes inferred
         self.flops = 0  # multiply-adds × 2 of those evaluations (network_flops in the stats)

@@ -42,6 +42,7 @@ stage's seconds, as a fraction of a square torch matmul's rate (edge ``--matmul-
 from __future__ import annotations
 
 import argparse
+import functools
 import json
 import math
 import os
@@ -346,18 +347,28 @@ def _warmup(spec: Mapping[str, Any], run: Any, dtype: Any = np.float64) -> dict[
 def _worker_matmul(spec: Mapping[str, Any]) -> dict[str, Any]:
     import torch
 
+    from o3d_fluidsurf.inference import cpu_has_native_bf16
+
     torch.set_num_threads(int(spec["threads"]))
-    return {
-        "matmul_flop_rate": {dt: matmul_rate(dt, int(spec.get("matmul_n", 2048))) for dt in ("float32", "bfloat16")},
-        "matmul_n": int(spec.get("matmul_n", 2048)),
-    }
+    n = int(spec.get("matmul_n", 2048))
+    # without bfloat16 units oneDNN emulates it (minutes per product, and no network runs
+    # in it by default): its rate is then not measured (None)
+    bf16 = matmul_rate("bfloat16", n) if cpu_has_native_bf16() else None
+    return {"matmul_flop_rate": {"float32": matmul_rate("float32", n), "bfloat16": bf16}, "matmul_n": n}
+
+
+def _gflops(rate: float | None) -> str:
+    """A FLOP rate as GFLOP/s for the printouts; "not measured" for None."""
+    return "not measured (no bfloat16 units)" if rate is None else f"{rate / 1e9:.1f} GFLOP/s"
 
 
 def network_rates(tiles: int = 32, tile: int = 8, reps: int = 5) -> dict[str, float]:
     """FLOP/s of the shipped model's dense form on ``tiles`` random tiles, per arithmetic and layout.
 
-    Variants: float32; bfloat16 in the default layout; bfloat16 channels-last (what
-    :func:`o3d_fluidsurf.inference.prepare_model` gives). Best of ``reps`` calls after one
+    Variants: float32 (``dense``, the reference); float32 as
+    :func:`o3d_fluidsurf.inference.prepare_model` gives it (channels-last, compiled head,
+    ``dense_values``); and where the CPU has bfloat16 units, bfloat16 in the default
+    layout and prepared (channels-last, compiled head). Best of ``reps`` calls after one
     warm-up call, on torch's current threads; FLOPs from :func:`dense_flops_per_node`.
     """
     import copy
@@ -365,29 +376,32 @@ def network_rates(tiles: int = 32, tile: int = 8, reps: int = 5) -> dict[str, fl
     import torch
 
     import o3d_fluidsurf as fs
-    from o3d_fluidsurf.inference import prepare_model
+    from o3d_fluidsurf.inference import cpu_has_native_bf16, prepare_model
 
+    cpu = torch.device("cpu")
     model = fs.load_model().eval()
     L = tile + 7
     x = torch.rand(tiles, 1, L, L, L, generator=torch.Generator().manual_seed(0))
-    xb = x.to(torch.bfloat16)
+    xc = x.contiguous(memory_format=torch.channels_last_3d)
     variants = {
-        "float32": (model, x),
-        "bfloat16": (copy.deepcopy(model).to(torch.bfloat16), xb),
-        "bfloat16 channels-last": (
-            prepare_model(model, "bfloat16", torch.device("cpu")),
-            xb.contiguous(memory_format=torch.channels_last_3d),
-        ),
+        "float32": functools.partial(model.dense, x),
+        "float32 prepared": functools.partial(prepare_model(model, "float32", cpu).dense_values, xc),
     }
+    if cpu_has_native_bf16():
+        xb = x.to(torch.bfloat16)
+        variants["bfloat16"] = functools.partial(copy.deepcopy(model).to(torch.bfloat16).dense, xb)
+        variants["bfloat16 prepared"] = functools.partial(
+            prepare_model(model, "bfloat16", cpu).dense_values, xb.contiguous(memory_format=torch.channels_last_3d)
+        )
     flops = tiles * tile**3 * dense_flops_per_node(model.channels, model.hidden, tile)
     out = {}
     with torch.inference_mode():
-        for name, (m, xi) in variants.items():
-            m.dense(xi)
+        for name, call in variants.items():
+            call()
             best = math.inf
             for _ in range(reps):
                 t0 = time.perf_counter()
-                m.dense(xi)
+                call()
                 best = min(best, time.perf_counter() - t0)
             out[name] = flops / best
     return out
@@ -950,8 +964,8 @@ def _doc_section(r: Mapping[str, Any], plot_rel: str) -> str:
     )
     if mm:
         L.append(
-            f"- Matmul rates measured in the same run: float32 {mm.get('float32', math.nan) / 1e9:.1f} GFLOP/s, "
-            f"bfloat16 {mm.get('bfloat16', math.nan) / 1e9:.1f} GFLOP/s. The inference stage's seconds include "
+            f"- Matmul rates measured in the same run: float32 {_gflops(mm.get('float32'))}, "
+            f"bfloat16 {_gflops(mm.get('bfloat16'))}. The inference stage's seconds include "
             "gathering the feature boxes and the feature-pruning rule, so the fraction is a lower bound on the "
             "network's own efficiency."
         )
@@ -1089,9 +1103,10 @@ def _network_main(a: argparse.Namespace, argv: Sequence[str]) -> int:
     print(f"dense form on {r['batch_tiles']} tiles of {r['tile_nodes']}³ nodes, {a.threads} threads")
     print(f"{'variant':<26}{'GFLOP/s':>10}{'of matmul':>11}")
     for name, rate in r["network_flop_rate"].items():
-        ref = mm[name.split()[0]]
-        print(f"{name:<26}{rate / 1e9:>10.1f}{100 * rate / ref:>10.1f}%")
-    print(f"matmul {r['matmul_n']}²: float32 {mm['float32'] / 1e9:.1f}, bfloat16 {mm['bfloat16'] / 1e9:.1f} GFLOP/s")
+        ref = mm.get(name.split()[0])
+        frac = f"{100 * rate / ref:>10.1f}%" if ref else f"{'—':>11}"
+        print(f"{name:<26}{rate / 1e9:>10.1f}{frac}")
+    print(f"matmul {r['matmul_n']}²: float32 {_gflops(mm['float32'])}, bfloat16 {_gflops(mm['bfloat16'])}")
     if a.json is not None:
         from o3d_fluidsurf.io import atomic_output
 
@@ -1147,8 +1162,8 @@ def main(argv: Sequence[str] | None = None) -> int:
         result["matmul_flop_rate"] = a.matmul
         result["matmul_n"] = mm["matmul_n"]
         print(
-            f"matmul {mm['matmul_n']}²: float32 {a.matmul['float32'] / 1e9:.1f} GFLOP/s, "
-            f"bfloat16 {a.matmul['bfloat16'] / 1e9:.1f} GFLOP/s ({a.threads} threads)"
+            f"matmul {mm['matmul_n']}²: float32 {_gflops(a.matmul['float32'])}, "
+            f"bfloat16 {_gflops(a.matmul['bfloat16'])} ({a.threads} threads)"
         )
         for n in a.particles:
             entry = run_scene(n, a, workdir)

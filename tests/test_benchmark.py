@@ -259,7 +259,12 @@ def small_run(tmp_path_factory):
 def test_small_run_ours_fields(small_run):
     r = small_run
     assert r["threads"] == 1 and set(r["matmul_flop_rate"]) == {"float32", "bfloat16"}
-    assert all(v > 0 for v in r["matmul_flop_rate"].values())
+    from o3d_fluidsurf.inference import cpu_has_native_bf16
+
+    assert r["matmul_flop_rate"]["float32"] > 0
+    # emulated bfloat16 is not measured (minutes per product)
+    bf16 = r["matmul_flop_rate"]["bfloat16"]
+    assert bf16 > 0 if cpu_has_native_bf16() else bf16 is None
     assert r["machine"]["cores"] >= 1 and r["command"].startswith("python pipelines/benchmark.py --particles 5000")
     (scene,) = r["scenes"]
     pts, dx = dam_break_scene(5000)
@@ -411,8 +416,11 @@ def test_merge_results_later_file_wins(tmp_path):
 
 
 def test_network_rates_cover_every_variant():
+    from o3d_fluidsurf.inference import cpu_has_native_bf16
+
     rates = B.network_rates(tiles=2, reps=1)
-    assert set(rates) == {"float32", "bfloat16", "bfloat16 channels-last"}
+    want = {"float32", "float32 prepared"} | ({"bfloat16", "bfloat16 prepared"} if cpu_has_native_bf16() else set())
+    assert set(rates) == want
     assert all(np.isfinite(v) and v > 0 for v in rates.values())
 
 

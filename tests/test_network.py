@@ -94,6 +94,67 @@ def test_compiled_bf16_path_matches_torch_path(shape):
     assert float(e_fast.max()) < 0.06
 
 
+@pytest.mark.parametrize("shape", [(3, 15, 15, 15), (2, 23, 23, 23), (2, 15, 19, 23)])
+def test_compiled_float32_path_matches_torch_path(shape):
+    # float32 (CPUs without bfloat16 units): channels-last trunk, exact pooling, the head's
+    # products in float32 and the rational tanh: the reference's values to float rounding
+    from o3d_fluidsurf.inference import prepare_model
+
+    torch.manual_seed(5)
+    base = load_model()
+    net = prepare_model(base, "float32", torch.device("cpu"))
+    assert net is not base and getattr(base, "compiled_head", None) is None  # the caller's model untouched
+    assert net.compiled_head.dtype == torch.float32
+    assert net.conv1.weight.is_contiguous(memory_format=torch.channels_last_3d)
+    cells = torch.rand(shape) * 1.3
+    cells[0, :4] = 1.0
+    cells[-1, -4:] = 0.0
+    x = cells[:, None].contiguous(memory_format=torch.channels_last_3d)
+    with torch.inference_mode():
+        ref = base.dense(cells[:, None])[:, 0]
+        slow = net.dense_values(x, compiled=False)
+        fast = net.dense_values(x)  # compiled: the trunk's dtype
+        mask = torch.rand(fast.shape) < 0.6
+        fast_part = net.dense_values(x, mask)
+    assert fast.shape == ref.shape and fast.dtype == torch.float32
+    # φ/Δx of up to ~3: a few float32 steps apart (the bound is 1e-4 Δx)
+    torch.testing.assert_close(slow, ref, atol=1e-5, rtol=0)
+    torch.testing.assert_close(fast, ref, atol=1e-5, rtol=0)
+    torch.testing.assert_close(fast_part, fast[mask], atol=5e-6, rtol=0)
+    # and from float32 boxes with crops (conv0 compiled)
+    rng = np.random.default_rng(11)
+    boxes = (rng.random((3, 21, 21, 21)) * 1.4).astype(np.float32)
+    boxes[0, :6] = 1.0
+    k, crop = 2, (4, 8, 8)
+    lo = np.array([[0, 0, 0], [4, 0, 4], [2, 3, 1]])
+    want = np.zeros((3, 12, 12, 12), bool)
+    for s in range(3):
+        a, b, c = lo[s]
+        want[s, a : a + 4, b : b + 8, c : c + 8] = rng.random((4, 8, 8)) < 0.5
+    with torch.inference_mode():
+        got = net.dense_values_boxes(boxes, k, lo, want, crop)
+        y, _ = net.compiled_head.conv0(boxes, k, lo, want, crop)
+        assert y.dtype == torch.float32 and y.is_contiguous(memory_format=torch.channels_last_3d)
+    cells = np.stack([boxes[s, k + lo[s, 0] : k + lo[s, 0] + 11, k + lo[s, 1] : k + lo[s, 1] + 15, k + lo[s, 2] : k + lo[s, 2] + 15] for s in range(3)])
+    sub = np.stack([want[s, lo[s, 0] : lo[s, 0] + 4, lo[s, 1] : lo[s, 1] + 8, lo[s, 2] : lo[s, 2] + 8] for s in range(3)])
+    with torch.inference_mode():
+        expect = base.dense(torch.from_numpy(cells)[:, None])[:, 0][torch.from_numpy(sub)]
+    np.testing.assert_allclose(got, expect.numpy(), rtol=0, atol=1e-5)
+
+
+def test_float32_head_passes():
+    from o3d_fluidsurf import _kernels
+
+    rng = np.random.default_rng(12)
+    h = rng.normal(0, 2, (300, 64)).astype(np.float32)
+    bias = rng.normal(0, 1, 64).astype(np.float32)
+    out = _kernels.bias_tanh_f32(h, bias, np.empty_like(h))
+    np.testing.assert_allclose(out, np.tanh(h.astype(np.float64) + bias), rtol=0, atol=5e-7)
+    w = rng.normal(0, 1, 32).astype(np.float32)
+    y = _kernels.bias_tanh_dot_f32(h[:, :32].copy(), bias[:32].copy(), w, np.float32(0.25), np.empty(300, np.float32))
+    np.testing.assert_allclose(y, np.tanh(h[:, :32].astype(np.float64) + bias[:32]) @ w + 0.25, atol=1e-5)
+
+
 def test_compiled_pooling_is_exact():
     from o3d_fluidsurf.network import _relu_max_pool_2_stride_1, _relu_max_pool_compiled
 
