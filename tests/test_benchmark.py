@@ -380,6 +380,25 @@ def test_write_doc_figures_plot_and_kept_sections(tmp_path):
     assert "**4.00×**" in text and "(over 3 GB: not met)" in text
 
 
+def test_write_doc_named_section_sits_beside_the_main_one(tmp_path):
+    a = _fake_results(tmp_path / "a.json", [1_000_000], 1e-5, 5e-6, 2000.0)
+    c = _fake_results(tmp_path / "c.json", [1_000_000], 2e-5, 5e-6, 4000.0)
+    doc = tmp_path / "performance.md"
+    B.write_doc([a], doc, tmp_path / "scaling.png")
+    B.write_doc([c], doc, tmp_path / "scaling_avx2.png", section="avx2")
+    text = doc.read_text()
+    begin, end = B.doc_markers("avx2")
+    assert text.count(B.DOC_BEGIN) == 1 and text.count(begin) == 1 and text.count(end) == 1
+    assert "**2.00×**" in text and "**4.00×**" in text
+    assert "## Ours against splashsurf (avx2)" in text and "](scaling_avx2.png)" in text
+    # rebuilding the main section keeps the named one, and the other way round
+    B.write_doc([c], doc, tmp_path / "scaling.png")
+    text = doc.read_text()
+    assert text.count(begin) == 1 and "**2.00×**" not in text
+    with pytest.raises(B.BenchmarkError, match="section must be"):
+        B.doc_markers("a b")
+
+
 def test_write_doc_on_small_sizes_says_what_is_missing(tmp_path):
     a = _fake_results(tmp_path / "a.json", [20_000, 50_000], 1e-4, 1e-5, 1e4)
     doc = tmp_path / "performance.md"
