@@ -464,3 +464,22 @@ def test_ab_versions_summary():
         ab_versions.summarise([1.0], [1.0, 2.0])
     with pytest.raises(ValueError, match="positive"):
         ab_versions.summarise([0.0], [1.0])
+
+
+def test_profile_network_times_each_piece_and_restores_the_package():
+    import profile_network
+
+    from o3d_fluidsurf import network, pruning
+
+    before = (network.CompiledHead.__call__, pruning.feature_inside, torch.nn.functional.conv3d)
+    r = profile_network.profile(3000, threads=1, warmup=0)
+    assert (network.CompiledHead.__call__, pruning.feature_inside, torch.nn.functional.conv3d) == before
+    sec = r["thread_seconds"]
+    call = sec["network call (all below but gathers, rule, labels)"]
+    assert {"conv1", "conv2", "conv3", "box gathers", "label and value store"} <= set(sec)
+    assert r["calls"]["box gathers"] >= r["calls"]["network call (all below but gathers, rule, labels)"] > 0
+    # the layers run inside the network calls, on the same threads
+    layers = sum(v for k, v in sec.items() if k.startswith(("conv", "pool", "head")))
+    assert 0 < layers <= call * 1.05 + 1e-3
+    text = profile_network.format_profile(r)
+    assert "ns/node" in text and "conv3" in text and f"{r['nodes_computed']:,} nodes computed" in text
