@@ -48,6 +48,7 @@ import math
 import os
 import platform
 import resource
+import shlex
 import statistics
 import subprocess
 import sys
@@ -103,6 +104,8 @@ def doc_markers(section: str = "") -> tuple[str, str]:
         f"<!-- benchmark.py --write-doc --section {section}: begin (generated, do not edit) -->",
         f"<!-- benchmark.py --write-doc --section {section}: end -->",
     )
+
+
 #: Sizes the issue asks for in the doc (particles requested).
 DOC_SIZES = (100_000, 300_000, 1_000_000, 3_000_000)
 #: Ours' stages in pipeline order; unknown stage names a newer pipeline reports are kept after them.
@@ -1116,6 +1119,7 @@ def _parser() -> argparse.ArgumentParser:
         default="",
         help="with --write-doc: a named section of its own (e.g. results from another machine), beside the main one",
     )
+    ap.add_argument("--title", default=None, help="with --write-doc: the section's heading")
     ap.add_argument("--doc", type=Path, default=DOC_PATH)
     ap.add_argument("--plot", type=Path, default=PLOT_PATH)
     ap.add_argument("--worker", choices=tuple(WORKERS), help=argparse.SUPPRESS)
@@ -1157,7 +1161,12 @@ def main(argv: Sequence[str] | None = None) -> int:
             if not p.is_file():
                 ap.error(f"--write-doc: no such results file: {p}")
         doc = write_doc(
-            a.write_doc, a.doc, a.plot, command="python pipelines/benchmark.py " + " ".join(argv), section=a.section
+            a.write_doc,
+            a.doc,
+            a.plot,
+            command="python pipelines/benchmark.py " + shlex.join(argv),
+            section=a.section,
+            title=a.title,
         )
         print(f"wrote {doc} and {a.plot}")
         return 0

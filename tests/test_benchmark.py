@@ -397,6 +397,12 @@ def test_write_doc_named_section_sits_beside_the_main_one(tmp_path):
     assert text.count(begin) == 1 and "**2.00×**" not in text
     with pytest.raises(B.BenchmarkError, match="section must be"):
         B.doc_markers("a b")
+    # from the command line, with a heading of its own and the command quoted as run
+    args = ["--write-doc", str(c), "--section", "avx2", "--title", "On AVX2 (float32)"]
+    assert B.main([*args, "--doc", str(doc), "--plot", str(tmp_path / "scaling_avx2.png")]) == 0
+    text = doc.read_text()
+    assert text.count(begin) == 1 and "## On AVX2 (float32)" in text and "'On AVX2 (float32)'" in text
+    assert "## Ours against splashsurf (avx2)" not in text and text.count(B.DOC_BEGIN) == 1
 
 
 def test_write_doc_on_small_sizes_says_what_is_missing(tmp_path):
