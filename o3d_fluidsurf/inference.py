@@ -70,26 +70,21 @@ def prepare_model(model: FluidSDFNet, precision: Precision, device: torch.device
     from .network import CompiledHead
 
     compiled = device.type == "cpu" and _kernels.HAVE_NUMBA
-    if precision == "bfloat16":
-        model = copy.deepcopy(model).to(device=device)
-        # the convolutions and linear0 (~90 % of the products) in bfloat16; the rest of
-        # the head stays float32 (cheaper tanh, 0.009 instead of 0.014 Δx max deviation)
-        for conv in (model.conv0, model.conv1, model.conv2, model.conv3):
-            conv.to(dtype=torch.bfloat16, memory_format=torch.channels_last_3d)
+    bf16 = precision == "bfloat16"
+    if not (bf16 or compiled):
+        return model.to(device).eval()
+    model = copy.deepcopy(model).to(device=device)
+    # channels-last trunk: in bfloat16 oneDNN's fast path, in float32 ~1.3× the default
+    # layout on an AVX2 CPU (docs/performance.md). bfloat16 converts the convolutions and
+    # linear0 (~90 % of the products); the rest of the head stays float32 (cheaper tanh,
+    # 0.009 instead of 0.014 Δx max deviation)
+    for conv in (model.conv0, model.conv1, model.conv2, model.conv3):
+        conv.to(dtype=torch.bfloat16 if bf16 else None, memory_format=torch.channels_last_3d)
+    if bf16:
         model.linear0.to(torch.bfloat16)
-        if compiled:
-            model.compiled_head = CompiledHead(model)
-        return model.eval()
     if compiled:
-        # float32 on the CPU (the default where it has no bfloat16 units): channels-last
-        # convolutions, ~1.3× oneDNN's speed in the default layout on an AVX2 CPU for
-        # the trunk, and the compiled head (see CompiledHead; measured, docs/performance.md)
-        model = copy.deepcopy(model).to(device=device)
-        for conv in (model.conv0, model.conv1, model.conv2, model.conv3):
-            conv.to(memory_format=torch.channels_last_3d)
         model.compiled_head = CompiledHead(model)
-        return model.eval()
-    return model.to(device).eval()
+    return model.eval()
 
 
 @contextlib.contextmanager

@@ -214,9 +214,9 @@ class CompiledHead:
     Against the torch path this also rounds linear1's weights and inputs to bfloat16.
 
     A float32 model (the path of CPUs without bfloat16 units) gets the same passes in
-    float32: there torch's tanh took ~2.4 ns per value (AVX2, measured), ours ~0.3, and
-    the head was the largest layer of the network. It differs from the torch path only
-    by the rational tanh and the order of sums.
+    float32: there torch's tanh took 2.4–5 ns per value (AVX2, one thread, measured),
+    ours ~1.5, and the head was the largest layer of the network. It differs from the
+    torch path only by the rational tanh and the order of sums.
 
     Built by :func:`o3d_fluidsurf.inference.prepare_model` from the model's weights
     at that moment (inference only: later changes to the weights are not seen).
@@ -293,13 +293,12 @@ class CompiledHead:
         _kernels.relu_rows(flat.view(as_int).numpy(), pick, g.view(as_int).numpy())
         h = torch.mm(g, self.w0t)
         out = np.empty(g.shape[0], np.float32)
+        t = torch.empty_like(h)  # not in place: aliased, the float32 pass ran 3× slower (measured)
         if self.dtype == torch.bfloat16:
-            t = torch.empty_like(h)
             _kernels.bias_tanh_bf16(h.view(torch.int16).numpy(), self.b0, t.view(torch.int16).numpy())
             h1 = torch.mm(t, self.w1t)
             _kernels.bias_tanh_dot_bf16(h1.view(torch.int16).numpy(), self.b1, self.w2, self.b2, out)
         else:
-            t = torch.empty_like(h)  # not in place: aliased, the pass ran 3× slower (measured)
             _kernels.bias_tanh_f32(h.numpy(), self.b0, t.numpy())
             h1 = torch.mm(t, self.w1t)
             _kernels.bias_tanh_dot_f32(h1.numpy(), self.b1, self.w2, self.b2, out)
