@@ -856,6 +856,31 @@ def _relu_rows_py(src, mask, out):  # pragma: no cover - compiled below
     return r
 
 
+def _conv0_tap_relu_py(v0, v1, v2, v3, v4, v5, v6, v7, w, bias, c):  # pragma: no cover - compiled below
+    """``relu(Σ_t v_t w[t, c] + bias[c])`` for conv0's eight taps (float32, summed in tap order)."""
+    a = v0 * w[0, c]
+    a += v1 * w[1, c]
+    a += v2 * w[2, c]
+    a += v3 * w[3, c]
+    a += v4 * w[4, c]
+    a += v5 * w[5, c]
+    a += v6 * w[6, c]
+    a += v7 * w[7, c]
+    a += bias[c]
+    return a if a > 0 else np.float32(0.0)
+
+
+def _crop_mask_py(want, lo, s, mask):  # pragma: no cover - compiled below
+    """``mask[s] = want[s]`` from offset ``lo[s]``: the crop's nodes to infer."""
+    mx, my, mz = mask.shape[1], mask.shape[2], mask.shape[3]
+    for x in range(mx):
+        for y in range(my):
+            src = want[s, lo[s, 0] + x, lo[s, 1] + y]
+            dst = mask[s, x, y]
+            for z in range(mz):
+                dst[z] = src[lo[s, 2] + z]
+
+
 def _conv0_relu_bf16_py(big, k, lo, want, w, bias, out, mask):  # pragma: no cover - compiled below
     """The network's first layer, ``relu(conv0)``, on crops of the feature boxes, in bfloat16.
 
@@ -889,23 +914,8 @@ def _conv0_relu_bf16_py(big, k, lo, want, w, bias, out, mask):  # pragma: no cov
                     v6, v7 = row[3, z], row[3, z + 1]
                     o = out[s, x, y, z]
                     for c in range(C):
-                        a = v0 * w[0, c]
-                        a += v1 * w[1, c]
-                        a += v2 * w[2, c]
-                        a += v3 * w[3, c]
-                        a += v4 * w[4, c]
-                        a += v5 * w[5, c]
-                        a += v6 * w[6, c]
-                        a += v7 * w[7, c]
-                        a += bias[c]
-                        o[c] = _f32_to_bf16(a if a > 0 else np.float32(0.0))
-        mx, my, mz = mask.shape[1], mask.shape[2], mask.shape[3]
-        for x in range(mx):
-            for y in range(my):
-                src = want[s, lo[s, 0] + x, lo[s, 1] + y]
-                dst = mask[s, x, y]
-                for z in range(mz):
-                    dst[z] = src[lo[s, 2] + z]
+                        o[c] = _f32_to_bf16(_conv0_tap_relu(v0, v1, v2, v3, v4, v5, v6, v7, w, bias, c))
+        _crop_mask(want, lo, s, mask)
     return out
 
 
@@ -952,23 +962,8 @@ def _conv0_relu_f32_py(big, k, lo, want, w, bias, out, mask):  # pragma: no cove
                     v6, v7 = r3[z0 + z], r3[z0 + z + 1]
                     o = out[s, x, y, z]
                     for c in range(C):
-                        a = v0 * w[0, c]
-                        a += v1 * w[1, c]
-                        a += v2 * w[2, c]
-                        a += v3 * w[3, c]
-                        a += v4 * w[4, c]
-                        a += v5 * w[5, c]
-                        a += v6 * w[6, c]
-                        a += v7 * w[7, c]
-                        a += bias[c]
-                        o[c] = a if a > 0 else np.float32(0.0)
-        mx, my, mz = mask.shape[1], mask.shape[2], mask.shape[3]
-        for x in range(mx):
-            for y in range(my):
-                src = want[s, lo[s, 0] + x, lo[s, 1] + y]
-                dst = mask[s, x, y]
-                for z in range(mz):
-                    dst[z] = src[lo[s, 2] + z]
+                        o[c] = _conv0_tap_relu(v0, v1, v2, v3, v4, v5, v6, v7, w, bias, c)
+        _crop_mask(want, lo, s, mask)
     return out
 
 
@@ -1002,6 +997,9 @@ if HAVE_NUMBA:
     _tanh32 = numba.njit(inline="always", error_model="numpy", fastmath={"contract"})(_tanh32_py)
     _bf16_to_f32 = numba.njit(inline="always")(_bf16_to_f32_py)
     _f32_to_bf16 = numba.njit(inline="always")(_f32_to_bf16_py)
+    # inlined as numba IR: each caller's fastmath flags apply (FMA in float32, none in bfloat16)
+    _conv0_tap_relu = numba.njit(inline="always")(_conv0_tap_relu_py)
+    _crop_mask = numba.njit(inline="always")(_crop_mask_py)
     tanh32_array = numba.njit(cache=True, error_model="numpy", fastmath={"contract"})(_tanh32_array_py)
     relu_max_pool = numba.njit(cache=True, nogil=True, error_model="numpy")(_relu_max_pool_py)
     relu_rows = numba.njit(cache=True, nogil=True, error_model="numpy")(_relu_rows_py)
