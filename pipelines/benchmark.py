@@ -1156,7 +1156,13 @@ def main(argv: Sequence[str] | None = None) -> int:
     a = ap.parse_args(argv)
     if a.worker:
         return _worker_main(a.worker, a.spec, a.out)
+    if (a.section or a.title is not None) and not a.write_doc:
+        ap.error("--section and --title go with --write-doc")
     if a.write_doc:
+        try:
+            doc_markers(a.section)
+        except BenchmarkError as e:
+            ap.error(f"--section: {e}")
         for p in a.write_doc:
             if not p.is_file():
                 ap.error(f"--write-doc: no such results file: {p}")

@@ -403,6 +403,12 @@ def test_write_doc_named_section_sits_beside_the_main_one(tmp_path):
     text = doc.read_text()
     assert text.count(begin) == 1 and "## On AVX2 (float32)" in text and "'On AVX2 (float32)'" in text
     assert "## Ours against splashsurf (avx2)" not in text and text.count(B.DOC_BEGIN) == 1
+    # a bad name, or the flags without --write-doc: one line from argparse, the doc untouched
+    for bad in ([*args[:3], "a b"], ["--section", "avx2"], ["--title", "T"]):
+        with pytest.raises(SystemExit) as e:
+            B.main([*bad, "--doc", str(doc), "--plot", str(tmp_path / "x.png")])
+        assert e.value.code == 2
+    assert doc.read_text() == text
 
 
 def test_write_doc_on_small_sizes_says_what_is_missing(tmp_path):
