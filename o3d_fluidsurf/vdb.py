@@ -59,8 +59,8 @@ META_FEATURE_VOXEL_SIZE = "feature_voxel_size"
 #: Extra-grid names whose 3-vectors are velocities (OpenVDB vector type "contravariant
 #: relative": they transform like displacements). Other vector grids are "invariant".
 VELOCITY_GRID_NAMES = ("vel", "v", "velocity")
-#: Blocks filled per batch when writing an extra grid (a Vec3 block is 6 KB).
-_EXTRA_BATCH = 4096
+_COPY_GROUP = 4  # blocks per axis in one copyFromArray call (32³ voxels)
+_COPY_BYTES = 32 << 20  # dense staging memory of _copy_blocks at a time
 
 #: What ``extra_grids`` maps a grid name to: values at :func:`band_nodes` (``(M,)`` or
 #: ``(M, 3)``), or a function of their world positions ``(M, 3) float64`` returning them.
@@ -483,6 +483,62 @@ def _extra_values(name: str, spec: Any, nodes: np.ndarray, h: float) -> np.ndarr
     return arr
 
 
+def _groups_per_batch(tail: tuple[int, ...]) -> int:
+    """Dense groups of :func:`_copy_groups` staged at a time (``_COPY_BYTES`` of them)."""
+    edge = _COPY_GROUP * BLOCK
+    return max(1, _COPY_BYTES // (4 * edge**3 * int(np.prod(tail, dtype=np.int64))))
+
+
+def _copy_groups(grid: Any, origins: np.ndarray, dense: np.ndarray, tolerance: Any) -> None:
+    """``copyFromArray`` of each dense group ``dense[q]`` at voxel ``origins[q]``.
+
+    One call per group of ``_COPY_GROUP³`` leaves instead of one per leaf: each call has
+    a fixed cost of ~50–100 µs (measured), most of the writer's time when it was paid
+    per leaf. A call replaces everything in its box (values equal to the background
+    within ``tolerance`` become inactive), so the groups must not overlap and each
+    must hold all of its voxels.
+
+    Parameters
+    ----------
+    origins : (G, 3) int64, voxel ijk of each group's first voxel.
+    dense : (G, E, E, E) or (G, E, E, E, 3) float32, the groups' values.
+    """
+    for q in range(origins.shape[0]):
+        grid.copyFromArray(dense[q], ijk=tuple(int(x) for x in origins[q]), tolerance=tolerance)
+
+
+def _copy_blocks(grid: Any, coords: np.ndarray, origin: np.ndarray, blocks: np.ndarray, fill: np.float32) -> None:
+    """Copy 8³ blocks of a level set into ``grid`` through :func:`_copy_groups`.
+
+    Block ``k`` holds the voxels ``origin + coords[k]·8 + [0, 8)³``; absent blocks of a
+    group are ``fill``, the grid's background at this point, so they make no voxels.
+
+    Parameters
+    ----------
+    coords : (K, 3) int64, distinct block coordinates.
+    origin : (3,) int64, voxel ijk of block coordinate (0, 0, 0)'s first node.
+    blocks : (K, 8, 8, 8) float32, the values of each block.
+    """
+    if coords.shape[0] == 0:
+        return
+    g, edge = _COPY_GROUP, _COPY_GROUP * BLOCK
+    group = np.floor_divide(coords, g)
+    keys, inverse = np.unique(group, axis=0, return_inverse=True)
+    inverse = inverse.reshape(-1)
+    order = np.argsort(inverse, kind="stable")
+    starts = np.searchsorted(inverse[order], np.arange(keys.shape[0] + 1))
+    local = coords - group * g
+    per = _groups_per_batch(())
+    for q0 in range(0, keys.shape[0], per):
+        q1 = min(keys.shape[0], q0 + per)
+        rows = order[starts[q0] : starts[q1]]
+        dense = np.full((q1 - q0, g, g, g, BLOCK, BLOCK, BLOCK), fill, dtype=np.float32)
+        li = local[rows]
+        dense[inverse[rows] - q0, li[:, 0], li[:, 1], li[:, 2]] = blocks[rows]
+        dense = np.ascontiguousarray(dense.transpose(0, 1, 4, 2, 5, 3, 6)).reshape(q1 - q0, edge, edge, edge)
+        _copy_groups(grid, origin + keys[q0:q1] * edge, dense, 0.0)
+
+
 def _build_extra_grid(vdb: Any, name: str, nodes: np.ndarray, values: np.ndarray, h: float) -> Any:
     """A FloatGrid or Vec3SGrid, active exactly at ``nodes`` (M, 3) with ``values`` (M,) / (M, 3)."""
     vector = values.ndim == 2
@@ -513,23 +569,22 @@ def _build_extra_grid(vdb: Any, name: str, nodes: np.ndarray, values: np.ndarray
     if nodes.shape[0] == 0:
         grid.background = zero
         return grid
-    blocks = np.floor_divide(nodes, BLOCK)
-    order = np.lexsort((blocks[:, 2], blocks[:, 1], blocks[:, 0]))
-    nodes, values, blocks = nodes[order], values[order], blocks[order]
-    starts = np.flatnonzero(np.r_[True, np.any(blocks[1:] != blocks[:-1], axis=1)])
-    ends = np.r_[starts[1:], nodes.shape[0]]
-    local = nodes - blocks * BLOCK
-    for b0 in range(0, starts.size, _EXTRA_BATCH):
-        sel = slice(b0, b0 + _EXTRA_BATCH)
-        s_b, e_b = starts[sel], ends[sel]
-        dense = np.full((s_b.size,) + shape, sentinel, dtype=np.float32)
-        slot = np.repeat(np.arange(s_b.size), e_b - s_b)
-        rows = slice(int(s_b[0]), int(e_b[-1]))
+    edge = _COPY_GROUP * BLOCK
+    groups = np.floor_divide(nodes, edge)
+    order = np.lexsort((groups[:, 2], groups[:, 1], groups[:, 0]))
+    nodes, values, groups = nodes[order], values[order], groups[order]
+    starts = np.flatnonzero(np.r_[True, np.any(groups[1:] != groups[:-1], axis=1)])
+    starts = np.r_[starts, nodes.shape[0]]
+    local = nodes - groups * edge
+    per = _groups_per_batch(shape[3:])
+    for q0 in range(0, starts.size - 1, per):
+        q1 = min(starts.size - 1, q0 + per)
+        rows = slice(int(starts[q0]), int(starts[q1]))
+        dense = np.full((q1 - q0, edge, edge, edge) + shape[3:], sentinel, dtype=np.float32)
+        slot = np.repeat(np.arange(q1 - q0), np.diff(starts[q0 : q1 + 1]))
         li = local[rows]
         dense[slot, li[:, 0], li[:, 1], li[:, 2]] = values[rows]
-        for q in range(s_b.size):
-            origin = blocks[s_b[q]] * BLOCK
-            grid.copyFromArray(dense[q], ijk=tuple(int(x) for x in origin), tolerance=tolerance)
+        _copy_groups(grid, groups[starts[q0:q1]] * edge, dense, tolerance)
     grid.background = zero
     return grid
 
@@ -567,10 +622,8 @@ def _build_grid(vdb: Any, surface: "FluidSurface", name: str) -> Any:
 
     keep_on, outside_on = _sign_violations(sgrid, data, band32)
     hide = (data <= -band32) & ~keep_on  # written as background, restored by the fill
-    deep = hide.all(axis=(1, 2, 3))
-    for k in np.flatnonzero(~deep):
-        blk = np.where(hide[k], band32, data[k])
-        grid.copyFromArray(np.ascontiguousarray(blk), ijk=tuple(int(x) for x in origins[k]), tolerance=0)
+    keep = np.flatnonzero(~hide.all(axis=(1, 2, 3)))
+    _copy_blocks(grid, sgrid.coords[keep], surface.origin_index, np.where(hide[keep], band32, data[keep]), band32)
     # +band nodes next to inside nodes: active so the fill cannot carry "inside" past them.
     k, i, j, l = np.nonzero(keep_on & (data >= band32))
     plus = np.concatenate([origins[k] + np.stack([i, j, l], axis=1), outside_on + surface.origin_index])

@@ -190,6 +190,51 @@ def test_noisy_field_needs_no_repair(seed: int, tmp_path: Path, monkeypatch: pyt
     assert_same_field(s, FluidSurface.from_vdb(path))
 
 
+@pytest.mark.parametrize("group, staging", [(1, None), (4, "one"), (3, None)])
+def test_grouped_copies_write_what_one_copy_per_leaf_writes(
+    group: int, staging: str | None, tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    """Blocks go into OpenVDB several leaves per copyFromArray call; grouped or one leaf per
+    call (group 1, the obviously-correct form), staged all at once or one group at a time,
+    the file holds the same level set and the same extra grid, with no repair needed."""
+    s = sphere_surface((0.213, -0.187, 0.402), 0.33, 0.02, lo_pad=5)  # origin not a multiple of 8
+    assert (s.origin_index % 8).any()
+    nodes = vdb_mod.band_nodes(s)
+    speed = np.linalg.norm(nodes * 0.02, axis=1)
+    vel = np.stack([speed, -speed, nodes[:, 2] * 0.02], axis=1)
+
+    ref = tmp_path / "ref.vdb"
+    vdb_mod.write_vdb(s, ref, extra_grids={"speed": speed, "vel": vel})
+
+    calls: list[int] = []
+    copy = vdb_mod._copy_groups
+
+    def counted(grid, origins, *rest):  # type: ignore[no-untyped-def]
+        calls.append(len(origins))
+        copy(grid, origins, *rest)
+
+    monkeypatch.setattr(vdb_mod, "_copy_groups", counted)
+    monkeypatch.setattr(vdb_mod, "_COPY_GROUP", group)
+    if staging == "one":
+        monkeypatch.setattr(vdb_mod, "_COPY_BYTES", 1)
+    monkeypatch.setattr(vdb_mod, "_verify_and_fix", lambda *args: None)  # no safety net
+    path = tmp_path / "grouped.vdb"
+    vdb_mod.write_vdb(s, path, extra_grids={"speed": speed, "vel": vel})
+
+    assert_same_field(s, FluidSurface.from_vdb(path))
+    assert_same_field(FluidSurface.from_vdb(ref), FluidSurface.from_vdb(path))
+    for name in ("speed", "vel"):
+        a, b = vdb_mod.read_vdb_grid(ref, name), vdb_mod.read_vdb_grid(path, name)
+        np.testing.assert_array_equal(a[0], b[0])
+        np.testing.assert_array_equal(a[1], b[1])
+    if group == 1:
+        assert sum(calls) >= len(s.grid) // 2  # about one call per leaf (less the deep interior)
+    else:
+        assert sum(calls) < len(s.grid) // 2  # far fewer calls than leaves (three grids)
+    if staging == "one":
+        assert set(calls) == {1}
+
+
 def test_empty_surface_round_trips(tmp_path: Path) -> None:
     s = FluidSurface.from_dense(np.full((4, 4, 4), 0.1), origin=(0.0, 0.0, 0.0), voxel_size=0.05, band=0.1)
     assert len(s.grid) == 0
