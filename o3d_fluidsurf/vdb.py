@@ -493,7 +493,7 @@ def _copy_groups(grid: Any, origins: np.ndarray, dense: np.ndarray, tolerance: A
     """``copyFromArray`` of each dense group ``dense[q]`` at voxel ``origins[q]``.
 
     One call per group of ``_COPY_GROUP³`` leaves instead of one per leaf: each call has
-    a fixed cost of ~50–100 µs (measured), most of the writer's time when it was paid
+    a fixed cost of ~30–70 µs (measured), most of the writer's time when it was paid
     per leaf. A call replaces everything in its box (values equal to the background
     within ``tolerance`` become inactive), so the groups must not overlap and each
     must hold all of its voxels.

@@ -495,3 +495,37 @@ def test_profile_network_times_each_piece_and_restores_the_package():
     assert 0 < layers <= call * 1.05 + 1e-3
     text = profile_network.format_profile(r)
     assert "ns/node" in text and "conv3" in text and f"{r['nodes_computed']:,} nodes computed" in text
+
+
+def test_bench_int8_times_each_conv_in_both_arithmetics():
+    import bench_int8
+
+    model = FluidSDFNet()
+    shapes = bench_int8.layer_shapes(model, 8)
+    # the dense form's edges on 8³ nodes: 15 cells → 14 → 13 → pool 12 → conv2 10 → conv3 8
+    assert [s[0] for s in shapes] == ["conv1", "conv2", "conv3"]
+    assert [s[4] for s in shapes] == [14, 12, 10] and [s[3] for s in shapes] == [1, 2, 2]
+    rows = bench_int8.measure(1, 8, engines=("onednn", "no-such-engine"))
+    assert [r["layer"] for r in rows] == ["conv1", "conv2", "conv3"]
+    for r, (_, cin, cout, _, edge) in zip(rows, shapes):
+        assert r["flops"] == 2 * 32 * (edge - (1 if r["layer"] == "conv1" else 2)) ** 3 * cin * cout * 8
+        assert r["float32_s"] > 0 and r["no-such-engine"] is None and "no-such-engine_error" in r
+        assert r["onednn"] is None or r["onednn"] > 0
+
+
+@pytest.mark.skipif(importlib.util.find_spec("pyopenvdb") is None, reason="OpenVDB bindings not installed")
+def test_bench_vdb_times_both_copy_settings_and_restores_the_writer(tmp_path):
+    import bench_vdb
+
+    from o3d_fluidsurf import reconstruct
+    from o3d_fluidsurf import vdb as V
+
+    before = (V._copy_groups, V._COPY_GROUP)
+    points, dx = dam_break_scene(3000)
+    res = bench_vdb.measure(reconstruct(points, voxel_size=dx), 1, tmp_path / "b.vdb")
+    assert (V._copy_groups, V._COPY_GROUP) == before
+    assert set(res) == {1, 4}
+    for phases in res.values():
+        assert set(phases) == {"copies", "rest of build", "file"}
+        assert all(len(v) == 1 and v[0] > 0 for v in phases.values())
+    assert (tmp_path / "b.vdb").stat().st_size > 0
