@@ -60,7 +60,7 @@ META_FEATURE_VOXEL_SIZE = "feature_voxel_size"
 #: relative": they transform like displacements). Other vector grids are "invariant".
 VELOCITY_GRID_NAMES = ("vel", "v", "velocity")
 _COPY_GROUP = 4  # blocks per axis in one copyFromArray call (32³ voxels)
-_COPY_BYTES = 32 << 20  # dense staging memory of _copy_blocks at a time
+_COPY_BYTES = 32 << 20  # groups staged per batch (peak: twice this, the array and its transposed copy)
 
 #: What ``extra_grids`` maps a grid name to: values at :func:`band_nodes` (``(M,)`` or
 #: ``(M, 3)``), or a function of their world positions ``(M, 3) float64`` returning them.
@@ -494,9 +494,9 @@ def _copy_groups(grid: Any, origins: np.ndarray, dense: np.ndarray, tolerance: A
 
     One call per group of ``_COPY_GROUP³`` leaves instead of one per leaf: each call has
     a fixed cost of ~30–70 µs (measured), most of the writer's time when it was paid
-    per leaf. A call replaces everything in its box (values equal to the background
-    within ``tolerance`` become inactive), so the groups must not overlap and each
-    must hold all of its voxels.
+    per leaf. A call sets every voxel of its box (values within ``tolerance`` of the
+    background become inactive background), except that leaf-sized parts holding only
+    background are skipped and keep what was there: groups must not overlap.
 
     Parameters
     ----------
@@ -507,34 +507,41 @@ def _copy_groups(grid: Any, origins: np.ndarray, dense: np.ndarray, tolerance: A
         grid.copyFromArray(dense[q], ijk=tuple(int(x) for x in origins[q]), tolerance=tolerance)
 
 
-def _copy_blocks(grid: Any, coords: np.ndarray, origin: np.ndarray, blocks: np.ndarray, fill: np.float32) -> None:
+def _copy_blocks(
+    grid: Any, coords: np.ndarray, origin: np.ndarray, data: np.ndarray, hide: np.ndarray, fill: np.float32
+) -> None:
     """Copy 8³ blocks of a level set into ``grid`` through :func:`_copy_groups`.
 
-    Block ``k`` holds the voxels ``origin + coords[k]·8 + [0, 8)³``; absent blocks of a
-    group are ``fill``, the grid's background at this point, so they make no voxels.
+    Block ``k`` holds the voxels ``origin + coords[k]·8 + [0, 8)³``; its nodes flagged in
+    ``hide`` are written as ``fill``, the grid's background at this point, as are the
+    absent blocks of a group, so they make no voxels. Blocks hidden entirely are left out.
+    The values are staged one batch of groups at a time (no full copy of ``data``).
 
     Parameters
     ----------
     coords : (K, 3) int64, distinct block coordinates.
     origin : (3,) int64, voxel ijk of block coordinate (0, 0, 0)'s first node.
-    blocks : (K, 8, 8, 8) float32, the values of each block.
+    data : (K, 8, 8, 8) float32, the values of each block.
+    hide : (K, 8, 8, 8) bool, nodes written as ``fill``.
     """
-    if coords.shape[0] == 0:
+    keep = np.flatnonzero(~hide.all(axis=(1, 2, 3)))
+    if keep.size == 0:
         return
     g, edge = _COPY_GROUP, _COPY_GROUP * BLOCK
-    group = np.floor_divide(coords, g)
+    group = np.floor_divide(coords[keep], g)
     keys, inverse = np.unique(group, axis=0, return_inverse=True)
     inverse = inverse.reshape(-1)
     order = np.argsort(inverse, kind="stable")
     starts = np.searchsorted(inverse[order], np.arange(keys.shape[0] + 1))
-    local = coords - group * g
+    local = coords[keep] - group * g
     per = _groups_per_batch(())
     for q0 in range(0, keys.shape[0], per):
         q1 = min(keys.shape[0], q0 + per)
         rows = order[starts[q0] : starts[q1]]
         dense = np.full((q1 - q0, g, g, g, BLOCK, BLOCK, BLOCK), fill, dtype=np.float32)
         li = local[rows]
-        dense[inverse[rows] - q0, li[:, 0], li[:, 1], li[:, 2]] = blocks[rows]
+        k = keep[rows]
+        dense[inverse[rows] - q0, li[:, 0], li[:, 1], li[:, 2]] = np.where(hide[k], fill, data[k])
         dense = np.ascontiguousarray(dense.transpose(0, 1, 4, 2, 5, 3, 6)).reshape(q1 - q0, edge, edge, edge)
         _copy_groups(grid, origin + keys[q0:q1] * edge, dense, 0.0)
 
@@ -622,8 +629,7 @@ def _build_grid(vdb: Any, surface: "FluidSurface", name: str) -> Any:
 
     keep_on, outside_on = _sign_violations(sgrid, data, band32)
     hide = (data <= -band32) & ~keep_on  # written as background, restored by the fill
-    keep = np.flatnonzero(~hide.all(axis=(1, 2, 3)))
-    _copy_blocks(grid, sgrid.coords[keep], surface.origin_index, np.where(hide[keep], band32, data[keep]), band32)
+    _copy_blocks(grid, sgrid.coords, surface.origin_index, data, hide, band32)
     # +band nodes next to inside nodes: active so the fill cannot carry "inside" past them.
     k, i, j, l = np.nonzero(keep_on & (data >= band32))
     plus = np.concatenate([origins[k] + np.stack([i, j, l], axis=1), outside_on + surface.origin_index])

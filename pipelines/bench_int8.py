@@ -53,40 +53,54 @@ def _median_time(f: Callable[[], object], repeat: int) -> float:
 
 def measure(repeat: int, nodes: int, engines: tuple[str, ...] = ENGINES) -> list[dict[str, object]]:
     """One row per layer: float32 seconds, int8 seconds per engine (None where it failed), FLOPs."""
-    import torch.ao.nn.intrinsic.quantized as nniq
-
     model = fs.load_model()
     rng = torch.Generator().manual_seed(0)
-    rows: list[dict[str, object]] = []
-    with warnings.catch_warnings():
-        warnings.simplefilter("ignore")  # the quantized tensors' deprecation notice
-        for name, cin, cout, dil, edge in layer_shapes(model, nodes):
-            batch = max(1, 16384 // nodes**3)  # the default call size: 32 tiles of 8³
-            x = torch.rand((batch, cin, edge, edge, edge), generator=rng).contiguous(memory_format=torch.channels_last_3d)
-            conv = torch.nn.Conv3d(cin, cout, 2, dilation=dil).eval().to(memory_format=torch.channels_last_3d)
-            conv.load_state_dict(getattr(model, name).state_dict())
+    engine0 = torch.backends.quantized.engine
+    try:
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore")  # the quantized tensors' deprecation notice
+            return [_measure_layer(model, shape, nodes, repeat, engines, rng) for shape in layer_shapes(model, nodes)]
+    finally:
+        torch.backends.quantized.engine = engine0
+
+
+def _measure_layer(
+    model: fs.FluidSDFNet,
+    shape: tuple[str, int, int, int, int],
+    nodes: int,
+    repeat: int,
+    engines: tuple[str, ...],
+    rng: torch.Generator,
+) -> dict[str, object]:
+    import torch.ao.nn.intrinsic.quantized as nniq
+
+    name, cin, cout, dil, edge = shape
+    batch = max(1, 16384 // nodes**3)  # the default call size: 32 tiles of 8³
+    x = torch.rand((batch, cin, edge, edge, edge), generator=rng).contiguous(memory_format=torch.channels_last_3d)
+    conv = torch.nn.Conv3d(cin, cout, 2, dilation=dil).eval().to(memory_format=torch.channels_last_3d)
+    conv.load_state_dict(getattr(model, name).state_dict())
+    with torch.inference_mode():
+        out = conv(x)
+        t32 = _median_time(lambda: conv(x), repeat)  # the ReLU is a separate pass in ours
+    row: dict[str, object] = {"layer": name, "flops": 2 * out.numel() * cin * 8, "float32_s": t32}
+    w = conv.weight.detach()
+    scales = (w.abs().amax(dim=(1, 2, 3, 4)).clamp_min(1e-8) / 127.0).double()
+    for engine in engines:
+        try:
+            torch.backends.quantized.engine = engine
+            q = nniq.ConvReLU3d(cin, cout, 2, dilation=dil)
+            q.set_weight_bias(
+                torch.quantize_per_channel(w, scales, torch.zeros(cout, dtype=torch.long), 0, torch.qint8),
+                conv.bias.detach(),
+            )
+            q.scale, q.zero_point = float(out.relu().max()) / 255.0, 0
+            qx = torch.quantize_per_tensor(x, float(x.max()) / 255.0, 0, torch.quint8)
             with torch.inference_mode():
-                out = conv(x)
-                t32 = _median_time(lambda: conv(x), repeat)  # the ReLU is a separate pass in ours
-            flops = 2 * out.numel() * cin * 8
-            row: dict[str, object] = {"layer": name, "flops": flops, "float32_s": t32}
-            w = conv.weight.detach()
-            scales = w.abs().amax(dim=(1, 2, 3, 4)).clamp_min(1e-8) / 127.0
-            for engine in engines:
-                try:
-                    torch.backends.quantized.engine = engine
-                    q = nniq.ConvReLU3d(cin, cout, 2, dilation=dil)
-                    qw = torch.quantize_per_channel(w, scales.double(), torch.zeros(cout, dtype=torch.long), 0, torch.qint8)
-                    q.set_weight_bias(qw, conv.bias.detach())
-                    q.scale, q.zero_point = float(out.relu().max()) / 255.0, 0
-                    qx = torch.quantize_per_tensor(x, float(x.max()) / 255.0, 0, torch.quint8)
-                    with torch.inference_mode():
-                        row[engine] = _median_time(lambda: q(qx), repeat)
-                except (RuntimeError, NotImplementedError) as exc:  # an engine this build lacks
-                    row[engine] = None
-                    row[engine + "_error"] = str(exc).splitlines()[0]
-            rows.append(row)
-    return rows
+                row[engine] = _median_time(lambda: q(qx), repeat)
+        except (RuntimeError, NotImplementedError) as exc:  # an engine this build lacks
+            row[engine] = None
+            row[engine + "_error"] = str(exc).splitlines()[0]
+    return row
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -99,7 +113,11 @@ def main(argv: list[str] | None = None) -> int:
         ap.error("--repeat, --threads and --nodes must be at least 1")
     with torch_threads(a.threads):
         rows = measure(a.repeat, a.nodes)
-    print(f"regions of {a.nodes}³ nodes ({max(1, 16384 // a.nodes**3)} per call), {a.threads} thread(s), median of {a.repeat}; GOP/s (int8 ÷ float32)")
+    per_call = max(1, 16384 // a.nodes**3)
+    print(
+        f"regions of {a.nodes}³ nodes ({per_call} per call), {a.threads} thread(s), "
+        f"median of {a.repeat}; GOP/s (int8 ÷ float32)"
+    )
     print(f"{'layer':<8}{'float32':>12}" + "".join(f"{e:>20}" for e in ENGINES))
     for r in rows:
         f = float(r["flops"])  # type: ignore[arg-type]

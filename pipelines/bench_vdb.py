@@ -3,10 +3,11 @@
     python pipelines/bench_vdb.py [--particles 1000000] [--repeat 3]
 
 Reconstructs the benchmark's dam break once, then writes it ``--repeat`` times with each
-setting, alternating: ``group 1`` is one ``copyFromArray`` per 8³ leaf (the writer before
-grouping), ``group 4`` the default (4³ leaves per call). Prints the median of the block
-copies, of the rest of building the grid (sign checks, flood fill, read-back
-verification) and of writing the file.
+setting, alternating: the current writer with ``_COPY_GROUP = 1``, one ``copyFromArray``
+per 8³ leaf as before grouping, and with the default 4 (4³ leaves per call). Prints the
+median of the block copies (``_copy_blocks``: staging the values and the calls), of the
+rest of building the grid (sign checks, flood fill, read-back verification) and of
+writing the file.
 """
 
 from __future__ import annotations
@@ -32,7 +33,7 @@ GROUPS = (1, 4)
 def measure(surface: fs.FluidSurface, repeat: int, path: Path) -> dict[int, dict[str, list[float]]]:
     """Seconds per phase, per group setting and repeat."""
     vdb = V.import_openvdb()
-    copy, group0 = V._copy_groups, V._COPY_GROUP
+    copy, group0 = V._copy_blocks, V._COPY_GROUP
     spent = [0.0]
 
     def timed(*args: Any) -> None:
@@ -41,7 +42,7 @@ def measure(surface: fs.FluidSurface, repeat: int, path: Path) -> dict[int, dict
         spent[0] += time.perf_counter() - t0
 
     out: dict[int, dict[str, list[float]]] = {g: {"copies": [], "rest of build": [], "file": []} for g in GROUPS}
-    V._copy_groups = timed
+    V._copy_blocks = timed
     try:
         for _ in range(repeat):
             for g in GROUPS:
@@ -56,7 +57,7 @@ def measure(surface: fs.FluidSurface, repeat: int, path: Path) -> dict[int, dict
                 out[g]["rest of build"].append(t1 - t0 - spent[0])
                 out[g]["file"].append(t2 - t1)
     finally:
-        V._copy_groups, V._COPY_GROUP = copy, group0
+        V._copy_blocks, V._COPY_GROUP = copy, group0
     return out
 
 

@@ -505,7 +505,9 @@ def test_bench_int8_times_each_conv_in_both_arithmetics():
     # the dense form's edges on 8³ nodes: 15 cells → 14 → 13 → pool 12 → conv2 10 → conv3 8
     assert [s[0] for s in shapes] == ["conv1", "conv2", "conv3"]
     assert [s[4] for s in shapes] == [14, 12, 10] and [s[3] for s in shapes] == [1, 2, 2]
+    engine = torch.backends.quantized.engine
     rows = bench_int8.measure(1, 8, engines=("onednn", "no-such-engine"))
+    assert torch.backends.quantized.engine == engine
     assert [r["layer"] for r in rows] == ["conv1", "conv2", "conv3"]
     for r, (_, cin, cout, _, edge) in zip(rows, shapes):
         assert r["flops"] == 2 * 32 * (edge - (1 if r["layer"] == "conv1" else 2)) ** 3 * cin * cout * 8
@@ -520,10 +522,10 @@ def test_bench_vdb_times_both_copy_settings_and_restores_the_writer(tmp_path):
     from o3d_fluidsurf import reconstruct
     from o3d_fluidsurf import vdb as V
 
-    before = (V._copy_groups, V._COPY_GROUP)
+    before = (V._copy_blocks, V._COPY_GROUP)
     points, dx = dam_break_scene(3000)
     res = bench_vdb.measure(reconstruct(points, voxel_size=dx), 1, tmp_path / "b.vdb")
-    assert (V._copy_groups, V._COPY_GROUP) == before
+    assert (V._copy_blocks, V._COPY_GROUP) == before
     assert set(res) == {1, 4}
     for phases in res.values():
         assert set(phases) == {"copies", "rest of build", "file"}

@@ -190,21 +190,20 @@ def test_noisy_field_needs_no_repair(seed: int, tmp_path: Path, monkeypatch: pyt
     assert_same_field(s, FluidSurface.from_vdb(path))
 
 
-@pytest.mark.parametrize("group, staging", [(1, None), (4, "one"), (3, None)])
+@pytest.mark.parametrize("group, staging", [(4, None), (4, "one"), (3, None)])
 def test_grouped_copies_write_what_one_copy_per_leaf_writes(
     group: int, staging: str | None, tmp_path: Path, monkeypatch: pytest.MonkeyPatch
 ) -> None:
-    """Blocks go into OpenVDB several leaves per copyFromArray call; grouped or one leaf per
-    call (group 1, the obviously-correct form), staged all at once or one group at a time,
-    the file holds the same level set and the same extra grid, with no repair needed."""
+    """Blocks go into OpenVDB several leaves per copyFromArray call. Grouped (staged all at
+    once or one group at a time) the file holds the same voxels, active the same way, as
+    with one leaf per call (group 1, the obviously-correct form), with no repair needed."""
     s = sphere_surface((0.213, -0.187, 0.402), 0.33, 0.02, lo_pad=5)  # origin not a multiple of 8
     assert (s.origin_index % 8).any()
     nodes = vdb_mod.band_nodes(s)
     speed = np.linalg.norm(nodes * 0.02, axis=1)
     vel = np.stack([speed, -speed, nodes[:, 2] * 0.02], axis=1)
-
-    ref = tmp_path / "ref.vdb"
-    vdb_mod.write_vdb(s, ref, extra_grids={"speed": speed, "vel": vel})
+    extra = {"speed": speed, "vel": vel}
+    monkeypatch.setattr(vdb_mod, "_verify_and_fix", lambda *args: None)  # no safety net
 
     calls: list[int] = []
     copy = vdb_mod._copy_groups
@@ -214,25 +213,38 @@ def test_grouped_copies_write_what_one_copy_per_leaf_writes(
         copy(grid, origins, *rest)
 
     monkeypatch.setattr(vdb_mod, "_copy_groups", counted)
+    ref = tmp_path / "ref.vdb"
+    monkeypatch.setattr(vdb_mod, "_COPY_GROUP", 1)
+    vdb_mod.write_vdb(s, ref, extra_grids=extra)
+    per_leaf = sum(calls)
+    assert per_leaf >= len(s.grid) // 2  # about one call per leaf (less the deep interior)
+
+    calls.clear()
     monkeypatch.setattr(vdb_mod, "_COPY_GROUP", group)
     if staging == "one":
         monkeypatch.setattr(vdb_mod, "_COPY_BYTES", 1)
-    monkeypatch.setattr(vdb_mod, "_verify_and_fix", lambda *args: None)  # no safety net
     path = tmp_path / "grouped.vdb"
-    vdb_mod.write_vdb(s, path, extra_grids={"speed": speed, "vel": vel})
-
-    assert_same_field(s, FluidSurface.from_vdb(path))
-    assert_same_field(FluidSurface.from_vdb(ref), FluidSurface.from_vdb(path))
-    for name in ("speed", "vel"):
-        a, b = vdb_mod.read_vdb_grid(ref, name), vdb_mod.read_vdb_grid(path, name)
-        np.testing.assert_array_equal(a[0], b[0])
-        np.testing.assert_array_equal(a[1], b[1])
-    if group == 1:
-        assert sum(calls) >= len(s.grid) // 2  # about one call per leaf (less the deep interior)
-    else:
-        assert sum(calls) < len(s.grid) // 2  # far fewer calls than leaves (three grids)
+    vdb_mod.write_vdb(s, path, extra_grids=extra)
+    assert sum(calls) < per_leaf // 4  # far fewer calls
     if staging == "one":
         assert set(calls) == {1}
+
+    assert_same_field(s, FluidSurface.from_vdb(ref))
+    assert_same_field(s, FluidSurface.from_vdb(path))
+    order = np.lexsort((nodes[:, 2], nodes[:, 1], nodes[:, 0]))
+    for name, values in extra.items():
+        for f in (ref, path):
+            ijk, got, _ = vdb_mod.read_vdb_grid(f, name)
+            np.testing.assert_array_equal(ijk, nodes[order])
+            np.testing.assert_array_equal(got, values[order].astype(np.float32))
+    # a proper band (no sign jumps) has exactly its |φ| < band nodes active, in every grid
+    band32 = np.float32(s.band)
+    stored, absent = vdb_mod._sign_violations(s.grid, np.clip(s.grid.data, -band32, band32), band32)
+    assert not stored.any() and len(absent) == 0
+    for name in ("surface", "speed", "vel"):
+        a, b = (vdb.read(str(f), name) for f in (ref, path))
+        assert a.activeVoxelCount() == b.activeVoxelCount() == len(nodes)
+        assert a.leafCount() == b.leafCount()
 
 
 def test_empty_surface_round_trips(tmp_path: Path) -> None:
