@@ -528,12 +528,13 @@ def _copy_blocks(
     if keep.size == 0:
         return
     g, edge = _COPY_GROUP, _COPY_GROUP * BLOCK
-    group = np.floor_divide(coords[keep], g)
+    kept = coords[keep]
+    group = np.floor_divide(kept, g)
     keys, inverse = np.unique(group, axis=0, return_inverse=True)
     inverse = inverse.reshape(-1)
     order = np.argsort(inverse, kind="stable")
     starts = np.searchsorted(inverse[order], np.arange(keys.shape[0] + 1))
-    local = coords[keep] - group * g
+    local = kept - group * g
     per = _groups_per_batch(())
     for q0 in range(0, keys.shape[0], per):
         q1 = min(keys.shape[0], q0 + per)
