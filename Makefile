@@ -1,9 +1,10 @@
 # make demo  — reconstruct a bundled SPlisHSPlasH frame into out/ (VDB, mesh, PNG)
 # make test  — the default test run (slow checks: make test-slow)
+# make lint  — ruff, mypy and the import contracts (CI runs it before make test)
 PY := .venv/bin/python
 STAMP := .venv/.installed
 
-.PHONY: demo test test-slow bench bench-compare report report-quick env clean
+.PHONY: demo test test-slow lint format bench bench-compare report report-quick env clean
 
 $(STAMP): pyproject.toml scripts/setup_env.sh
 	bash scripts/setup_env.sh
@@ -15,6 +16,17 @@ demo: $(STAMP)
 
 test: $(STAMP)
 	$(PY) -m pytest -q
+
+# ruff (check and format), mypy on the package, import-linter's layer contracts
+lint: $(STAMP)
+	.venv/bin/ruff check o3d_fluidsurf tests pipelines training
+	.venv/bin/ruff format --check o3d_fluidsurf tests pipelines training
+	.venv/bin/mypy
+	.venv/bin/lint-imports
+
+format: $(STAMP)
+	.venv/bin/ruff check --fix o3d_fluidsurf tests pipelines training
+	.venv/bin/ruff format o3d_fluidsurf tests pipelines training
 
 test-slow: $(STAMP)
 	$(PY) -m pytest -q -m slow

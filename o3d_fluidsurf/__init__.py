@@ -8,7 +8,9 @@
 
 from __future__ import annotations
 
-from .errors import (
+from o3d_fluidsurf._version import __version__
+from o3d_fluidsurf.engine.reconstruct import reconstruct
+from o3d_fluidsurf.errors import (
     FluidSurfError,
     InputError,
     InputTypeError,
@@ -18,14 +20,12 @@ from .errors import (
     ParticleFileError,
     VDBError,
 )
-from .network import FluidSDFNet, load_checkpoint, load_model, save_checkpoint
-from .params import ReconstructionParams
-from .particles import suggest_voxel_size
-from .reconstruct import reconstruct
-from .sequence import reconstruct_sequence
-from .surface import FluidSurface
-
-__version__ = "0.1.0"
+from o3d_fluidsurf.model.checkpoints import load_checkpoint, load_model, save_checkpoint
+from o3d_fluidsurf.model.network import FluidSDFNet
+from o3d_fluidsurf.params import ReconstructionParams
+from o3d_fluidsurf.sequence.run import reconstruct_sequence
+from o3d_fluidsurf.structures.particles import suggest_voxel_size
+from o3d_fluidsurf.surface import FluidSurface
 
 __all__ = [
     "reconstruct",

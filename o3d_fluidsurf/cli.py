@@ -15,10 +15,11 @@ import math
 import os
 import sys
 import time
+from collections.abc import Sequence
 from pathlib import Path
-from typing import Any, NoReturn, Sequence
+from typing import Any, NoReturn
 
-from .errors import FluidSurfError
+from o3d_fluidsurf.errors import FluidSurfError
 
 __all__ = ["main"]
 
@@ -74,14 +75,15 @@ def _version() -> str:
 
         return version("o3d_fluidsurf")
     except PackageNotFoundError:  # running from a source tree
-        from . import __version__
+        from o3d_fluidsurf._version import __version__
 
         return __version__
 
 
 def build_parser() -> argparse.ArgumentParser:
     """The argument parser (exposed for documentation tools)."""
-    from .io import MESH_EXTENSIONS, PARTICLE_EXTENSIONS
+    from o3d_fluidsurf.formats.mesh_files import MESH_EXTENSIONS
+    from o3d_fluidsurf.formats.particle_files import PARTICLE_EXTENSIONS
 
     parser = _Parser(
         prog=PROG,
@@ -170,7 +172,7 @@ def _describe(exc: BaseException) -> str:
 
 
 def _default_output(input_path: Path) -> Path:
-    from .io import particle_extension
+    from o3d_fluidsurf.formats.particle_files import particle_extension
 
     ext = particle_extension(input_path)
     name = input_path.name
@@ -180,8 +182,8 @@ def _default_output(input_path: Path) -> Path:
 
 def _check_outputs(input_path: Path, vdb: Path, mesh: Path | None) -> None:
     """Refuse output paths that cannot work before the (long) reconstruction runs."""
-    from .errors import InputError
-    from .io import MESH_EXTENSIONS
+    from o3d_fluidsurf.errors import InputError
+    from o3d_fluidsurf.formats.mesh_files import MESH_EXTENSIONS
 
     if vdb.suffix.lower() != ".vdb":
         raise InputError(f"output {vdb} must end in .vdb (use --mesh for a mesh file)")
@@ -203,15 +205,15 @@ def _check_outputs(input_path: Path, vdb: Path, mesh: Path | None) -> None:
 
 
 def _cmd_reconstruct(args: argparse.Namespace) -> int:
-    from .io import read_particles
+    from o3d_fluidsurf.formats.particle_files import read_particles
 
     t0 = time.perf_counter()
     vdb_path: Path = args.output if args.output is not None else _default_output(args.input)
     _check_outputs(args.input, vdb_path, args.mesh)
 
-    from .errors import InputError
-    from .io import read_particle_data
-    from .outputs import check_attributes, write_frame
+    from o3d_fluidsurf.errors import InputError
+    from o3d_fluidsurf.formats.frame import check_attributes, write_frame
+    from o3d_fluidsurf.formats.particle_files import read_particle_data
 
     names = [] if args.attributes is None else [n.strip() for n in args.attributes.split(",") if n.strip()]
     if args.attributes is not None and not names:
@@ -220,7 +222,7 @@ def _cmd_reconstruct(args: argparse.Namespace) -> int:
     # A missing attribute or a mesh format without attributes fails here, before the reconstruction.
     check_attributes(particles, names, vdb_path=vdb_path, mesh_path=args.mesh)
     positions = particles.positions if particles is not None else read_particles(args.input)
-    from .reconstruct import reconstruct  # torch is imported only once there is work to do
+    from o3d_fluidsurf.engine.reconstruct import reconstruct  # torch is imported only once there is work to do
 
     surface = reconstruct(
         positions,
@@ -286,8 +288,12 @@ def _add_sequence_parser(sub: Any) -> None:
     where = seq.add_mutually_exclusive_group()
     where.add_argument("--jobs", metavar="N", type=_positive_int, default=1, help="worker processes on this machine")
     where.add_argument("--scheduler", metavar="tcp://HOST:PORT", help="run the frames on this Dask scheduler")
-    where.add_argument("--dask-local", metavar="N", type=_positive_int, help="run them on a local Dask cluster of N workers")
-    seq.add_argument("--threads", metavar="N", type=_positive_int, help="torch threads per frame (default: cores / workers)")
+    where.add_argument(
+        "--dask-local", metavar="N", type=_positive_int, help="run them on a local Dask cluster of N workers"
+    )
+    seq.add_argument(
+        "--threads", metavar="N", type=_positive_int, help="torch threads per frame (default: cores / workers)"
+    )
     seq.add_argument("--model", metavar="PATH", type=Path, help="model checkpoint (default: the shipped model)")
     seq.add_argument("--device", choices=("auto", "cpu", "cuda"), default="auto", help="where the network runs")
     seq.add_argument("--no-progress", action="store_true", help="no progress bar on stderr")
@@ -297,10 +303,12 @@ def _add_sequence_parser(sub: Any) -> None:
 def _cmd_sequence(args: argparse.Namespace) -> int:
     from tqdm.auto import tqdm
 
-    from . import sequence as sq
-    from .errors import InputError
-    from .io import MESH_EXTENSIONS
-    from .params import ReconstructionParams
+    import o3d_fluidsurf.sequence.executors as executors_mod
+    import o3d_fluidsurf.sequence.frames as frames_mod
+    import o3d_fluidsurf.sequence.run as run_mod
+    from o3d_fluidsurf.errors import InputError
+    from o3d_fluidsurf.formats.mesh_files import MESH_EXTENSIONS
+    from o3d_fluidsurf.params import ReconstructionParams
 
     t0 = time.perf_counter()
     if not args.output.lower().endswith(".vdb"):
@@ -310,14 +318,9 @@ def _cmd_sequence(args: argparse.Namespace) -> int:
             f"--mesh {args.mesh}: unsupported mesh extension {Path(args.mesh).suffix or '(none)'!r}; "
             f"supported: {', '.join(MESH_EXTENSIONS)}"
         )
-    if args.attributes:
-        from . import io as fio
-
-        if not hasattr(fio, "read_particle_data"):
-            raise InputError("--attributes: this version cannot read particle attributes yet")
-    frames = sq.expand_pattern(args.input, args.start, args.end)
-    model = sq._ModelRef.of(args.model)
-    plan = sq._plan(
+    frames = frames_mod.expand_pattern(args.input, args.start, args.end)
+    model = executors_mod._ModelRef.of(args.model)
+    plan = run_mod._plan(
         frames,
         args.voxel_size,
         params=ReconstructionParams(),
@@ -343,7 +346,7 @@ def _cmd_sequence(args: argparse.Namespace) -> int:
     dx = args.voxel_size
     if plan.todo:
         if dx is None:
-            dx, source = sq.sequence_voxel_size(frames)
+            dx, source = run_mod.sequence_voxel_size(frames)
             log(f"voxel size {dx:.6g} for every frame (suggested from frame {source.label}, {source.describe()})")
         else:
             log(f"voxel size {dx:.6g} for every frame (given)")
@@ -351,13 +354,15 @@ def _cmd_sequence(args: argparse.Namespace) -> int:
     counts = {"done": 0, "skipped": 0, "failed": 0}
     executor = None
     if plan.todo:
-        executor = sq.make_executor(args.jobs, scheduler=args.scheduler, dask_local=args.dask_local, threads=args.threads)
+        executor = executors_mod.make_executor(
+            args.jobs, scheduler=args.scheduler, dask_local=args.dask_local, threads=args.threads
+        )
     if executor is not None:
         log(f"running {executor.description}")
         for warning in getattr(executor, "warnings", ()):
             sys.stderr.write(f"{PROG}: warning: {warning}\n")
     bar = tqdm(total=len(frames), desc="frames", unit="frame", disable=args.no_progress, file=sys.stderr)
-    results = sq._run(plan, executor, own=True) if executor is not None else (r for r in plan.items)
+    results = run_mod._run(plan, executor, own=True) if executor is not None else (r for r in plan.items)
     # closing(): an interrupt in this loop must stop the workers now, not at garbage collection
     with contextlib.closing(results), bar:  # type: ignore[arg-type]
         for r in results:
@@ -382,7 +387,7 @@ def _cmd_sequence(args: argparse.Namespace) -> int:
 
 def _warn_voxel_size(result: Any, dx: float | None) -> None:
     """Say when a skipped frame's existing VDB was made with another Δx than this run's."""
-    from .sequence import vdb_feature_voxel_size
+    from o3d_fluidsurf.formats.checks import vdb_feature_voxel_size
 
     if dx is None:
         return

@@ -37,3 +37,9 @@ class MeshError(FluidSurfError, RuntimeError):
 
 class ParticleFileError(FluidSurfError, ValueError):
     """A particle file cannot be read (unknown format, corrupt or empty)."""
+
+
+def first_line(exc: BaseException) -> str:
+    """The first line of an exception's message ('' for an empty one), for one-line errors."""
+    text = str(exc).strip()
+    return text.splitlines()[0] if text else ""

@@ -5,8 +5,8 @@ from __future__ import annotations
 import math
 from dataclasses import dataclass, fields
 
-from ._types import NeighborMethod, Precision, PruneMode
-from .errors import InputError, InputTypeError
+from o3d_fluidsurf._types import NeighborMethod, Precision, PruneMode
+from o3d_fluidsurf.errors import InputError, InputTypeError
 
 #: Default memory budget: refuse reconstructions whose grid would need more than this.
 DEFAULT_MEMORY_BUDGET_BYTES = 8 * 1024**3
@@ -39,11 +39,11 @@ class ReconstructionParams:
     prune_feature_min : float, feature value (dimensionless); 0 disables
         With ``prune="occupancy"``, a node is also inside when every feature of its
         window widened by ``prune_margin`` is at least this (features are ≈ 1 deep in
-        the fluid at any density; see :func:`o3d_fluidsurf.pruning.feature_inside`).
+        the fluid at any density; see :func:`o3d_fluidsurf.engine.pruning.feature_inside`).
     prune_margin : float, multiple of Δx
         Inside-pruned nodes are kept at least this far (Chebyshev) from every node that
         is inferred or outside, so pruning cannot move the surface (see
-        :func:`o3d_fluidsurf.pruning.label_tiles`).
+        :func:`o3d_fluidsurf.engine.pruning.label_tiles`).
     tile_nodes : int, count of coarse nodes per axis
         Edge of one inference tile; the network's dense form runs on
         ``(tile_nodes + 7)³`` cells to produce ``tile_nodes³`` nodes.
@@ -58,7 +58,7 @@ class ReconstructionParams:
         Arithmetic of the network at inference. float32 is the reference; bfloat16
         is several times faster on CPUs with AMX or AVX-512-BF16 and changes the
         accuracy figures by less than 0.01·Δx (``docs/performance.md``); "auto" picks
-        bfloat16 where the hardware has it (:func:`o3d_fluidsurf.inference.resolve_precision`).
+        bfloat16 where the hardware has it (:func:`o3d_fluidsurf.model.inference.resolve_precision`).
     memory_budget_bytes : int, bytes
         Reconstructions whose estimated peak grid memory exceeds this are refused up
         front with the estimate in the message.
@@ -83,12 +83,18 @@ class ReconstructionParams:
                 raise InputTypeError(f"ReconstructionParams.{name} must be a number, got {type(value).__name__}")
             if not math.isfinite(value) or value <= 0:
                 raise InputError(f"ReconstructionParams.{name} must be a positive finite number, got {value!r}")
-        if isinstance(self.prune_margin, bool) or not isinstance(self.prune_margin, (int, float)) or not (
-            math.isfinite(self.prune_margin) and self.prune_margin >= 0
+        if (
+            isinstance(self.prune_margin, bool)
+            or not isinstance(self.prune_margin, (int, float))
+            or not (math.isfinite(self.prune_margin) and self.prune_margin >= 0)
         ):
-            raise InputError(f"ReconstructionParams.prune_margin must be a finite number >= 0, got {self.prune_margin!r}")
+            raise InputError(
+                f"ReconstructionParams.prune_margin must be a finite number >= 0, got {self.prune_margin!r}"
+            )
         if not (0.0 <= float(self.prune_feature_min) < 2.0):
-            raise InputError(f"ReconstructionParams.prune_feature_min must be in [0, 2), got {self.prune_feature_min!r}")
+            raise InputError(
+                f"ReconstructionParams.prune_feature_min must be in [0, 2), got {self.prune_feature_min!r}"
+            )
         if self.band < 1.0:
             raise InputError(f"ReconstructionParams.band is in units of voxel_size and must be >= 1, got {self.band!r}")
         if self.prune_inside_fraction > 1.0:

@@ -49,7 +49,11 @@ def _run(package_root: Path, particles: int, threads: int) -> dict[str, Any]:
     env = dict(os.environ, PYTHONPATH=str(package_root))
     out = subprocess.run(
         [sys.executable, "-c", _WORKER, str(package_root), str(ROOT), str(particles), str(threads)],
-        check=True, env=env, cwd=str(package_root), capture_output=True, text=True,
+        check=True,
+        env=env,
+        cwd=str(package_root),
+        capture_output=True,
+        text=True,
     )
     return json.loads(out.stdout.strip().splitlines()[-1])
 
@@ -96,7 +100,10 @@ def main(argv: list[str] | None = None) -> int:
                     r = _run(root, a.particles, a.threads)
                     runs[name].append(r)
                     stages = ", ".join(f"{k} {v:.2f}" for k, v in r["stages_s"].items())
-                    print(f"pair {i + 1}/{a.pairs} {name:6s} total {r['total_s']:.2f} s ({stages}, mesh {r['mesh_s']:.2f})", flush=True)
+                    print(
+                        f"pair {i + 1}/{a.pairs} {name:6s} total {r['total_s']:.2f} s ({stages}, mesh {r['mesh_s']:.2f})",
+                        flush=True,
+                    )
         finally:
             subprocess.run(["git", "-C", str(ROOT), "worktree", "remove", "--force", str(wt)], check=False)
     summary = summarise([r["total_s"] for r in runs["before"]], [r["total_s"] for r in runs["after"]])
@@ -105,7 +112,9 @@ def main(argv: list[str] | None = None) -> int:
         f"ratio of medians {summary['ratio_of_medians']:.3f}, median pair ratio {summary['median_pair_ratio']:.3f}"
     )
     if a.json:
-        a.json.write_text(json.dumps({"before": a.before, "particles": a.particles, "runs": runs, "summary": summary}, indent=1))
+        a.json.write_text(
+            json.dumps({"before": a.before, "particles": a.particles, "runs": runs, "summary": summary}, indent=1)
+        )
     return 0
 
 

@@ -5,7 +5,7 @@
 The last lever on a CPU without bfloat16 units is 8-bit integer inference. Before any
 accuracy study this measures its ceiling: each of the network's products, shaped as
 ``reconstruct`` runs them on regions of ``nodes³`` nodes, ~16 K nodes per call (the dense form of SPEC §4,
-channels-last float32 through oneDNN as :func:`o3d_fluidsurf.inference.prepare_model`
+channels-last float32 through oneDNN as :func:`o3d_fluidsurf.model.inference.prepare_model`
 sets it up), against the same layer as a quantized int8 → int8 operator (ReLU fused)
 in each of torch's quantized engines, on the shipped model's shapes. Medians of
 ``--repeat`` interleaved runs. The int8 figures leave out the conversions a mixed
@@ -19,13 +19,13 @@ from __future__ import annotations
 import argparse
 import time
 import warnings
-from typing import Callable
+from collections.abc import Callable
 
 import numpy as np
 import torch
 
 import o3d_fluidsurf as fs
-from o3d_fluidsurf.inference import torch_threads
+from o3d_fluidsurf.model.inference import torch_threads
 
 ENGINES = ("onednn", "fbgemm", "x86")
 

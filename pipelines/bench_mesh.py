@@ -28,9 +28,9 @@ from pathlib import Path
 import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
-from o3d_fluidsurf import mesh as mesh_mod
-from o3d_fluidsurf.blocks import BlockGrid
-from o3d_fluidsurf.io import write_atomic
+from o3d_fluidsurf.formats import meshing as mesh_mod
+from o3d_fluidsurf.formats.atomic import write_atomic
+from o3d_fluidsurf.structures.blocks import BlockGrid
 from o3d_fluidsurf.surface import FluidSurface
 
 
@@ -56,8 +56,15 @@ def dam_surface(n_particles: int, refresh: bool = False) -> FluidSurface:
 
     def write(tmp: Path) -> None:
         with open(tmp, "wb") as f:
-            np.savez(f, keys=s.grid.keys, data=s.grid.data, fill=s.grid.fill, voxel_size=s.voxel_size,
-                     origin_index=s.origin_index, band=s.band)
+            np.savez(
+                f,
+                keys=s.grid.keys,
+                data=s.grid.data,
+                fill=s.grid.fill,
+                voxel_size=s.voxel_size,
+                origin_index=s.origin_index,
+                band=s.band,
+            )
 
     write_atomic(path, write)
     return s
@@ -111,7 +118,8 @@ def run(surface: FluidSurface, method: str) -> tuple[dict[str, tuple[float, floa
     else:
         passes: dict[str, float] = {}
         (v, f, flags), t["marching cubes + weld"] = _timed(
-            lambda: mesh_mod._marching_cubes_band_fast(surface, 0.0, timings=passes))
+            lambda: mesh_mod._marching_cubes_band_fast(surface, 0.0, timings=passes)
+        )
         for k, x in passes.items():
             t[f"  {k}"] = (x, math.nan)
         (v2, f2), t["clean-up"] = _timed(lambda: mesh_mod._clean_fast(v, f, flags))
@@ -141,8 +149,10 @@ def main(argv: list[str] | None = None) -> int:
     surface = dam_surface(a.particles, a.refresh) if a.scene == "dam" else analytic_surface(a.particles)
     nodes = len(surface.grid) * surface.grid.block**3
     band_nodes = int((np.abs(surface.grid.data) < surface.band).sum())
-    print(f"scene {a.scene}: {len(surface.grid):,} blocks ({nodes:,} nodes, {band_nodes:,} strictly inside ±band), "
-          f"h = {surface.voxel_size:.5f}")
+    print(
+        f"scene {a.scene}: {len(surface.grid):,} blocks ({nodes:,} nodes, {band_nodes:,} strictly inside ±band), "
+        f"h = {surface.voxel_size:.5f}"
+    )
     # Compile the kernels outside the timings (numba caches them on disk after the first run).
     tiny = FluidSurface.from_dense(np.linspace(-1, 1, 27).reshape(3, 3, 3), origin=(0, 0, 0), voxel_size=1.0, band=1.0)
     mesh_mod.extract_mesh(tiny)
@@ -160,8 +170,10 @@ def main(argv: list[str] | None = None) -> int:
         print(f"reference mesh: {len(vr):,} vertices, {len(fr):,} triangles; same as fast: {same}")
     import numba
 
-    print(f"\nseconds, wall (CPU, all threads); numba threads {numba.get_num_threads()}, "
-          f"{os.cpu_count()} CPUs, load average {os.getloadavg()[0]:.1f}")
+    print(
+        f"\nseconds, wall (CPU, all threads); numba threads {numba.get_num_threads()}, "
+        f"{os.cpu_count()} CPUs, load average {os.getloadavg()[0]:.1f}"
+    )
     print(f"{'sub-stage':<24}" + "".join(f"{m:>22}" for m in rows) + ("   speed-up (wall)" if len(rows) == 2 else ""))
     for k in fast_t:
         cells = []

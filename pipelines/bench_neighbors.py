@@ -1,6 +1,6 @@
 """Particle densities ρ_p by every neighbour-search back end, on the same particles.
 
-    python pipelines/bench_neighbors.py [--particles 200000] [--ppc 2]
+python pipelines/bench_neighbors.py [--particles 200000] [--ppc 2]
 """
 
 from __future__ import annotations
@@ -11,7 +11,7 @@ import time
 
 import numpy as np
 
-from o3d_fluidsurf.features import particle_density
+from o3d_fluidsurf.engine.features import particle_density
 
 
 def main(argv: list[str] | None = None) -> int:

@@ -3,7 +3,7 @@
     python pipelines/bench_regions.py [--repeat 9] [--precision auto]
 
 The dense form shares its 7-cell margin over a region: the bigger the region, the less
-of its work is margin. This times :func:`o3d_fluidsurf.inference.run_dense` (the path
+of its work is margin. This times :func:`o3d_fluidsurf.model.inference.run_dense` (the path
 ``reconstruct`` takes, head on a random 73 % of the nodes — the inferred share of the
 benchmark scene) on one thread, for cubes of 8³, 16³ and 24³ nodes (1, 2×2×2 and 3×3×3
 tiles) at about the same number of nodes per call, interleaving the sizes and taking
@@ -20,7 +20,7 @@ import numpy as np
 import torch
 
 import o3d_fluidsurf as fs
-from o3d_fluidsurf.inference import prepare_model, resolve_precision, run_dense, torch_threads
+from o3d_fluidsurf.model.inference import prepare_model, resolve_precision, run_dense, torch_threads
 
 # (nodes per edge, regions per call): about 16 K nodes per call, the default batch
 SIZES = [(8, 32), (16, 4), (24, 2)]

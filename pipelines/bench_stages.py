@@ -18,9 +18,10 @@ from pathlib import Path
 import torch
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
-import o3d_fluidsurf as fs  # noqa: E402
-from o3d_fluidsurf.network import default_model_path  # noqa: E402
 from scenes import dam_break_scene  # noqa: E402
+
+import o3d_fluidsurf as fs  # noqa: E402
+from o3d_fluidsurf.model.checkpoints import default_model_path  # noqa: E402
 
 
 def network_forms(model: fs.FluidSDFNet, tiles: int = 8, tile: int = 8) -> tuple[float, float, int]:
@@ -52,7 +53,9 @@ def main(argv: list[str] | None = None) -> int:
     a = ap.parse_args(argv)
     points, dx = dam_break_scene(a.particles)
     model = fs.load_model() if default_model_path().is_file() else fs.FluidSDFNet()
-    print(f"scene: {len(points):,} particles, Δx = {dx:.5f} (h = {dx / 2:.5f}), torch threads {a.threads or torch.get_num_threads()}")
+    print(
+        f"scene: {len(points):,} particles, Δx = {dx:.5f} (h = {dx / 2:.5f}), torch threads {a.threads or torch.get_num_threads()}"
+    )
     rows: dict[str, list[float]] = {}
     for _ in range(a.repeat):
         t0 = time.perf_counter()
@@ -76,12 +79,16 @@ def main(argv: list[str] | None = None) -> int:
     for k, v in rows.items():
         print(f"{k:<20}{min(v):>26.3f}")
     st = s.stats
-    print(f"\ntiles {st['tiles']:,}, nodes inferred {st['nodes_inferred']:,}, pruned inside {st['nodes_pruned_inside']:,},"
-          f" outside {st['nodes_pruned_outside']:,}, blocks {st['blocks']:,}")
+    print(
+        f"\ntiles {st['tiles']:,}, nodes inferred {st['nodes_inferred']:,}, pruned inside {st['nodes_pruned_inside']:,},"
+        f" outside {st['nodes_pruned_outside']:,}, blocks {st['blocks']:,}"
+    )
     if not a.no_mesh:
         print(f"mesh: {len(mesh.vertices):,} vertices, {len(mesh.triangles):,} triangles")
     t_node, t_dense, n = network_forms(model)
-    print(f"\nnetwork on {n:,} nodes: per-node form {t_node:.3f} s, dense form {t_dense:.3f} s, speed-up {t_node / t_dense:.1f}×")
+    print(
+        f"\nnetwork on {n:,} nodes: per-node form {t_node:.3f} s, dense form {t_dense:.3f} s, speed-up {t_node / t_dense:.1f}×"
+    )
     return 0
 
 

@@ -25,15 +25,15 @@ sys.path.insert(0, str(Path(__file__).resolve().parent))
 from scenes import dam_break_scene  # noqa: E402
 
 import o3d_fluidsurf as fs  # noqa: E402
-from o3d_fluidsurf import vdb as V  # noqa: E402
+import o3d_fluidsurf.formats.vdb as vdb_mod
 
 GROUPS = (1, 4)
 
 
 def measure(surface: fs.FluidSurface, repeat: int, path: Path) -> dict[int, dict[str, list[float]]]:
     """Seconds per phase, per group setting and repeat."""
-    vdb = V.import_openvdb()
-    copy, group0 = V._copy_blocks, V._COPY_GROUP
+    vdb = vdb_mod.import_openvdb()
+    copy, group0 = vdb_mod._copy_blocks, vdb_mod._COPY_GROUP
     spent = [0.0]
 
     def timed(*args: Any) -> None:
@@ -42,22 +42,22 @@ def measure(surface: fs.FluidSurface, repeat: int, path: Path) -> dict[int, dict
         spent[0] += time.perf_counter() - t0
 
     out: dict[int, dict[str, list[float]]] = {g: {"copies": [], "rest of build": [], "file": []} for g in GROUPS}
-    V._copy_blocks = timed
+    vdb_mod._copy_blocks = timed
     try:
         for _ in range(repeat):
             for g in GROUPS:
-                V._COPY_GROUP = g
+                vdb_mod._COPY_GROUP = g
                 spent[0] = 0.0
                 t0 = time.perf_counter()
-                grid = V._build_grid(vdb, surface, "surface")
+                grid = vdb_mod._build_grid(vdb, surface, "surface")
                 t1 = time.perf_counter()
-                V._write_file(vdb, str(path), [grid])
+                vdb_mod._write_file(vdb, str(path), [grid])
                 t2 = time.perf_counter()
                 out[g]["copies"].append(spent[0])
                 out[g]["rest of build"].append(t1 - t0 - spent[0])
                 out[g]["file"].append(t2 - t1)
     finally:
-        V._copy_blocks, V._COPY_GROUP = copy, group0
+        vdb_mod._copy_blocks, vdb_mod._COPY_GROUP = copy, group0
     return out
 
 
@@ -76,7 +76,7 @@ def main(argv: list[str] | None = None) -> int:
     print(f"{'leaves per call':<18}" + "".join(f"{k:>15}" for k in res[GROUPS[0]]) + f"{'total':>10}")
     for g in GROUPS:
         med = {k: float(np.median(v)) for k, v in res[g].items()}
-        print(f"{g ** 3:<18}" + "".join(f"{v:>15.3f}" for v in med.values()) + f"{sum(med.values()):>10.3f}")
+        print(f"{g**3:<18}" + "".join(f"{v:>15.3f}" for v in med.values()) + f"{sum(med.values()):>10.3f}")
     return 0
 
 

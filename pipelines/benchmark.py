@@ -33,7 +33,7 @@ in the parent and counts towards neither.
 
 Network throughput: the FLOPs the reconstruction ran (its ``network_flops`` statistic:
 the dense form's multiply-adds on the actual boxes of every network call, the head on
-the inferred nodes only; :func:`o3d_fluidsurf.network.dense_macs`) over the inference
+the inferred nodes only; :func:`o3d_fluidsurf.model.network.dense_macs`) over the inference
 stage's seconds, as a fraction of a square torch matmul's rate (edge ``--matmul-n``,
 2048) in the same precision, measured by a worker of the same run with the same threads.
 "FLOPs per node" is that count over the nodes computed.
@@ -124,12 +124,12 @@ class BenchmarkError(RuntimeError):
 
 def dense_layer_macs(channels: Sequence[int], hidden: Sequence[int], tile_nodes: int) -> dict[str, int]:
     """Multiply-adds of each layer of the dense form on one tile of ``tile_nodes³`` nodes
-    (``tile_nodes + 7`` cells per axis; :func:`o3d_fluidsurf.network.dense_macs`).
+    (``tile_nodes + 7`` cells per axis; :func:`o3d_fluidsurf.model.network.dense_macs`).
 
     Raises ValueError for widths or a tile size that make no network.
     """
     from o3d_fluidsurf.errors import ModelError
-    from o3d_fluidsurf.network import dense_macs
+    from o3d_fluidsurf.model.network import dense_macs
 
     if isinstance(tile_nodes, bool) or not isinstance(tile_nodes, (int, np.integer)) or tile_nodes < 1:
         raise ValueError(f"tile_nodes must be a positive integer, got {tile_nodes!r}")
@@ -364,7 +364,7 @@ def _warmup(spec: Mapping[str, Any], run: Any, dtype: Any = np.float64) -> dict[
 def _worker_matmul(spec: Mapping[str, Any]) -> dict[str, Any]:
     import torch
 
-    from o3d_fluidsurf.inference import cpu_has_native_bf16
+    from o3d_fluidsurf.model.inference import cpu_has_native_bf16
 
     torch.set_num_threads(int(spec["threads"]))
     n = int(spec.get("matmul_n", 2048))
@@ -383,7 +383,7 @@ def network_rates(tiles: int = 32, tile: int = 8, reps: int = 5) -> dict[str, fl
     """FLOP/s of the shipped model's dense form on ``tiles`` random tiles, per arithmetic and layout.
 
     Variants: float32 (``dense``, the reference); float32 as
-    :func:`o3d_fluidsurf.inference.prepare_model` gives it (channels-last, compiled head,
+    :func:`o3d_fluidsurf.model.inference.prepare_model` gives it (channels-last, compiled head,
     ``dense_values``); and where the CPU has bfloat16 units, bfloat16 in the default
     layout and prepared (channels-last, compiled head). Best of ``reps`` calls after one
     warm-up call, on torch's current threads; FLOPs from :func:`dense_flops_per_node`.
@@ -393,7 +393,7 @@ def network_rates(tiles: int = 32, tile: int = 8, reps: int = 5) -> dict[str, fl
     import torch
 
     import o3d_fluidsurf as fs
-    from o3d_fluidsurf.inference import cpu_has_native_bf16, prepare_model
+    from o3d_fluidsurf.model.inference import cpu_has_native_bf16, prepare_model
 
     cpu = torch.device("cpu")
     model = fs.load_model().eval()
@@ -579,7 +579,7 @@ def frame_files(directory: Path | None = None) -> list[Path]:
 def run_frames(a: argparse.Namespace, workdir: Path, log: Any = print) -> list[dict[str, Any]]:
     """Both methods on every real frame, at ``suggest_voxel_size`` (one worker per method and repeat for all frames)."""
     import o3d_fluidsurf as fs
-    from o3d_fluidsurf.io import read_particles
+    from o3d_fluidsurf.formats.particle_files import read_particles
 
     cases: list[dict[str, Any]] = []
     meta: list[dict[str, Any]] = []
@@ -830,7 +830,7 @@ def plot_scaling(scenes: Sequence[Mapping[str, Any]], path: Path, title: str | N
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    from o3d_fluidsurf.io import atomic_output
+    from o3d_fluidsurf.formats.atomic import atomic_output
 
     n = np.array([s["particles"] for s in scenes], dtype=float)
     get = lambda key: np.array([np.nan if s["summary"].get(key) is None else s["summary"][key] for s in scenes], float)
@@ -1040,7 +1040,7 @@ def write_doc(
     begin, end = doc_markers(section)
     if title is None:
         title = "Ours against splashsurf" + (f" ({section})" if section else "")
-    from o3d_fluidsurf.io import atomic_output
+    from o3d_fluidsurf.formats.atomic import atomic_output
 
     r = _merge_results(result_paths)
     if command:
@@ -1142,7 +1142,7 @@ def _network_main(a: argparse.Namespace, argv: Sequence[str]) -> int:
         print(f"{name:<26}{rate / 1e9:>10.1f}{frac}")
     print(f"matmul {r['matmul_n']}²: float32 {_gflops(mm['float32'])}, bfloat16 {_gflops(mm['bfloat16'])}")
     if a.json is not None:
-        from o3d_fluidsurf.io import atomic_output
+        from o3d_fluidsurf.formats.atomic import atomic_output
 
         r.update(command="python pipelines/benchmark.py " + " ".join(argv), machine=machine_info(a.threads))
         with atomic_output(a.json) as tmp:
@@ -1220,7 +1220,7 @@ def main(argv: Sequence[str] | None = None) -> int:
             result["frames"] = run_frames(a, workdir)
             print("\n" + format_frames(result["frames"]))
     if a.json is not None:
-        from o3d_fluidsurf.io import atomic_output
+        from o3d_fluidsurf.formats.atomic import atomic_output
 
         a.json.parent.mkdir(parents=True, exist_ok=True)
         with atomic_output(a.json) as tmp:

@@ -37,7 +37,10 @@ import sys, json, numpy as np
 sys.path.insert(0, sys.argv[1])
 sys.path.insert(0, sys.argv[2] + "/pipelines")
 import o3d_fluidsurf as fs
-from o3d_fluidsurf.io import read_particles
+try:
+    from o3d_fluidsurf.formats.particle_files import read_particles
+except ImportError:  # a version before the subpackages
+    from o3d_fluidsurf.io import read_particles
 from scenes import dam_break_scene
 scenes = json.loads(sys.argv[3]); out = sys.argv[4]; precision = sys.argv[5]
 params = fs.ReconstructionParams(precision=precision) if precision != "default" else fs.ReconstructionParams()
@@ -60,7 +63,9 @@ def _snapshot(package_root: Path, out: Path, precision: str) -> None:
     env = dict(os.environ, PYTHONPATH=str(package_root))
     subprocess.run(
         [sys.executable, "-c", _WORKER, str(package_root), str(ROOT), json.dumps(SCENES), str(out), precision],
-        check=True, env=env, cwd=str(package_root),
+        check=True,
+        env=env,
+        cwd=str(package_root),
     )
 
 
@@ -78,8 +83,12 @@ def compare(a_dir: Path, b_dir: Path) -> dict[str, dict[str, float]]:
         va[inv[: len(A["nodes"])]] = A["values"]
         vb[inv[len(A["nodes"]) :]] = B["values"]
         d = np.abs(va - vb) / dx
-        out[name] = {"nodes_before": int(len(A["nodes"])), "nodes_after": int(len(B["nodes"])),
-                     "max_dx": float(d.max()), "mean_dx": float(d.mean())}
+        out[name] = {
+            "nodes_before": int(len(A["nodes"])),
+            "nodes_after": int(len(B["nodes"])),
+            "max_dx": float(d.max()),
+            "mean_dx": float(d.mean()),
+        }
     return out
 
 

@@ -1,6 +1,6 @@
 """``make demo``: a real SPlisHSPlasH dam-break frame → OpenVDB level set, mesh and picture.
 
-    python pipelines/demo.py [--input tests/data/dam_break_frame_23_24389_particles.bgeo] [--out out]
+python pipelines/demo.py [--input tests/data/dam_break_frame_23_24389_particles.bgeo] [--out out]
 """
 
 from __future__ import annotations
@@ -11,8 +11,9 @@ import time
 from pathlib import Path
 
 import o3d_fluidsurf as fs
-from o3d_fluidsurf.io import read_particles, write_mesh
-from o3d_fluidsurf.render import render_mesh_png
+from o3d_fluidsurf.formats.mesh_files import write_mesh
+from o3d_fluidsurf.formats.particle_files import read_particles
+from o3d_fluidsurf.formats.render import render_mesh_png
 
 ROOT = Path(__file__).resolve().parents[1]
 DEFAULT = ROOT / "tests" / "data" / "dam_break_frame_23_24389_particles.bgeo"
@@ -35,8 +36,10 @@ def main(argv: list[str] | None = None) -> int:
     mesh = surface.to_mesh()
     ply = write_mesh(mesh, a.out / f"{stem}.ply")
     png = render_mesh_png(mesh, a.out / f"{stem}.png", title=f"{stem}: {len(points):,} particles", up="y")
-    print(f"{len(points):,} particles, voxel size {surface.stats['feature_voxel_size']:.4g}, reconstructed in {t1 - t0:.1f} s;"
-          f" mesh {len(mesh.vertices):,} vertices, watertight={mesh.is_watertight()}")
+    print(
+        f"{len(points):,} particles, voxel size {surface.stats['feature_voxel_size']:.4g}, reconstructed in {t1 - t0:.1f} s;"
+        f" mesh {len(mesh.vertices):,} vertices, watertight={mesh.is_watertight()}"
+    )
     for p in (vdb, ply, png):
         print(p)
     return 0

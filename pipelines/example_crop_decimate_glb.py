@@ -9,7 +9,7 @@
 3. ``o3d_fluidsurf.reconstruct`` the cropped cloud;
 4. decimate the mesh with ``simplify_quadric_decimation``;
 5. colour its vertices by the speed interpolated from the particles
-   (``o3d_fluidsurf.attributes.interpolate``, SPH kernel of radius 3Δx);
+   (``o3d_fluidsurf.formats.attributes.interpolate``, SPH kernel of radius 3Δx);
 6. write a binary glTF (``.glb``) for any web viewer or Blender.
 """
 
@@ -24,8 +24,9 @@ import numpy as np
 import open3d as o3d
 
 import o3d_fluidsurf as fs
-from o3d_fluidsurf.attributes import default_radius, interpolate
-from o3d_fluidsurf.io import read_particle_data, write_mesh
+from o3d_fluidsurf.formats.attributes import default_radius, interpolate
+from o3d_fluidsurf.formats.mesh_files import write_mesh
+from o3d_fluidsurf.formats.particle_files import read_particle_data
 
 ROOT = Path(__file__).resolve().parents[1]
 DEFAULT = ROOT / "tests" / "data" / "dam_break_frame_9_6859_particles.bgeo"
@@ -79,7 +80,9 @@ def main(argv: list[str] | None = None) -> int:
     small.compute_vertex_normals()
 
     radius = default_radius(surface)
-    speed = np.linalg.norm(interpolate(particles.positions, particles.attribute("velocity"), np.asarray(small.vertices), radius), axis=1)
+    speed = np.linalg.norm(
+        interpolate(particles.positions, particles.attribute("velocity"), np.asarray(small.vertices), radius), axis=1
+    )
     small.vertex_colors = o3d.utility.Vector3dVector(colour_map(speed))
     glb = write_mesh(small, a.out / f"{a.input.name.split('.')[0]}_cropped.glb")
 

@@ -24,7 +24,7 @@ import numpy as np
 import open3d as o3d
 
 import o3d_fluidsurf as fs
-from o3d_fluidsurf.io import read_particles
+from o3d_fluidsurf.formats.particle_files import read_particles
 
 ROOT = Path(__file__).resolve().parents[1]
 DEFAULT = ROOT / "tests" / "data" / "dam_break_frame_9_6859_particles.bgeo"

@@ -154,7 +154,8 @@ def check_frame(bgeo: Path, vtk: Path) -> int:
     """Compare SPlisHSPlasH's BGEO of one frame with its VTK export; returns the particle count."""
     import meshio
 
-    from o3d_fluidsurf.io import _read_bgeo, read_particles
+    from o3d_fluidsurf.formats.bgeo import _read_bgeo
+    from o3d_fluidsurf.formats.particle_files import read_particles
 
     raw = gzip.decompress(bgeo.read_bytes())
     n, offset, words = _bgeo_layout(raw)

@@ -29,8 +29,9 @@ from typing import Any
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 
-import o3d_fluidsurf as fs  # noqa: E402
 from scenes import dam_break_scene  # noqa: E402
+
+import o3d_fluidsurf as fs  # noqa: E402
 
 #: The conv layers told apart by their weights' (out, in) channels, for the default widths.
 _CONV_NAMES = {(16, 1): "conv0 (oneDNN)", (32, 16): "conv1", (32, 32): "conv2", (64, 32): "conv3"}
@@ -65,9 +66,13 @@ def instrumented(timers: Timers) -> Iterator[None]:
     """Wrap the network stage's pieces with ``timers`` inside the block (restored after)."""
     import torch.nn.functional as F
 
-    from o3d_fluidsurf import _kernels, blocks, network, pruning
+    import o3d_fluidsurf.kernels.assembly as _kernels
+    import o3d_fluidsurf.model.head as head
+    import o3d_fluidsurf.model.network as network
+    from o3d_fluidsurf.engine import pruning
+    from o3d_fluidsurf.structures import blocks
 
-    rec = importlib.import_module("o3d_fluidsurf.reconstruct")
+    rec = importlib.import_module("o3d_fluidsurf.engine.reconstruct")
     conv3d = F.conv3d
 
     def conv(x: Any, w: Any, *args: Any, **kwargs: Any) -> Any:
@@ -79,8 +84,8 @@ def instrumented(timers: Timers) -> Iterator[None]:
 
     targets: list[tuple[Any, str, str]] = [
         (rec._Reconstruction, "_network", "network call (all below but gathers, rule, labels)"),
-        (network.CompiledHead, "conv0", "conv0 (compiled, with crops)"),
-        (network.CompiledHead, "__call__", "head (compiled)"),
+        (head.CompiledHead, "conv0", "conv0 (compiled, with crops)"),
+        (head.CompiledHead, "__call__", "head (compiled)"),
         (network, "_relu_max_pool_compiled", "pool (compiled)"),
         (blocks.BlockGrid, "gather_boxes", "box gathers"),
         (pruning, "feature_inside", "feature rule"),

@@ -131,7 +131,7 @@ def _probe_parameters(methods: Sequence[str] | None) -> dict[str, dict[str, Any]
         if name == "ours":
             import hashlib
 
-            from o3d_fluidsurf.network import default_model_path
+            from o3d_fluidsurf.model.checkpoints import default_model_path
 
             model = default_model_path()
             if model.is_file():
@@ -246,7 +246,7 @@ def write_report(
         )
     L.extend(_closing(closing, out, md_dir))
     text = "\n".join(L) + "\n"
-    from o3d_fluidsurf.io import write_atomic
+    from o3d_fluidsurf.formats.atomic import write_atomic
 
     write_atomic(md, lambda tmp: Path(tmp).write_text(text, encoding="utf-8"))
     return md

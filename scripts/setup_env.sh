@@ -27,7 +27,7 @@ pipq() { .venv/bin/python -m pip install -q "$@" 2>&1 | { grep -v "is ignored: i
 pipq --upgrade pip >/dev/null
 # torch first and pinned: a bare or open range would pull a multi-GB CUDA build
 pipq torch==2.13.0
-pipq -e ".[test,train,render,baselines,bench]"
+pipq -e ".[test,dev,train,render,baselines,bench]"
 
 # Debian's python3-openvdb (OpenVDB 10, module pyopenvdb) is built for Python 3.11:
 # link its extension module into the venv when the venv's Python matches.

@@ -6,7 +6,8 @@ import numpy as np
 import pytest
 import torch
 
-from o3d_fluidsurf.network import FluidSDFNet, default_model_path
+from o3d_fluidsurf.model.checkpoints import default_model_path
+from o3d_fluidsurf.model.network import FluidSDFNet
 
 
 def ball_particles(n_target: int, radius: float, centre=(0.0, 0.0, 0.0), seed: int = 0) -> np.ndarray:

@@ -1,4 +1,4 @@
-"""Interpolation of per-particle attributes onto points (o3d_fluidsurf.attributes)."""
+"""Interpolation of per-particle attributes onto points (o3d_fluidsurf.formats.attributes)."""
 
 from __future__ import annotations
 
@@ -9,16 +9,9 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from o3d_fluidsurf.attributes import (
-    ATTRIBUTE_ALIASES,
-    cubic_spline,
-    default_radius,
-    interpolate,
-    interpolate_attributes,
-    resolve_attribute,
-)
 from o3d_fluidsurf.errors import InputError, InputTypeError
-from o3d_fluidsurf.io import ParticleData
+from o3d_fluidsurf.formats.attributes import cubic_spline, default_radius, interpolate, interpolate_attributes
+from o3d_fluidsurf.structures.particles import ATTRIBUTE_ALIASES, ParticleData, resolve_attribute
 from o3d_fluidsurf.surface import FluidSurface
 
 
@@ -65,7 +58,7 @@ def test_kdtree_matches_brute_force(cloud, with_density):
 
 
 def test_kdtree_batches_agree_with_one_batch(cloud, monkeypatch):
-    from o3d_fluidsurf import attributes
+    import o3d_fluidsurf.formats.attributes as attributes
 
     positions, _, points = cloud
     values = np.random.default_rng(2).normal(size=(1500, 3))
@@ -155,7 +148,9 @@ def test_empty_point_set():
 def test_interpolate_attributes_many_at_once(cloud):
     positions, densities, points = cloud
     rng = np.random.default_rng(4)
-    data = ParticleData(positions, {"velocity": rng.normal(size=(1500, 3)), "density": densities, "id": np.arange(1500)})
+    data = ParticleData(
+        positions, {"velocity": rng.normal(size=(1500, 3)), "density": densities, "id": np.arange(1500)}
+    )
     got = interpolate_attributes(data, ["vel", "RHO", "id"], points, 0.1)
     assert list(got) == ["velocity", "density", "id"]
     np.testing.assert_allclose(got["velocity"], interpolate(positions, data.attributes["velocity"], points, 0.1))
@@ -175,7 +170,9 @@ def test_resolve_attribute_exact_case_and_aliases():
         assert resolve_attribute(alias, names) == "velocity"
     assert resolve_attribute("rho", names) == "density"
     assert resolve_attribute("vel", ["Vel", "x"]) == "Vel"
-    with pytest.raises(InputError, match=r"frame\.bgeo: no particle attribute 'pressure'.*available: id, density, velocity"):
+    with pytest.raises(
+        InputError, match=r"frame\.bgeo: no particle attribute 'pressure'.*available: id, density, velocity"
+    ):
         resolve_attribute("pressure", names, where="frame.bgeo")
     with pytest.raises(InputError, match="ambiguous"):
         resolve_attribute("vel", ["v", "velocity"])

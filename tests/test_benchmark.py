@@ -42,7 +42,7 @@ def test_dense_flops_match_torch_flop_counter(channels, hidden, tile):
 
 def test_dense_macs_of_boxes_and_masked_heads_match_torch_flop_counter():
     """The count reconstruct reports (network_flops): any box, the head on masked nodes only."""
-    from o3d_fluidsurf.network import dense_macs, head_rows
+    from o3d_fluidsurf.model.network import dense_macs, head_rows
 
     model = FluidSDFNet().eval()
     mask = torch.zeros(1, 9, 5, 16, dtype=torch.bool)
@@ -259,7 +259,7 @@ def small_run(tmp_path_factory):
 def test_small_run_ours_fields(small_run):
     r = small_run
     assert r["threads"] == 1 and set(r["matmul_flop_rate"]) == {"float32", "bfloat16"}
-    from o3d_fluidsurf.inference import cpu_has_native_bf16
+    from o3d_fluidsurf.model.inference import cpu_has_native_bf16
 
     assert r["matmul_flop_rate"]["float32"] > 0
     # emulated bfloat16 is not measured (minutes per product)
@@ -447,7 +447,7 @@ def test_merge_results_later_file_wins(tmp_path):
 
 
 def test_network_rates_cover_every_variant():
-    from o3d_fluidsurf.inference import cpu_has_native_bf16
+    from o3d_fluidsurf.model.inference import cpu_has_native_bf16
 
     rates = B.network_rates(tiles=2, reps=1)
     want = {"float32", "float32 prepared"} | ({"bfloat16", "bfloat16 prepared"} if cpu_has_native_bf16() else set())
@@ -481,11 +481,12 @@ def test_ab_versions_summary():
 def test_profile_network_times_each_piece_and_restores_the_package():
     import profile_network
 
-    from o3d_fluidsurf import network, pruning
+    import o3d_fluidsurf.model.head as head_mod
+    from o3d_fluidsurf.engine import pruning
 
-    before = (network.CompiledHead.__call__, pruning.feature_inside, torch.nn.functional.conv3d)
+    before = (head_mod.CompiledHead.__call__, pruning.feature_inside, torch.nn.functional.conv3d)
     r = profile_network.profile(3000, threads=1, warmup=0)
-    assert (network.CompiledHead.__call__, pruning.feature_inside, torch.nn.functional.conv3d) == before
+    assert (head_mod.CompiledHead.__call__, pruning.feature_inside, torch.nn.functional.conv3d) == before
     sec = r["thread_seconds"]
     call = sec["network call (all below but gathers, rule, labels)"]
     assert {"conv1", "conv2", "conv3", "box gathers", "label and value store"} <= set(sec)
@@ -519,13 +520,13 @@ def test_bench_int8_times_each_conv_in_both_arithmetics():
 def test_bench_vdb_times_both_copy_settings_and_restores_the_writer(tmp_path):
     import bench_vdb
 
+    import o3d_fluidsurf.formats.vdb as vdb_mod
     from o3d_fluidsurf import reconstruct
-    from o3d_fluidsurf import vdb as V
 
-    before = (V._copy_blocks, V._COPY_GROUP)
+    before = (vdb_mod._copy_blocks, vdb_mod._COPY_GROUP)
     points, dx = dam_break_scene(3000)
     res = bench_vdb.measure(reconstruct(points, voxel_size=dx), 1, tmp_path / "b.vdb")
-    assert (V._copy_blocks, V._COPY_GROUP) == before
+    assert (vdb_mod._copy_blocks, vdb_mod._COPY_GROUP) == before
     assert set(res) == {1, 4}
     for phases in res.values():
         assert set(phases) == {"copies", "rest of build", "file"}

@@ -54,9 +54,9 @@ def fake_reconstruct(monkeypatch):
             raise behaviour["raise"]
         return behaviour["surface"]
 
-    module = types.ModuleType("o3d_fluidsurf.reconstruct")
+    module = types.ModuleType("o3d_fluidsurf.engine.reconstruct")
     module.reconstruct = reconstruct
-    monkeypatch.setitem(sys.modules, "o3d_fluidsurf.reconstruct", module)
+    monkeypatch.setitem(sys.modules, "o3d_fluidsurf.engine.reconstruct", module)
     return types.SimpleNamespace(calls=calls, behaviour=behaviour)
 
 
@@ -185,7 +185,7 @@ def test_plumbing_with_a_stand_in_pipeline(in_tmp, fake_reconstruct, capsys):
     argv = ["reconstruct", str(VTK_125), "--mesh", "surface.obj", "--voxel-size", "0.5"]
     argv += ["--threads", "2", "--model", str(model), "--device", "cpu", "--no-progress"]
     assert main(argv) == 0
-    (args, kwargs), = fake_reconstruct.calls
+    ((args, kwargs),) = fake_reconstruct.calls
     positions, voxel_size = args
     assert positions.shape == (125, 3) and voxel_size == 0.5
     assert kwargs == {"model": model, "device": "cpu", "threads": 2, "progress": False}
@@ -227,7 +227,8 @@ def random_checkpoint(tmp_path):
     """
     import torch
 
-    from o3d_fluidsurf.network import FluidSDFNet, save_checkpoint
+    from o3d_fluidsurf.model.checkpoints import save_checkpoint
+    from o3d_fluidsurf.model.network import FluidSDFNet
 
     torch.manual_seed(0)
     net = FluidSDFNet()
@@ -237,7 +238,7 @@ def random_checkpoint(tmp_path):
 
 
 @pytest.mark.skipif(
-    not _importable("o3d_fluidsurf.reconstruct", "o3d_fluidsurf.vdb", "o3d_fluidsurf.mesh"),
+    not _importable("o3d_fluidsurf.engine.reconstruct", "o3d_fluidsurf.formats.vdb", "o3d_fluidsurf.formats.meshing"),
     reason="reconstruct/vdb/mesh modules not importable yet",
 )
 def test_end_to_end_with_random_weights(in_tmp, random_checkpoint, capsys):
@@ -256,7 +257,7 @@ def test_end_to_end_with_random_weights(in_tmp, random_checkpoint, capsys):
     assert not [n for n in os.listdir(in_tmp) if ".tmp" in n]
 
 
-@pytest.mark.skipif(not _importable("o3d_fluidsurf.reconstruct"), reason="reconstruct module not importable yet")
+@pytest.mark.skipif(not _importable("o3d_fluidsurf.engine.reconstruct"), reason="reconstruct module not importable yet")
 def test_missing_model_file_is_exit_2(in_tmp, capsys):
     assert main(["reconstruct", str(VTK_125), "--model", "missing.pt", "--no-progress"]) == 2
     assert "missing.pt" in _one_error_line(capsys.readouterr().err)

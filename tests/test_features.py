@@ -4,21 +4,20 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
-
-import o3d_fluidsurf as fs
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from o3d_fluidsurf.features import (
+import o3d_fluidsurf as fs
+from o3d_fluidsurf.engine.features import (
     KERNEL_RADIUS,
     cell_features,
     cell_features_reference,
     fine_features,
-    stagger_features,
     particle_density,
     poly6,
+    stagger_features,
 )
-from o3d_fluidsurf.neighbors import radius_pairs
+from o3d_fluidsurf.engine.neighbors import radius_pairs
 
 
 def test_poly6_integrates_to_one():
@@ -69,14 +68,16 @@ def test_density_matches_brute_force(method):
 
 
 def test_density_cell_table_and_key_search_agree(monkeypatch):
-    import o3d_fluidsurf.features as F
+    import o3d_fluidsurf.engine.features as F
 
     rng = np.random.default_rng(14)
     u = rng.uniform(0, 10, (1200, 3))
     a = particle_density(u)
     table, lo, dims = F._cell_table(np.floor(u[np.argsort(u[:, 0])] / 1.5).astype(np.int64), 2)
     assert table.size == np.prod(dims) + 1 and table[-1] == len(u)
-    monkeypatch.setattr(F, "_cell_table", lambda cells, pad: (np.zeros(0, np.int64), np.zeros(3, np.int64), np.zeros(3, np.int64)))
+    monkeypatch.setattr(
+        F, "_cell_table", lambda cells, pad: (np.zeros(0, np.int64), np.zeros(3, np.int64), np.zeros(3, np.int64))
+    )
     np.testing.assert_allclose(particle_density(u), a, rtol=1e-12)
     # two clusters far apart: no table (its box would be huge), still exact
     far = np.concatenate([u, u + 5e4])
@@ -162,7 +163,7 @@ def test_fine_features_interleave_the_eight_staggers(restricted):
 def test_strided_gather_matches_numpy(stride):
     rng = np.random.default_rng(9)
     idx = np.unique(rng.integers(-40, 40, (5000, 3)), axis=0)
-    from o3d_fluidsurf.blocks import BlockGrid
+    from o3d_fluidsurf.structures.blocks import BlockGrid
 
     grid = BlockGrid.from_points(idx, rng.normal(size=len(idx)), fill=-3.0, block=16)
     lows = rng.integers(-60, 40, (25, 3))

@@ -16,17 +16,12 @@ import numpy as np
 import open3d as o3d
 import pytest
 
-from o3d_fluidsurf.attributes import interpolate
 from o3d_fluidsurf.errors import InputError, InputTypeError, ParticleFileError, VDBError
-from o3d_fluidsurf.io import (
-    ATTRIBUTE_MESH_EXTENSIONS,
-    MESH_EXTENSIONS,
-    ParticleData,
-    read_particle_data,
-    read_particles,
-    write_mesh,
-)
-from o3d_fluidsurf.outputs import write_frame
+from o3d_fluidsurf.formats.attributes import interpolate
+from o3d_fluidsurf.formats.frame import write_frame
+from o3d_fluidsurf.formats.mesh_files import ATTRIBUTE_MESH_EXTENSIONS, MESH_EXTENSIONS, write_mesh
+from o3d_fluidsurf.formats.particle_files import read_particle_data, read_particles
+from o3d_fluidsurf.structures.particles import ParticleData
 from o3d_fluidsurf.surface import FluidSurface
 
 DATA = Path(__file__).parent / "data"
@@ -138,7 +133,14 @@ def test_npz_extra_arrays_of_length_n(tmp_path):
     rng = np.random.default_rng(2)
     pos = rng.uniform(size=(30, 3))
     f = tmp_path / "frame.npz"
-    np.savez(f, positions=pos, velocity=rng.normal(size=(30, 3)), density=np.ones(30), time=np.float64(0.25), grid=np.zeros(7))
+    np.savez(
+        f,
+        positions=pos,
+        velocity=rng.normal(size=(30, 3)),
+        density=np.ones(30),
+        time=np.float64(0.25),
+        grid=np.zeros(7),
+    )
     data = read_particle_data(f)
     assert data.names == ("velocity", "density")  # the scalar and the length-7 array are not per particle
     np.testing.assert_array_equal(data.positions, pos)
@@ -254,7 +256,9 @@ def test_vertex_attributes_round_trip(mesh, tmp_path, ext, ascii_):
     assert back.attributes["id"].tolist() == attrs["id"].tolist()
     assert back.attributes["foam"].astype(bool).tolist() == attrs["foam"].tolist()
     np.testing.assert_allclose(back.attributes["age"], attrs["age"].astype(np.float64), rtol=rtol)
-    np.testing.assert_allclose(back.attributes["normals"], np.asarray(mesh.vertex_normals), rtol=max(rtol, 1e-15), atol=1e-15)
+    np.testing.assert_allclose(
+        back.attributes["normals"], np.asarray(mesh.vertex_normals), rtol=max(rtol, 1e-15), atol=1e-15
+    )
     if ext == ".ply":
         tri = o3d.io.read_triangle_mesh(str(f))  # an independent reader of the same file
         np.testing.assert_array_equal(np.asarray(tri.triangles), np.asarray(mesh.triangles))
@@ -321,7 +325,8 @@ def _swirl(p: np.ndarray) -> np.ndarray:
 
 
 def test_extra_grids_next_to_the_level_set(ball, tmp_path):
-    from o3d_fluidsurf.vdb import band_nodes, read_vdb, read_vdb_grid, write_vdb
+    from o3d_fluidsurf.formats.vdb import band_nodes, write_vdb
+    from o3d_fluidsurf.formats.vdb_read import read_vdb, read_vdb_grid
 
     plain = tmp_path / "plain.vdb"
     write_vdb(ball, plain)
@@ -352,7 +357,7 @@ def test_extra_grids_next_to_the_level_set(ball, tmp_path):
         ijk_r, v_r, _ = read_vdb_grid(rest, grid)
         np.testing.assert_array_equal(ijk_r, nodes[order])
         assert not v_r.any()
-    from o3d_fluidsurf.vdb import import_openvdb
+    from o3d_fluidsurf.formats.vdb import import_openvdb
 
     g = import_openvdb().read(str(rest), "vel")
     assert tuple(g.background) == (0.0, 0.0, 0.0) and g.getConstAccessor().getValue((10**6, 0, 0)) == (0.0, 0.0, 0.0)
@@ -360,7 +365,7 @@ def test_extra_grids_next_to_the_level_set(ball, tmp_path):
 
 @pytest.mark.skipif(VDB_PRINT is None, reason="vdb_print (libopenvdb-tools) is not installed")
 def test_vdb_print_lists_every_grid(ball, tmp_path):
-    from o3d_fluidsurf.vdb import band_nodes, write_vdb
+    from o3d_fluidsurf.formats.vdb import band_nodes, write_vdb
 
     f = tmp_path / "extra.vdb"
     write_vdb(ball, f, extra_grids={"vel": _swirl, "density": lambda p: 1000.0 + p[:, 2]})
@@ -383,7 +388,7 @@ def test_vdb_print_lists_every_grid(ball, tmp_path):
 
 
 def test_extra_grid_errors(ball, tmp_path):
-    from o3d_fluidsurf.vdb import write_vdb
+    from o3d_fluidsurf.formats.vdb import write_vdb
 
     f = tmp_path / "x.vdb"
     with pytest.raises(InputError, match=r"extra grid 'vel'.*shape"):
@@ -408,7 +413,8 @@ def ball_particles() -> ParticleData:
 
 
 def test_write_frame_with_attributes(ball, ball_particles, tmp_path):
-    from o3d_fluidsurf.vdb import band_nodes, read_vdb_grid
+    from o3d_fluidsurf.formats.vdb import band_nodes
+    from o3d_fluidsurf.formats.vdb_read import read_vdb_grid
 
     vdb, ply = tmp_path / "f.vdb", tmp_path / "f.ply"
     written = write_frame(ball, vdb_path=vdb, mesh_path=ply, particles=ball_particles, attributes=("v", "rho"))
@@ -447,7 +453,7 @@ def test_write_frame_fails_early_and_leaves_nothing(ball, ball_particles, tmp_pa
     assert read_particle_data(ply).attributes["id"].dtype == np.int64
     ply.unlink()
 
-    from o3d_fluidsurf import outputs
+    from o3d_fluidsurf.formats import frame as outputs
 
     def broken(*_args, **_kwargs):
         raise OSError("disk full")
@@ -462,7 +468,9 @@ def test_write_frame_fails_early_and_leaves_nothing(ball, ball_particles, tmp_pa
 def _example(name: str):
     import importlib.util
 
-    spec = importlib.util.spec_from_file_location(name, Path(__file__).resolve().parents[1] / "pipelines" / f"{name}.py")
+    spec = importlib.util.spec_from_file_location(
+        name, Path(__file__).resolve().parents[1] / "pipelines" / f"{name}.py"
+    )
     module = importlib.util.module_from_spec(spec)
     assert spec.loader is not None
     spec.loader.exec_module(module)
@@ -500,10 +508,20 @@ def test_example_raycast_sdf_agrees_with_the_mesh(shipped_model_path):
 # --------------------------------------------------------------------------- command line
 def test_cli_reconstruct_with_attributes(tmp_path, capsys, shipped_model_path):
     from o3d_fluidsurf.cli import main
-    from o3d_fluidsurf.vdb import read_vdb_grid
+    from o3d_fluidsurf.formats.vdb_read import read_vdb_grid
 
     vdb, vtk = tmp_path / "f.vdb", tmp_path / "f.vtk"
-    argv = ["reconstruct", str(VTU_ATTRS), "-o", str(vdb), "--mesh", str(vtk), "--attributes", "vel, pressure", "--no-progress"]
+    argv = [
+        "reconstruct",
+        str(VTU_ATTRS),
+        "-o",
+        str(vdb),
+        "--mesh",
+        str(vtk),
+        "--attributes",
+        "vel, pressure",
+        "--no-progress",
+    ]
     assert main(argv) == 0
     mesh = read_particle_data(vtk)
     assert mesh.attributes["velocity"].shape == (len(mesh), 3) and mesh.attributes["pressure"].shape == (len(mesh),)

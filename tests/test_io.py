@@ -1,4 +1,4 @@
-"""Particle readers, atomic writes and mesh output (o3d_fluidsurf.io)."""
+"""Particle readers, atomic writes and mesh output (o3d_fluidsurf.formats)."""
 
 from __future__ import annotations
 
@@ -15,7 +15,9 @@ import open3d as o3d
 import pytest
 
 from o3d_fluidsurf.errors import FluidSurfError, InputError, InputTypeError, MeshError, ParticleFileError
-from o3d_fluidsurf.io import atomic_output, read_particles, write_atomic, write_mesh
+from o3d_fluidsurf.formats.atomic import atomic_output, write_atomic
+from o3d_fluidsurf.formats.mesh_files import write_mesh
+from o3d_fluidsurf.formats.particle_files import read_particles
 
 DATA = Path(__file__).parent / "data"
 BGEO_24389 = DATA / "dam_break_frame_23_24389_particles.bgeo"
@@ -200,7 +202,10 @@ def test_ply_float32_vertices(tmp_path, cloud):
         (b"ply\nformat ascii 1.0\nelement vertex 3\nproperty float x\n", "end_header"),
         (b"ply\nformat ascii 1.0\nelement face 0\nend_header\n", "no 'vertex' element"),
         (b"ply\nformat ascii 1.0\nelement vertex 0\nproperty float x\nend_header\n", "no points"),
-        (b"ply\nformat ascii 1.0\nelement vertex 1\nproperty float x\nproperty float y\nend_header\n1 2\n", "lack .* z"),
+        (
+            b"ply\nformat ascii 1.0\nelement vertex 1\nproperty float x\nproperty float y\nend_header\n1 2\n",
+            "lack .* z",
+        ),
     ],
 )
 def test_ply_bad_header(tmp_path, content, message):
@@ -448,9 +453,11 @@ def test_write_mesh_failure_leaves_nothing(tmp_path, capfd):
 
 
 # --------------------------------------------------------------------------- particle data
-@pytest.mark.parametrize("path", sorted(p for p in DATA.iterdir() if p.is_file() and p.name != "LICENSE-splashsurf"), ids=lambda p: p.name)
+@pytest.mark.parametrize(
+    "path", sorted(p for p in DATA.iterdir() if p.is_file() and p.name != "LICENSE-splashsurf"), ids=lambda p: p.name
+)
 def test_read_particle_data_positions_are_read_particles(path):
-    from o3d_fluidsurf.io import read_particle_data
+    from o3d_fluidsurf.formats.particle_files import read_particle_data
 
     data = read_particle_data(path)
     np.testing.assert_array_equal(data.positions, read_particles(path))
@@ -459,7 +466,7 @@ def test_read_particle_data_positions_are_read_particles(path):
 
 
 def test_write_mesh_with_attributes_failure_keeps_the_old_file(tmp_path, monkeypatch):
-    import o3d_fluidsurf.io as io_mod
+    import o3d_fluidsurf.formats.mesh_files as io_mod
 
     mesh = o3d.geometry.TriangleMesh.create_sphere(radius=1.0, resolution=4)
     target = tmp_path / "m.ply"

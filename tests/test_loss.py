@@ -24,7 +24,18 @@ def test_K_is_a_symmetric_idempotent_projection_of_rank_17():
 def test_K_annihilates_quadratics(coef):
     x, y, z = OFFSETS.T
     c = coef
-    q = c[0] * x * x + c[1] * x * y + c[2] * x * z + c[3] * y * y + c[4] * y * z + c[5] * z * z + c[6] * x + c[7] * y + c[8] * z + c[9]
+    q = (
+        c[0] * x * x
+        + c[1] * x * y
+        + c[2] * x * z
+        + c[3] * y * y
+        + c[4] * y * z
+        + c[5] * z * z
+        + c[6] * x
+        + c[7] * y
+        + c[8] * z
+        + c[9]
+    )
     assert np.abs(projection_K() @ q).max() < 1e-9 * (1 + np.abs(q).max())
 
 

@@ -1,4 +1,4 @@
-"""Triangle meshes of the narrow band (o3d_fluidsurf.mesh, SPEC §7)."""
+"""Triangle meshes of the narrow band (o3d_fluidsurf.formats.meshing, SPEC §7)."""
 
 from __future__ import annotations
 
@@ -8,10 +8,10 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from o3d_fluidsurf import _mc_kernels
-from o3d_fluidsurf import mesh as mesh_mod
 from o3d_fluidsurf.errors import InputError, InputTypeError, MeshError
-from o3d_fluidsurf.mesh import marching_cubes_band
+from o3d_fluidsurf.formats import meshing as mesh_mod
+from o3d_fluidsurf.formats.meshing import marching_cubes_band
+from o3d_fluidsurf.kernels import meshing as _mc_kernels
 from o3d_fluidsurf.surface import FluidSurface
 
 H = 0.02
@@ -212,7 +212,7 @@ def test_iso_outside_the_band_is_refused(sphere: FluidSurface) -> None:
             sphere.to_mesh(iso=iso)
     with pytest.raises(InputError):
         sphere.to_mesh(iso="0")  # type: ignore[arg-type]
-    from o3d_fluidsurf.mesh import extract_mesh
+    from o3d_fluidsurf.formats.meshing import extract_mesh
 
     with pytest.raises(InputTypeError):
         extract_mesh(np.zeros((4, 4, 4)))  # type: ignore[arg-type]
@@ -294,7 +294,10 @@ SURFACES = {
     "torus": lambda: sdf_surface(torus_phi([0.3, 0.31, 0.29], 0.2, 0.07), [0.0, 0.0, 0.1], [0.6, 0.6, 0.5], H),
     "touching spheres": lambda: sdf_surface(
         two_balls_phi(np.array([0.2, 0.2, 0.2]), 0.1, np.array([0.2 + 0.18, 0.2, 0.2]), 0.08),
-        [0.0, 0.0, 0.0], [0.6, 0.4, 0.4], H),
+        [0.0, 0.0, 0.0],
+        [0.6, 0.4, 0.4],
+        H,
+    ),
     "box with nodes on iso": lambda: sdf_surface(box_phi, [0.0, 0.0, 0.0], [1.0, 1.0, 1.0], 0.1),
     "far from origin": lambda: sphere_surface(np.array([1.0e5, -1.0e5 + 0.0113, 2.5e4 + 0.007]), radius=0.15),
     "jumps 0": lambda: random_surface("jumps", 0),
@@ -328,10 +331,18 @@ def test_fast_mesh_equals_the_reference_mesh(name: str) -> None:
     for clean in (True, False):
         ref = mesh_mod.extract_mesh(s, clean=clean, method="reference")
         fast = mesh_mod.extract_mesh(s, clean=clean, method="fast")
-        assert_same_mesh(np.asarray(ref.vertices), np.asarray(ref.triangles),
-                         np.asarray(fast.vertices), np.asarray(fast.triangles), s.voxel_size)
-        np.testing.assert_allclose(np.asarray(fast.vertex_normals)[np.lexsort(np.asarray(fast.vertices).T)],
-                                   np.asarray(ref.vertex_normals)[np.lexsort(np.asarray(ref.vertices).T)], atol=1e-6)
+        assert_same_mesh(
+            np.asarray(ref.vertices),
+            np.asarray(ref.triangles),
+            np.asarray(fast.vertices),
+            np.asarray(fast.triangles),
+            s.voxel_size,
+        )
+        np.testing.assert_allclose(
+            np.asarray(fast.vertex_normals)[np.lexsort(np.asarray(fast.vertices).T)],
+            np.asarray(ref.vertex_normals)[np.lexsort(np.asarray(ref.vertices).T)],
+            atol=1e-6,
+        )
 
 
 def test_random_fields_reach_every_kind_of_tiling() -> None:
@@ -343,16 +354,47 @@ def test_random_fields_reach_every_kind_of_tiling() -> None:
         n = len(cand)
         boxes = np.empty((n, 9, 9, 9), np.float32)
         straddle = np.empty(n, np.bool_)
-        _mc_kernels.condition_boxes(s.grid.data, np.float32(s.grid.fill), src, cand, s.origin_index, s.band, 0.0,
-                                    1e-3 * s.voxel_size, 2e-5 * s.band, boxes, straddle)
+        _mc_kernels.condition_boxes(
+            s.grid.data,
+            np.float32(s.grid.fill),
+            src,
+            cand,
+            s.origin_index,
+            s.band,
+            0.0,
+            1e-3 * s.voxel_size,
+            2e-5 * s.band,
+            boxes,
+            straddle,
+        )
         cell_row = np.empty((n, 512), np.int16)
-        _mc_kernels.count_cells(boxes, straddle, 0.0, np.empty((n, 8, 8, 8, 3), np.int16), cell_row,
-                                np.empty(n, np.int64), np.empty(n, np.int64), np.empty(n, np.int64))
+        _mc_kernels.count_cells(
+            boxes,
+            straddle,
+            0.0,
+            np.empty((n, 8, 8, 8, 3), np.int16),
+            cell_row,
+            np.empty(n, np.int64),
+            np.empty(n, np.int64),
+            np.empty(n, np.int64),
+        )
         rows.append(cell_row[cell_row >= 0])
     tiling = np.searchsorted(_mc_kernels._BASE, np.concatenate(rows), side="right") - 1
     used = {_mc_kernels._TILINGS[t] for t in np.unique(tiling)}
-    for name in ("TILING3_2", "TILING4_1", "TILING6_2", "TILING7_3", "TILING7_4_1", "TILING10_2", "TILING12_2",
-                 "TILING13_2", "TILING13_3", "TILING13_4", "TILING13_5_1", "TILING14"):
+    for name in (
+        "TILING3_2",
+        "TILING4_1",
+        "TILING6_2",
+        "TILING7_3",
+        "TILING7_4_1",
+        "TILING10_2",
+        "TILING12_2",
+        "TILING13_2",
+        "TILING13_3",
+        "TILING13_4",
+        "TILING13_5_1",
+        "TILING14",
+    ):
         assert name in used, name
 
 
@@ -365,11 +407,17 @@ def test_conditioned_boxes_equal_the_numpy_twin() -> None:
     delta, amp = 1e-3 * s.voxel_size, 2e-5 * s.band
     boxes = np.empty((len(cand), 9, 9, 9), np.float32)
     straddle = np.empty(len(cand), np.bool_)
-    _mc_kernels.condition_boxes(s.grid.data, np.float32(s.grid.fill), src, cand, s.origin_index, s.band, 0.0,
-                                delta, amp, boxes, straddle)
+    _mc_kernels.condition_boxes(
+        s.grid.data, np.float32(s.grid.fill), src, cand, s.origin_index, s.band, 0.0, delta, amp, boxes, straddle
+    )
     lows = cand * 8
-    ref = mesh_mod._condition(np.clip(s.grid.gather_boxes(lows, 9).astype(np.float64), -s.band, s.band),
-                              lows + s.origin_index, 0.0, delta, amp)
+    ref = mesh_mod._condition(
+        np.clip(s.grid.gather_boxes(lows, 9).astype(np.float64), -s.band, s.band),
+        lows + s.origin_index,
+        0.0,
+        delta,
+        amp,
+    )
     assert np.any(s.grid.data == 0.0)
     np.testing.assert_array_equal(boxes, ref)
     np.testing.assert_array_equal(straddle, (ref.min(axis=(1, 2, 3)) < 0) & (ref.max(axis=(1, 2, 3)) > 0))
@@ -427,7 +475,7 @@ def test_fast_torus_and_touching_spheres_are_closed_manifolds() -> None:
 def test_unknown_method_is_refused(sphere: FluidSurface) -> None:
     with pytest.raises(InputError, match="method"):
         marching_cubes_band(sphere, method="skimage")
-    from o3d_fluidsurf.mesh import extract_mesh
+    from o3d_fluidsurf.formats.meshing import extract_mesh
 
     with pytest.raises(InputError, match="method"):
         extract_mesh(sphere, method="")
@@ -435,15 +483,17 @@ def test_unknown_method_is_refused(sphere: FluidSurface) -> None:
 
 def test_other_block_sizes_and_dtypes_mesh_the_same() -> None:
     """4³ blocks (the kernels know only 8³: the reference runs) and float64 values."""
-    from o3d_fluidsurf.blocks import BlockGrid
+    from o3d_fluidsurf.structures.blocks import BlockGrid
 
     s = SURFACES["sphere off the block grid"]()
     k, i, j, l = np.nonzero(np.ones(s.grid.data.shape, bool))
     nodes = s.grid.coords[k] * 8 + np.stack([i, j, l], axis=1)
     values = s.grid.data[k, i, j, l]
     v0, f0 = marching_cubes_band(s, method="reference")
-    for grid in (BlockGrid.from_points(nodes, values, fill=s.band, block=4),
-                 BlockGrid(s.grid.keys, s.grid.data.astype(np.float64), s.grid.fill)):
+    for grid in (
+        BlockGrid.from_points(nodes, values, fill=s.band, block=4),
+        BlockGrid(s.grid.keys, s.grid.data.astype(np.float64), s.grid.fill),
+    ):
         other = FluidSurface(grid, s.voxel_size, s.origin_index, s.band)
         v1, f1 = marching_cubes_band(other, method="fast")
         assert_same_mesh(v0, f0, v1, f1, s.voxel_size)

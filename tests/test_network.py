@@ -10,8 +10,9 @@ import pytest
 import torch
 
 from o3d_fluidsurf.errors import ModelError
-from o3d_fluidsurf.inference import run_dense, torch_threads
-from o3d_fluidsurf.network import FluidSDFNet, load_checkpoint, load_model, save_checkpoint
+from o3d_fluidsurf.model.checkpoints import load_checkpoint, load_model, save_checkpoint
+from o3d_fluidsurf.model.inference import run_dense, torch_threads
+from o3d_fluidsurf.model.network import FluidSDFNet
 
 
 @pytest.mark.parametrize("channels,hidden", [((16, 32, 32, 64), (64, 32)), ((4, 8, 8, 16), (16, 8))])
@@ -24,7 +25,11 @@ def test_dense_form_equals_per_node_form(channels, hidden):
         assert dense.shape == (3, 1, 6, 6, 6)
         # every node: its window starts at the output index
         windows = torch.stack(
-            [x[b, :, i : i + 8, j : j + 8, k : k + 8] for b in range(3) for i, j, k in itertools.product(range(6), repeat=3)]
+            [
+                x[b, :, i : i + 8, j : j + 8, k : k + 8]
+                for b in range(3)
+                for i, j, k in itertools.product(range(6), repeat=3)
+            ]
         )
         per_node = net(windows).reshape(3, 6, 6, 6)
     torch.testing.assert_close(dense[:, 0], per_node, atol=1e-5, rtol=1e-5)
@@ -44,7 +49,7 @@ def test_run_dense_float32_matches_module_and_bf16_is_close():
 @pytest.mark.parametrize("dtype", [torch.float32, torch.bfloat16])
 def test_inference_form_equals_dense_form(dtype):
     # in-place ReLUs, integer-view pooling and the masked head change no value
-    from o3d_fluidsurf.inference import prepare_model
+    from o3d_fluidsurf.model.inference import prepare_model
 
     torch.manual_seed(3)
     net = FluidSDFNet().eval()
@@ -68,7 +73,7 @@ def test_inference_form_equals_dense_form(dtype):
 def test_compiled_bf16_path_matches_torch_path(shape):
     # the compiled pooling is exact; the compiled head rounds linear1 to bfloat16 and uses
     # a rational tanh: within bfloat16 rounding of the torch path, and unbiased
-    from o3d_fluidsurf.inference import prepare_model
+    from o3d_fluidsurf.model.inference import prepare_model
 
     torch.manual_seed(5)
     base = load_model()
@@ -98,7 +103,7 @@ def test_compiled_bf16_path_matches_torch_path(shape):
 def test_compiled_float32_path_matches_torch_path(shape):
     # float32 (CPUs without bfloat16 units): channels-last trunk, exact pooling, the head's
     # products in float32 and the rational tanh: the reference's values to float rounding
-    from o3d_fluidsurf.inference import prepare_model
+    from o3d_fluidsurf.model.inference import prepare_model
 
     torch.manual_seed(5)
     base = load_model()
@@ -135,28 +140,37 @@ def test_compiled_float32_path_matches_torch_path(shape):
         got = net.dense_values_boxes(boxes, k, lo, want, crop)
         y, _ = net.compiled_head.conv0(boxes, k, lo, want, crop)
         assert y.dtype == torch.float32 and y.is_contiguous(memory_format=torch.channels_last_3d)
-    cells = np.stack([boxes[s, k + lo[s, 0] : k + lo[s, 0] + 11, k + lo[s, 1] : k + lo[s, 1] + 15, k + lo[s, 2] : k + lo[s, 2] + 15] for s in range(3)])
-    sub = np.stack([want[s, lo[s, 0] : lo[s, 0] + 4, lo[s, 1] : lo[s, 1] + 8, lo[s, 2] : lo[s, 2] + 8] for s in range(3)])
+    cells = np.stack(
+        [
+            boxes[
+                s, k + lo[s, 0] : k + lo[s, 0] + 11, k + lo[s, 1] : k + lo[s, 1] + 15, k + lo[s, 2] : k + lo[s, 2] + 15
+            ]
+            for s in range(3)
+        ]
+    )
+    sub = np.stack(
+        [want[s, lo[s, 0] : lo[s, 0] + 4, lo[s, 1] : lo[s, 1] + 8, lo[s, 2] : lo[s, 2] + 8] for s in range(3)]
+    )
     with torch.inference_mode():
         expect = base.dense(torch.from_numpy(cells)[:, None])[:, 0][torch.from_numpy(sub)]
     np.testing.assert_allclose(got, expect.numpy(), rtol=0, atol=1e-5)
 
 
 def test_float32_head_passes():
-    from o3d_fluidsurf import _kernels
+    import o3d_fluidsurf.kernels.network as _network
 
     rng = np.random.default_rng(12)
     h = rng.normal(0, 2, (300, 64)).astype(np.float32)
     bias = rng.normal(0, 1, 64).astype(np.float32)
-    out = _kernels.bias_tanh_f32(h, bias, np.empty_like(h))
+    out = _network.bias_tanh_f32(h, bias, np.empty_like(h))
     np.testing.assert_allclose(out, np.tanh(h.astype(np.float64) + bias), rtol=0, atol=5e-7)
     w = rng.normal(0, 1, 32).astype(np.float32)
-    y = _kernels.bias_tanh_dot_f32(h[:, :32].copy(), bias[:32].copy(), w, np.float32(0.25), np.empty(300, np.float32))
+    y = _network.bias_tanh_dot_f32(h[:, :32].copy(), bias[:32].copy(), w, np.float32(0.25), np.empty(300, np.float32))
     np.testing.assert_allclose(y, np.tanh(h[:, :32].astype(np.float64) + bias[:32]) @ w + 0.25, atol=1e-5)
 
 
 def test_compiled_pooling_is_exact():
-    from o3d_fluidsurf.network import _relu_max_pool_2_stride_1, _relu_max_pool_compiled
+    from o3d_fluidsurf.model.network import _relu_max_pool_2_stride_1, _relu_max_pool_compiled
 
     g = torch.Generator().manual_seed(6)
     for dtype in (torch.bfloat16, torch.float32):
@@ -171,27 +185,27 @@ def test_compiled_pooling_is_exact():
 
 
 def test_compiled_tanh_and_conversions():
-    from o3d_fluidsurf import _kernels
+    import o3d_fluidsurf.kernels.network as _network
 
     x = np.linspace(-12.0, 12.0, 400_001).astype(np.float32)
-    got = _kernels.tanh32_array(x, np.empty_like(x))
+    got = _network.tanh32_array(x, np.empty_like(x))
     assert np.abs(got.astype(np.float64) - np.tanh(x.astype(np.float64))).max() < 4e-7
-    assert np.array_equal(got, -_kernels.tanh32_array(-x, np.empty_like(x)))  # odd
+    assert np.array_equal(got, -_network.tanh32_array(-x, np.empty_like(x)))  # odd
     assert got.max() <= 1.0 and got.min() >= -1.0
     # bias + tanh to bfloat16 rounds like torch's conversion (to nearest, ties to even)
     rng = np.random.default_rng(7)
     h = torch.from_numpy(rng.normal(0, 2, (300, 64)).astype(np.float32)).to(torch.bfloat16)
     bias = rng.normal(0, 1, 64).astype(np.float32)
     out = torch.empty_like(h)
-    _kernels.bias_tanh_bf16(h.view(torch.int16).numpy(), bias, out.view(torch.int16).numpy())
+    _network.bias_tanh_bf16(h.view(torch.int16).numpy(), bias, out.view(torch.int16).numpy())
     pre = h.float().numpy() + bias
-    want = torch.from_numpy(_kernels.tanh32_array(pre.ravel(), np.empty(pre.size, np.float32)).reshape(pre.shape))
+    want = torch.from_numpy(_network.tanh32_array(pre.ravel(), np.empty(pre.size, np.float32)).reshape(pre.shape))
     assert torch.equal(out, want.to(torch.bfloat16))
     # the last pass: b2 + w · tanh(h + b1), in float32
     h1 = h[:, :32].contiguous()
     w = rng.normal(0, 1, 32).astype(np.float32)
     y = np.empty(300, np.float32)
-    _kernels.bias_tanh_dot_bf16(h1.view(torch.int16).numpy(), bias[:32].copy(), w, np.float32(0.25), y)
+    _network.bias_tanh_dot_bf16(h1.view(torch.int16).numpy(), bias[:32].copy(), w, np.float32(0.25), y)
     ref = np.tanh(h1.double().numpy() + bias[:32]) @ w + 0.25
     np.testing.assert_allclose(y, ref, atol=1e-5)
 
@@ -199,8 +213,8 @@ def test_compiled_tanh_and_conversions():
 def test_compiled_conv0_matches_onednn():
     # relu(conv0) from float32 boxes with crops, against oneDNN's bfloat16 conv0 on the
     # same crops converted by torch
-    from o3d_fluidsurf.inference import prepare_model
-    from o3d_fluidsurf.network import _relu_
+    from o3d_fluidsurf.model.inference import prepare_model
+    from o3d_fluidsurf.model.network import _relu_
 
     net = prepare_model(load_model(), "bfloat16", torch.device("cpu"))
     rng = np.random.default_rng(9)
@@ -226,7 +240,17 @@ def test_compiled_conv0_matches_onednn():
     # and the whole network from the boxes: dense_values on the same crops
     with torch.inference_mode():
         got = net.dense_values_boxes(boxes, k, lo, want, crop)
-        cells = np.stack([boxes[s, k + lo[s, 0] : k + lo[s, 0] + 11, k + lo[s, 1] : k + lo[s, 1] + 15, k + lo[s, 2] : k + lo[s, 2] + 15] for s in range(3)])
+        cells = np.stack(
+            [
+                boxes[
+                    s,
+                    k + lo[s, 0] : k + lo[s, 0] + 11,
+                    k + lo[s, 1] : k + lo[s, 1] + 15,
+                    k + lo[s, 2] : k + lo[s, 2] + 15,
+                ]
+                for s in range(3)
+            ]
+        )
         xc = torch.from_numpy(cells)[:, None].to(torch.bfloat16).contiguous(memory_format=torch.channels_last_3d)
         ref = net.dense_values(xc, mask)
     np.testing.assert_allclose(got, ref.numpy(), rtol=0, atol=2e-2)
@@ -236,7 +260,7 @@ def test_compiled_conv0_matches_onednn():
 def test_compiled_paths_check_shapes():
     # the compiled passes have no bounds checks: wrong shapes must fail before them
     from o3d_fluidsurf.errors import InputError
-    from o3d_fluidsurf.inference import prepare_model
+    from o3d_fluidsurf.model.inference import prepare_model
 
     net = prepare_model(load_model(), "bfloat16", torch.device("cpu"))
     cells = torch.rand((2, 1, 15, 15, 15)).to(torch.bfloat16).contiguous(memory_format=torch.channels_last_3d)
@@ -256,7 +280,7 @@ def test_compiled_paths_check_shapes():
 
 
 def test_relu_rows_packs_the_selected_rows():
-    from o3d_fluidsurf import _kernels
+    import o3d_fluidsurf.kernels.network as _network
 
     g = torch.Generator().manual_seed(8)
     x = torch.randn(37, 64, generator=g).to(torch.bfloat16)
@@ -264,18 +288,18 @@ def test_relu_rows_packs_the_selected_rows():
     mask = torch.rand(37, generator=g) < 0.5
     n = int(mask.sum())
     out = torch.full((n + 5, 64), 7.0, dtype=torch.bfloat16)  # padding rows must come back zero
-    got = _kernels.relu_rows(x.view(torch.int16).numpy(), mask.numpy(), out.view(torch.int16).numpy())
+    got = _network.relu_rows(x.view(torch.int16).numpy(), mask.numpy(), out.view(torch.int16).numpy())
     assert got == n
     assert torch.equal(out[:n], torch.relu(x[mask]))
     assert torch.equal(out[n:], torch.zeros(5, 64, dtype=torch.bfloat16))
     # an empty mask takes every row
     every = torch.empty((40, 64), dtype=torch.bfloat16)
-    assert _kernels.relu_rows(x.view(torch.int16).numpy(), np.zeros(0, np.bool_), every.view(torch.int16).numpy()) == 37
+    assert _network.relu_rows(x.view(torch.int16).numpy(), np.zeros(0, np.bool_), every.view(torch.int16).numpy()) == 37
     assert torch.equal(every[:37], torch.relu(x)) and not every[37:].view(torch.int16).any()
 
 
 def test_pooling_on_integer_view_is_exact():
-    from o3d_fluidsurf.network import _max_pool_2_stride_1, _relu_max_pool_2_stride_1
+    from o3d_fluidsurf.model.network import _max_pool_2_stride_1, _relu_max_pool_2_stride_1
 
     g = torch.Generator().manual_seed(4)
     for dtype in (torch.float32, torch.bfloat16):
@@ -293,7 +317,9 @@ def test_run_dense_mask_shape_is_checked():
 
     net = FluidSDFNet().eval()
     with pytest.raises(InputError, match="mask must have shape"):
-        run_dense(net, np.zeros((2, 15, 15, 15), np.float32), device=torch.device("cpu"), mask=np.ones((2, 7, 8, 8), bool))
+        run_dense(
+            net, np.zeros((2, 15, 15, 15), np.float32), device=torch.device("cpu"), mask=np.ones((2, 7, 8, 8), bool)
+        )
 
 
 def test_threads_context_restores():

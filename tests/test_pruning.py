@@ -5,8 +5,8 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from o3d_fluidsurf import pruning
-from o3d_fluidsurf.blocks import BlockGrid, pack_keys, unpack_keys
+from o3d_fluidsurf.engine import pruning
+from o3d_fluidsurf.structures.blocks import BlockGrid, pack_keys, unpack_keys
 
 
 def test_pack_round_trip_and_order():
@@ -33,7 +33,9 @@ def test_gather_boxes_matches_dense(compiled, dtype):
         ref = np.full((11, 11, 11), 7, dtype)
         a = np.maximum(lo + 30, 0)
         e = np.minimum(lo + 30 + 11, 80)
-        ref[tuple(slice(x - l - 30, y - l - 30) for x, y, l in zip(a, e, lo))] = dense[tuple(slice(x, y) for x, y in zip(a, e))]
+        ref[tuple(slice(x - l - 30, y - l - 30) for x, y, l in zip(a, e, lo))] = dense[
+            tuple(slice(x, y) for x, y in zip(a, e))
+        ]
         np.testing.assert_array_equal(b, ref)
     np.testing.assert_array_equal(grid.values_at(idx), vals)
 
@@ -79,7 +81,11 @@ def test_classify_and_erosion():
     counts[:, 2:22, 2:22, 2:22] = 10
     counts[:, 6:18, 6:18, 6:18] = 4000
     labels = pruning.classify(counts, 2000 / 4096)
-    assert (labels[0, 0, 0, 0], labels[0, 3, 3, 3], labels[0, 10, 10, 10]) == (pruning.OUTSIDE, pruning.INFER, pruning.INSIDE)
+    assert (labels[0, 0, 0, 0], labels[0, 3, 3, 3], labels[0, 10, 10, 10]) == (
+        pruning.OUTSIDE,
+        pruning.INFER,
+        pruning.INSIDE,
+    )
 
 
 def test_label_tiles_keeps_inside_nodes_away_from_the_band():
@@ -89,7 +95,9 @@ def test_label_tiles_keeps_inside_nodes_away_from_the_band():
     occ = pruning.occupancy_grid(fine)
     tiles = pruning.candidate_tiles(occ, 16)
     margin = 4
-    labels = np.concatenate([pruning.label_tiles(occ, tiles[i : i + 1], 16, 2000 / 4096, margin) for i in range(len(tiles))])
+    labels = np.concatenate(
+        [pruning.label_tiles(occ, tiles[i : i + 1], 16, 2000 / 4096, margin) for i in range(len(tiles))]
+    )
     raw = pruning.classify(pruning.window_counts(occ, tiles, 16), 2000 / 4096)
     assert (labels == pruning.INSIDE).sum() > 0
     assert ((labels == pruning.INSIDE) <= (raw == pruning.INSIDE)).all()  # erosion only removes
@@ -98,7 +106,9 @@ def test_label_tiles_keeps_inside_nodes_away_from_the_band():
     padded = pruning.window_counts(occ, tiles, 16, pad=margin)
     for lab, cnt in zip(labels, padded):
         for loc in np.argwhere(lab == pruning.INSIDE)[::7]:
-            box = cnt[loc[0] : loc[0] + 2 * margin + 1, loc[1] : loc[1] + 2 * margin + 1, loc[2] : loc[2] + 2 * margin + 1]
+            box = cnt[
+                loc[0] : loc[0] + 2 * margin + 1, loc[1] : loc[1] + 2 * margin + 1, loc[2] : loc[2] + 2 * margin + 1
+            ]
             assert (box > 2000).all()
 
 
@@ -147,19 +157,25 @@ def test_serial_kernels_are_their_own_builds():
     import subprocess
     import sys
 
-    from o3d_fluidsurf import _kernels
+    import o3d_fluidsurf.kernels.features as _features
+    import o3d_fluidsurf.kernels.pruning as _pruning
+    import o3d_fluidsurf.kernels.runtime as _runtime
 
-    if not _kernels.HAVE_NUMBA:
+    if not _runtime.HAVE_NUMBA:
         pytest.skip("needs numba")
-    for serial, parallel in [("gather_strided_serial", "_gather_strided_py"), ("gather_boxes_serial", "_gather_boxes_py"),
-                             ("window_min_serial", "_window_min_py")]:
-        kernel = getattr(_kernels, serial)
+    for serial, parallel in [
+        ("gather_strided_serial", "_gather_strided_py"),
+        ("gather_boxes_serial", "_gather_boxes_py"),
+        ("window_min_serial", "_window_min_py"),
+    ]:
+        module = _features if "strided" in serial else _pruning
+        kernel = getattr(module, serial)
         kernel = getattr(kernel, "dispatcher", kernel)  # under the SLP wrapper
-        assert kernel.py_func.__qualname__ != getattr(_kernels, parallel).__qualname__
+        assert kernel.py_func.__qualname__ != getattr(module, parallel).__qualname__
         assert not kernel.targetoptions.get("parallel")
     code = """
 import threading, numpy as np
-from o3d_fluidsurf.blocks import BlockGrid
+from o3d_fluidsurf.structures.blocks import BlockGrid
 g = BlockGrid.from_points(np.arange(300).reshape(100, 3), np.ones(100), fill=0.0, block=16)
 g.gather_boxes(np.zeros((4, 3), np.int64), 9, stride=2)  # the parallel build first
 def work():
@@ -192,8 +208,9 @@ def spy(self, **kw):
     seen.append(kw.get("slp_vectorize", numba.config.SLP_VECTORIZE))
     return orig(self, **kw)
 codegen.CPUCodegen._pass_builder = spy
-from o3d_fluidsurf import _kernels
-f = _kernels._with_slp(numba.njit(lambda x: x + 1))
+import o3d_fluidsurf.kernels.runtime as _runtime
+import o3d_fluidsurf.kernels.features as _features
+f = _runtime._with_slp(numba.njit(lambda x: x + 1))
 assert f(1) == 2
 print("SLP", int(max(seen)), "after", numba.config.SLP_VECTORIZE)
 """
@@ -210,7 +227,7 @@ def test_feature_inside_wants_cubic_boxes():
 @pytest.mark.parametrize("spread", [30, 10**6])
 def test_occupancy_block_index_matches_unique(spread):
     # dense table (a compact cloud) and sorted keys (two far-apart clusters) give the same
-    from o3d_fluidsurf.blocks import pack_keys
+    from o3d_fluidsurf.structures.blocks import pack_keys
 
     rng = np.random.default_rng(spread % 97)
     a = rng.integers(-spread // 2, spread // 2, (3000, 3))

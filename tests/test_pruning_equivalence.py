@@ -45,4 +45,6 @@ def test_pruned_equals_unpruned_near_the_zero_level_set(ppc, shipped_model_path)
     # up to 2e-5 Δx seen on an AVX2-only CPU, where float32 sums are ordered differently)
     ma, mb = full.to_mesh(clean=False), pruned.to_mesh(clean=False)
     assert len(ma.vertices) == len(mb.vertices) and len(ma.triangles) == len(mb.triangles)
-    np.testing.assert_allclose(np.sort(np.asarray(ma.vertices), axis=0), np.sort(np.asarray(mb.vertices), axis=0), atol=1e-4 * DX)
+    np.testing.assert_allclose(
+        np.sort(np.asarray(ma.vertices), axis=0), np.sort(np.asarray(mb.vertices), axis=0), atol=1e-4 * DX
+    )

@@ -6,15 +6,15 @@ weights); surface quality is measured with the shipped model in test_model.py.
 
 from __future__ import annotations
 
-import sys
+import importlib
+
 import numpy as np
 import open3d as o3d
 import pytest
+from conftest import ball_particles
 
 import o3d_fluidsurf as fs
 from o3d_fluidsurf.errors import InputError, InputTypeError, MemoryBudgetError
-
-from conftest import ball_particles
 
 DX = 0.05
 
@@ -160,7 +160,7 @@ def test_network_workers_keep_the_kernel_thread_limit(monkeypatch):
     # the limit reconstruct(threads=…) set, or kernels launched there use every core
     import numba
 
-    import o3d_fluidsurf.blocks as blocks
+    import o3d_fluidsurf.structures.blocks as blocks
 
     pts = ball_particles(2500, 0.3, seed=1)
     seen = []
@@ -189,9 +189,8 @@ def test_compiled_job_kernels_match_numpy(doubling, monkeypatch, shipped_model_p
     # the network's per-job label gather and store (numba) against their numpy twin, on
     # a scene with isolated particles and a body, so that single tiles and blocks of
     # eight tiles both run and the feature rule prunes
-    import sys
 
-    rec_mod = sys.modules["o3d_fluidsurf.reconstruct"]
+    rec_mod = importlib.import_module("o3d_fluidsurf.engine.reconstruct")
     rng = np.random.default_rng(12)
     pts = np.concatenate([ball_particles(24000, 0.45, seed=2), rng.uniform(-0.8, 0.8, (40, 3))])  # ~2 per cell
     params = fs.ReconstructionParams(doubling=doubling)
@@ -224,12 +223,11 @@ def test_budget_checked_again_with_the_feature_blocks(random_model):
     # scattered particles: each needs its own feature blocks of all eight staggers, more
     # than the first estimate (one stagger per tile) counts; the second check must stop
     # the run before the feature grid is allocated
-    import sys
 
-    from o3d_fluidsurf import pruning
-    from o3d_fluidsurf.particles import grid_origin
+    from o3d_fluidsurf.engine import pruning
+    from o3d_fluidsurf.structures.particles import grid_origin
 
-    rec_mod = sys.modules["o3d_fluidsurf.reconstruct"]
+    rec_mod = importlib.import_module("o3d_fluidsurf.engine.reconstruct")
     pts = np.random.default_rng(13).uniform(0, 400, (3000, 3))
     dx = 0.5
     u = (pts - grid_origin(pts, dx) * dx) / dx
@@ -242,7 +240,7 @@ def test_budget_checked_again_with_the_feature_blocks(random_model):
 
 
 def test_crops():
-    rec_mod = sys.modules["o3d_fluidsurf.reconstruct"]
+    rec_mod = importlib.import_module("o3d_fluidsurf.engine.reconstruct")
     infer = np.zeros((5, 8, 8, 8), bool)
     infer[0, 1, 2, 3] = True  # one node: 4 on every axis, from it
     infer[1, 5:, :, 6] = True  # x 5..7 (moved back to 4..7), whole y, z from 6 moved back to 4
@@ -261,7 +259,12 @@ def test_crops():
         lo, shape = rec_mod._crops(cases)
         assert (shape % 4 == 0).all() and (lo >= 0).all() and (lo + shape <= cases.shape[1]).all()
         for i in range(len(cases)):  # every node to infer lies in its crop
-            sel = cases[i, lo[i, 0] : lo[i, 0] + shape[i, 0], lo[i, 1] : lo[i, 1] + shape[i, 1], lo[i, 2] : lo[i, 2] + shape[i, 2]]
+            sel = cases[
+                i,
+                lo[i, 0] : lo[i, 0] + shape[i, 0],
+                lo[i, 1] : lo[i, 1] + shape[i, 1],
+                lo[i, 2] : lo[i, 2] + shape[i, 2],
+            ]
             assert sel.sum() == cases[i].sum()
             if cases[i].any():  # and the crop is the span rounded up to 4
                 span = [np.ptp(np.nonzero(cases[i])[a]) + 1 for a in range(3)]
@@ -271,7 +274,7 @@ def test_crops():
 @pytest.mark.parametrize("precision", ["float32", "bfloat16"])
 def test_cropped_boxes_give_the_values_of_whole_boxes(monkeypatch, shipped_model_path, precision):
     # the network on cropped tiles and regions (smaller dense-form boxes) against whole ones
-    rec_mod = sys.modules["o3d_fluidsurf.reconstruct"]
+    rec_mod = importlib.import_module("o3d_fluidsurf.engine.reconstruct")
     rng = np.random.default_rng(21)
     pts = np.concatenate([ball_particles(12000, 0.4, seed=5), rng.uniform(-0.7, 0.7, (30, 3))])
     params = fs.ReconstructionParams(precision=precision)
@@ -296,13 +299,13 @@ def test_cropped_boxes_give_the_values_of_whole_boxes(monkeypatch, shipped_model
 
 
 def test_stagger_flags_compiled_matches_numpy(monkeypatch):
-    rec_mod = sys.modules["o3d_fluidsurf.reconstruct"]
+    rec_mod = importlib.import_module("o3d_fluidsurf.engine.reconstruct")
     rng = np.random.default_rng(3)
     labels = rng.choice(np.array([-1, 0, 1], np.int8), size=(7, 16, 16, 16), p=[0.45, 0.002, 0.548])
     labels[2] = 1
     fast = rec_mod._stagger_flags(labels, 0)
     monkeypatch.setattr(rec_mod, "HAVE_NUMBA", False)
-    import o3d_fluidsurf._kernels as K
+    import o3d_fluidsurf.kernels.runtime as K
 
     monkeypatch.setattr(K, "HAVE_NUMBA", False)
     ref = rec_mod._stagger_flags(labels, 0)
@@ -311,7 +314,7 @@ def test_stagger_flags_compiled_matches_numpy(monkeypatch):
 
 
 def test_numpy_huge_pages_restored_after_reconstruct():
-    rec_mod = sys.modules["o3d_fluidsurf.reconstruct"]
+    rec_mod = importlib.import_module("o3d_fluidsurf.engine.reconstruct")
     setter = np.core.multiarray._set_madvise_hugepage
     before = setter(True)
     try:
@@ -332,7 +335,7 @@ def test_numpy_huge_pages_restored_after_reconstruct():
 def test_compiled_conv0_path_matches_run_dense(monkeypatch, shipped_model_path):
     # bfloat16 on the CPU: conv0 and the crops in one compiled pass from the float32
     # boxes against numpy copies, torch's conversion and oneDNN's conv0 (run_dense)
-    rec_mod = sys.modules["o3d_fluidsurf.reconstruct"]
+    rec_mod = importlib.import_module("o3d_fluidsurf.engine.reconstruct")
     rng = np.random.default_rng(22)
     pts = np.concatenate([ball_particles(6000, 0.35, seed=6), rng.uniform(-0.6, 0.6, (25, 3))])
     params = fs.ReconstructionParams(precision="bfloat16")
@@ -364,7 +367,7 @@ def test_compiled_conv0_path_matches_run_dense(monkeypatch, shipped_model_path):
 
 def test_jobs_hold_at_most_batch_tiles_boxes():
     # small crops share jobs by nodes, but every box is gathered whole: the count is capped
-    rec_mod = sys.modules["o3d_fluidsurf.reconstruct"]
+    rec_mod = importlib.import_module("o3d_fluidsurf.engine.reconstruct")
     n = 100
     origins = np.zeros((n, 3), np.int64)
     members = np.arange(n)[:, None, None, None]

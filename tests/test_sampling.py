@@ -40,7 +40,9 @@ def test_poisson_disk_separation_maximality_and_box():
 
 def test_poisson_disk_region_and_determinism():
     ball = S.Sphere([1.0, 1.0, 1.0], 2.0)
-    run = lambda seed: P.poisson_disk([-2, -2, -2], [4, 4, 4], 0.4, np.random.default_rng(seed), inside=lambda x: ball.sdf(x) < 0)  # noqa: E731
+    run = lambda seed: P.poisson_disk(
+        [-2, -2, -2], [4, 4, 4], 0.4, np.random.default_rng(seed), inside=lambda x: ball.sdf(x) < 0
+    )  # noqa: E731
     a, b, c = run(3), run(3), run(4)
     np.testing.assert_array_equal(a, b)
     assert a.shape != c.shape or not np.array_equal(a, c)

@@ -18,16 +18,12 @@ from conftest import ball_particles
 import o3d_fluidsurf as fs
 from o3d_fluidsurf.cli import main
 from o3d_fluidsurf.errors import InputError, InputTypeError, ParticleFileError
-from o3d_fluidsurf.io import read_particles, write_mesh
-from o3d_fluidsurf.sequence import (
-    check_mesh_file,
-    check_vdb_file,
-    expand_pattern,
-    output_path,
-    reconstruct_sequence,
-    stale_temp_files,
-)
-from o3d_fluidsurf.vdb import read_vdb
+from o3d_fluidsurf.formats.checks import check_mesh_file, check_vdb_file, stale_temp_files
+from o3d_fluidsurf.formats.mesh_files import write_mesh
+from o3d_fluidsurf.formats.particle_files import read_particles
+from o3d_fluidsurf.formats.vdb_read import read_vdb
+from o3d_fluidsurf.sequence.frames import expand_pattern, output_path
+from o3d_fluidsurf.sequence.run import reconstruct_sequence
 
 ROOT = Path(__file__).resolve().parents[1]
 DATA = ROOT / "tests" / "data"
@@ -145,7 +141,7 @@ def test_vdb_check_against_reader(tmp_path, small_surface):
 
 
 def test_vdb_check_two_grids(tmp_path, small_surface):
-    from o3d_fluidsurf.vdb import import_openvdb
+    from o3d_fluidsurf.formats.vdb import import_openvdb
 
     vdb = import_openvdb()
     one, two = tmp_path / "a.vdb", tmp_path / "b.vdb"
@@ -195,7 +191,7 @@ def test_mesh_check_rejects_non_triangles_and_empty(tmp_path):
 
 def test_stale_temp_names(tmp_path):
     target = tmp_path / "surface_7.vdb"
-    from o3d_fluidsurf.io import atomic_output
+    from o3d_fluidsurf.formats.atomic import atomic_output
 
     with pytest.raises(RuntimeError), atomic_output(target) as tmp:
         name = tmp.name
@@ -524,9 +520,11 @@ def test_acceptance_all_frames(tmp_path, seq_dir, where):
 
 def test_worker_death_becomes_a_failed_frame(random_model):
     """A future that raises (a worker process killed, Dask's KilledWorker) fails that frame only."""
-    from o3d_fluidsurf import sequence as sq
+    import o3d_fluidsurf.sequence.executors as executors_mod
+    import o3d_fluidsurf.sequence.frames as frames_mod
+    import o3d_fluidsurf.sequence.run as run_mod
 
-    class Dying(sq.FrameExecutor):
+    class Dying(executors_mod.FrameExecutor):
         def submit(self, fn, task):
             if task.frame.index == 1:
 
@@ -538,11 +536,11 @@ def test_worker_death_becomes_a_failed_frame(random_model):
             return super().submit(fn, task)
 
     frames = [ball_particles(600, 0.3, seed=s) for s in range(3)]
-    plan = sq._plan(
-        sq._as_frames(frames),
+    plan = run_mod._plan(
+        frames_mod._as_frames(frames),
         0.06,
         params=fs.ReconstructionParams(),
-        model=sq._ModelRef.of(random_model),
+        model=executors_mod._ModelRef.of(random_model),
         device="cpu",
         threads=1,
         vdb=None,
@@ -551,23 +549,25 @@ def test_worker_death_becomes_a_failed_frame(random_model):
         skip_existing=False,
         keep_surfaces=False,
     )
-    results = list(sq._run(plan, Dying(), own=True))
+    results = list(run_mod._run(plan, Dying(), own=True))
     assert [r.status for r in results] == ["done", "failed", "done"]
     assert "terminated abruptly" in results[1].message and results[1].source.startswith("<array of")
 
 
 def test_tasks_carry_absolute_paths(tmp_path, monkeypatch, seq_dir):
     """Dask workers run in another directory (or machine): relative paths must not reach them."""
-    from o3d_fluidsurf import sequence as sq
+    import o3d_fluidsurf.sequence.executors as executors_mod
+    import o3d_fluidsurf.sequence.frames as frames_mod
+    import o3d_fluidsurf.sequence.run as run_mod
 
     _copy_frames(seq_dir, tmp_path / "in", [1, 2])
     monkeypatch.chdir(tmp_path)
-    frames = sq.expand_pattern("in/fluid_{}.bgeo")
-    plan = sq._plan(
+    frames = frames_mod.expand_pattern("in/fluid_{}.bgeo")
+    plan = run_mod._plan(
         frames,
         DX,
         params=fs.ReconstructionParams(),
-        model=sq._ModelRef.of(None),
+        model=executors_mod._ModelRef.of(None),
         device="cpu",
         threads=1,
         vdb="out/s_{}.vdb",
@@ -577,7 +577,7 @@ def test_tasks_carry_absolute_paths(tmp_path, monkeypatch, seq_dir):
         keep_surfaces=False,
     )
     for task, k in zip(plan.items, (1, 2)):
-        assert isinstance(task, sq._FrameTask)
+        assert isinstance(task, executors_mod._FrameTask)
         assert task.frame.source == tmp_path / "in" / f"fluid_{k}.bgeo"
         assert task.vdb == str(tmp_path / "out" / f"s_{k}.vdb") and task.mesh == str(tmp_path / "out" / f"m_{k}.ply")
         # what is shown to the user stays as written
@@ -597,7 +597,7 @@ def test_executor_arguments_are_checked_before_iteration():
 
 def test_write_frame_wants_a_surface(tmp_path):
     from o3d_fluidsurf.errors import InputTypeError
-    from o3d_fluidsurf.outputs import write_frame
+    from o3d_fluidsurf.formats.frame import write_frame
 
     with pytest.raises(InputTypeError, match="FluidSurface"):
         write_frame(np.zeros((3, 3)), vdb_path=tmp_path / "a.vdb")
@@ -613,7 +613,7 @@ def test_worker_processes_compile_kernels_after_their_thread_cap(tmp_path):
     import subprocess
     import sys
 
-    from o3d_fluidsurf.features import particle_density
+    from o3d_fluidsurf.engine.features import particle_density
 
     particle_density(np.random.default_rng(0).uniform(0, 3, (50, 3)))
     script = tmp_path / "worker_compile.py"
@@ -624,13 +624,13 @@ import multiprocessing as mp
 def job():
     import numba
     import numpy as np
-    from o3d_fluidsurf.features import particle_density
+    from o3d_fluidsurf.engine.features import particle_density
     rho = particle_density(np.random.default_rng(0).uniform(0, 3, (50, 3)))  # from the cache: threads start
     f = numba.njit(parallel=True)(lambda a: a.sum())  # a fresh compile rereads NUMBA_*
     return float(f(np.ones(100))) + float(rho.min() > 0), numba.config.NUMBA_NUM_THREADS
 
 if __name__ == "__main__":
-    from o3d_fluidsurf.sequence import _worker_init
+    from o3d_fluidsurf.sequence.executors import _worker_init
     with mp.get_context("spawn").Pool(1, initializer=_worker_init, initargs=(1,)) as pool:
         print("result", pool.apply(job))
 """

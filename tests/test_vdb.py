@@ -1,4 +1,4 @@
-"""OpenVDB output and input (o3d_fluidsurf.vdb, SPEC §7)."""
+"""OpenVDB output and input (o3d_fluidsurf.formats.vdb, SPEC §7)."""
 
 from __future__ import annotations
 
@@ -11,12 +11,13 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from o3d_fluidsurf.blocks import BlockGrid
 from o3d_fluidsurf.errors import InputError, VDBError
+from o3d_fluidsurf.structures.blocks import BlockGrid
 from o3d_fluidsurf.surface import FluidSurface
 
 vdb = pytest.importorskip("pyopenvdb", reason="OpenVDB Python bindings (python3-openvdb) not installed")
-import o3d_fluidsurf.vdb as vdb_mod  # noqa: E402  (after the skip: needs the bindings)
+import o3d_fluidsurf.formats.vdb as vdb_mod
+import o3d_fluidsurf.formats.vdb_read as vdb_read_mod
 
 VDB_PRINT = "/usr/bin/vdb_print"
 
@@ -162,7 +163,9 @@ def test_truncated_band_round_trips(tmp_path: Path, monkeypatch: pytest.MonkeyPa
     full = sphere_surface((0.5, 0.5, 0.5), 0.3, 0.02)
     origin, h, values = full.to_dense()
     cut = values[:, :, values.shape[2] // 2 :]  # inside values reach the array's edge
-    s = FluidSurface.from_dense(cut, origin=origin + [0.0, 0.0, (values.shape[2] // 2) * h], voxel_size=h, band=full.band)
+    s = FluidSurface.from_dense(
+        cut, origin=origin + [0.0, 0.0, (values.shape[2] // 2) * h], voxel_size=h, band=full.band
+    )
     stored, absent = vdb_mod._sign_violations(s.grid, s.grid.data, np.float32(s.band))
     assert stored.any() and len(absent) > 0  # -band next to +band: flood fill alone would err
     path = tmp_path / "cut.vdb"
@@ -234,7 +237,7 @@ def test_grouped_copies_write_what_one_copy_per_leaf_writes(
     order = np.lexsort((nodes[:, 2], nodes[:, 1], nodes[:, 0]))
     for name, values in extra.items():
         for f in (ref, path):
-            ijk, got, _ = vdb_mod.read_vdb_grid(f, name)
+            ijk, got, _ = vdb_read_mod.read_vdb_grid(f, name)
             np.testing.assert_array_equal(ijk, nodes[order])
             np.testing.assert_array_equal(got, values[order].astype(np.float32))
     # a proper band (no sign jumps) has exactly its |φ| < band nodes active, in every grid
@@ -453,4 +456,3 @@ def test_reads_openvdb_without_our_metadata_after_rewrite(tmp_path: Path) -> Non
     assert back.band == pytest.approx(s.band, rel=1e-7)
     nodes = all_nodes(s)
     np.testing.assert_array_equal(values_at_global(back, nodes), values_at_global(s, nodes))
-

@@ -32,17 +32,17 @@ from typing import Any
 
 import numpy as np
 
-from ..surface import FluidSurface
-from .anisotropic import pahi, yu_turk
-from .splashsurf import splashsurf, splashsurf_smoothed
-from .zhu_bridson import zhu_bridson
+from o3d_fluidsurf.baselines.anisotropic import pahi, yu_turk
+from o3d_fluidsurf.baselines.splashsurf import splashsurf, splashsurf_smoothed
+from o3d_fluidsurf.baselines.zhu_bridson import zhu_bridson
+from o3d_fluidsurf.surface import FluidSurface
 
 __all__ = ["METHODS", "ours", "pahi", "splashsurf", "splashsurf_smoothed", "yu_turk", "zhu_bridson"]
 
 
 def ours(positions: np.ndarray, *, voxel_size: float, particle_spacing: float, **kwargs: Any) -> FluidSurface:
     """Our CNN with resolution doubling: feature cells ``Δx = 2h``."""
-    from ..reconstruct import reconstruct
+    from o3d_fluidsurf.engine.reconstruct import reconstruct
 
     return reconstruct(positions, 2.0 * voxel_size, **kwargs)
 

@@ -2,7 +2,7 @@
 compiled particle → node scatters over 8³ blocks, and the level-set scale of a kernel.
 
 Every baseline evaluates a field on the nodes ``N · h`` that lie within some reach of a
-particle, never on a dense box. Nodes are grouped in :data:`~o3d_fluidsurf.blocks.BLOCK`³
+particle, never on a dense box. Nodes are grouped in :data:`~o3d_fluidsurf.structures.blocks.BLOCK`³
 blocks aligned with OpenVDB leaves (the grid origin is a whole number of blocks), and
 each block gathers the particles whose reach touches it, so a block is written by one
 thread only (``numba.prange`` over blocks, no atomics).
@@ -21,10 +21,10 @@ from typing import Any
 
 import numpy as np
 
-from ..blocks import BLOCK, BlockGrid, pack_keys, unpack_keys
-from ..errors import InputError
-from ..particles import as_positions, check_voxel_size
-from ..surface import FluidSurface
+from o3d_fluidsurf.errors import InputError
+from o3d_fluidsurf.structures.blocks import BLOCK, BlockGrid, pack_keys, unpack_keys
+from o3d_fluidsurf.structures.particles import as_positions, check_voxel_size
+from o3d_fluidsurf.surface import FluidSurface
 
 try:
     import numba
@@ -81,7 +81,7 @@ def neighbor_pairs(
     points : (N, 3) float64
     radius : float
     method : "kdtree" (``cKDTree.query_pairs``, each unordered pair found once and
-        mirrored; fastest here) or a method of :func:`o3d_fluidsurf.neighbors.radius_pairs`
+        mirrored; fastest here) or a method of :func:`o3d_fluidsurf.engine.neighbors.radius_pairs`
         ("scipy", "open3d", "brute") — the references.
 
     Returns
@@ -103,7 +103,7 @@ def neighbor_pairs(
             np.concatenate([b, a, self_idx]),
             np.concatenate([d2, d2, np.zeros(n)]),
         )
-    from ..neighbors import radius_pairs
+    from o3d_fluidsurf.engine.neighbors import radius_pairs
 
     qs, js, ds = [], [], []
     for _, q, j, d2 in radius_pairs(points, radius, method=method):  # type: ignore[arg-type]

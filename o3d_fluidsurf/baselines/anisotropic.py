@@ -51,10 +51,7 @@ from typing import Any, Literal
 
 import numpy as np
 
-from ..errors import InputError
-from ..particles import check_voxel_size
-from ..surface import FluidSurface
-from ._common import (
+from o3d_fluidsurf.baselines._common import (
     DEFAULT_BAND_H,
     check_inputs,
     cubic_spline,
@@ -65,6 +62,9 @@ from ._common import (
     scatter_aniso,
     surface_from_blocks,
 )
+from o3d_fluidsurf.errors import InputError
+from o3d_fluidsurf.structures.particles import check_voxel_size
+from o3d_fluidsurf.surface import FluidSurface
 
 __all__ = ["KernelParams", "anisotropic", "kernel_matrices", "pahi", "yu_turk"]
 

@@ -38,10 +38,7 @@ from typing import Any
 
 import numpy as np
 
-from ..blocks import BLOCK
-from ..particles import check_voxel_size
-from ..surface import FluidSurface
-from ._common import (
+from o3d_fluidsurf.baselines._common import (
     DEFAULT_BAND_H,
     HAVE_NUMBA,
     BlockScatter,
@@ -52,6 +49,9 @@ from ._common import (
     scatter_cubic,
     surface_from_blocks,
 )
+from o3d_fluidsurf.structures.blocks import BLOCK
+from o3d_fluidsurf.structures.particles import check_voxel_size
+from o3d_fluidsurf.surface import FluidSurface
 
 if HAVE_NUMBA:
     import numba

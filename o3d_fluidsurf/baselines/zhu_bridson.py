@@ -24,8 +24,8 @@ from typing import Any
 
 import numpy as np
 
-from ..surface import FluidSurface
-from ._common import DEFAULT_BAND_H, check_inputs, make_scatter, scatter_zb, surface_from_blocks
+from o3d_fluidsurf.baselines._common import DEFAULT_BAND_H, check_inputs, make_scatter, scatter_zb, surface_from_blocks
+from o3d_fluidsurf.surface import FluidSurface
 
 __all__ = ["zhu_bridson"]
 
@@ -77,6 +77,6 @@ def zhu_bridson(
 
 
 def _positive(value: Any, name: str) -> float:
-    from ..particles import check_voxel_size
+    from o3d_fluidsurf.structures.particles import check_voxel_size
 
     return check_voxel_size(value, name=name)

@@ -30,7 +30,7 @@ from typing import Any
 import numpy as np
 
 from o3d_fluidsurf.errors import InputError, InputTypeError
-from o3d_fluidsurf.io import atomic_output, write_atomic
+from o3d_fluidsurf.formats.atomic import atomic_output, write_atomic
 from o3d_fluidsurf.surface import FluidSurface
 from training.shapes import Shape
 
@@ -681,8 +681,8 @@ def render_panel(
     panel_px: int = 330,
     max_triangles: int = 60_000,
 ) -> Path | None:
-    """One mesh picture (``o3d_fluidsurf.render``) at ``path``; None (and no file) for no mesh."""
-    from o3d_fluidsurf.render import render_mesh_png
+    """One mesh picture (``o3d_fluidsurf.formats.render``) at ``path``; None (and no file) for no mesh."""
+    from o3d_fluidsurf.formats.render import render_mesh_png
 
     path = Path(path)
     if mesh is None or len(mesh.triangles) == 0:

@@ -79,7 +79,7 @@ def _stem(path: Path) -> str:
 
 def _unit(name: str, method: Any, cfg: dict[str, Any], out: Path) -> dict[str, Any]:
     import o3d_fluidsurf as fs
-    from o3d_fluidsurf.io import read_particles
+    from o3d_fluidsurf.formats.particle_files import read_particles
 
     rows = []
     panels: dict[str, str | None] = {}

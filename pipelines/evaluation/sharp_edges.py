@@ -25,7 +25,7 @@ import numpy as np
 from scipy.spatial.transform import Rotation
 
 from o3d_fluidsurf.errors import InputError
-from o3d_fluidsurf.io import atomic_output
+from o3d_fluidsurf.formats.atomic import atomic_output
 
 from . import common as C
 

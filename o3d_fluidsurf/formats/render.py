@@ -70,7 +70,7 @@ def render_mesh_png(
     if title:
         ax.set_title(title)
     fig.subplots_adjust(0, 0, 1, 1)
-    from .io import atomic_output
+    from o3d_fluidsurf.formats.atomic import atomic_output
 
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)

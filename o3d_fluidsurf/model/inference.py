@@ -11,9 +11,9 @@ from collections.abc import Iterator
 import numpy as np
 import torch
 
-from ._types import Device, Precision
-from .errors import InputError, InputTypeError
-from .network import SHRINK, FluidSDFNet
+from o3d_fluidsurf._types import Device, Precision
+from o3d_fluidsurf.errors import InputError, InputTypeError
+from o3d_fluidsurf.model.network import SHRINK, FluidSDFNet
 
 __all__ = ["resolve_device", "resolve_precision", "prepare_model", "torch_threads", "run_dense"]
 
@@ -61,15 +61,15 @@ def prepare_model(model: FluidSDFNet, precision: Precision, device: torch.device
     small 3-D convolutions; ~1.5–2× over bfloat16 in the default layout, measured
     with ``pipelines/benchmark.py --network``); the caller's model is left unchanged.
     On the CPU with numba, bfloat16 and float32 alike get a channels-last copy that
-    carries a :class:`~o3d_fluidsurf.network.CompiledHead` (``model.compiled_head``),
-    which :meth:`~o3d_fluidsurf.network.FluidSDFNet.dense_values` then uses with its
+    carries a :class:`~o3d_fluidsurf.model.head.CompiledHead` (``model.compiled_head``),
+    which :meth:`~o3d_fluidsurf.model.network.FluidSDFNet.dense_values` then uses with its
     compiled pooling; elsewhere float32 is the model itself, moved to ``device``.
     """
     device = torch.device(device)
-    from . import _kernels
-    from .network import CompiledHead
+    import o3d_fluidsurf.kernels.runtime as _runtime
+    from o3d_fluidsurf.model.head import CompiledHead
 
-    compiled = device.type == "cpu" and _kernels.HAVE_NUMBA
+    compiled = device.type == "cpu" and _runtime.HAVE_NUMBA
     bf16 = precision == "bfloat16"
     if not (bf16 or compiled):
         return model.to(device).eval()
@@ -130,7 +130,12 @@ def run_dense(
     """
     precision = resolve_precision(precision, device)
     dtype = torch.bfloat16 if precision == "bfloat16" else torch.float32
-    if dtype == torch.bfloat16 and cells.dtype == np.float32 and cells.flags.writeable and min(cells.strides, default=1) > 0:
+    if (
+        dtype == torch.bfloat16
+        and cells.dtype == np.float32
+        and cells.flags.writeable
+        and min(cells.strides, default=1) > 0
+    ):
         # a view into larger boxes converts to bfloat16 in one pass, without a float32 copy
         x = torch.from_numpy(cells).to(device).unsqueeze(1)
     else:

@@ -11,7 +11,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from .blocks import BLOCK, BlockGrid, bounding_box, linear_index, pack_keys, unpack_keys
+from o3d_fluidsurf.structures.blocks import BLOCK, BlockGrid, bounding_box, linear_index, pack_keys, unpack_keys
 
 __all__ = [
     "WINDOW_FINE",
@@ -136,10 +136,7 @@ def window_counts(occupancy: BlockGrid, tiles: np.ndarray, tile: int, pad: int =
     def s(x0: int, y0: int, z0: int) -> np.ndarray:
         return sat[:, x0 : x0 + edge, y0 : y0 + edge, z0 : z0 + edge]
 
-    return (
-        s(w, w, w) - s(0, w, w) - s(w, 0, w) - s(w, w, 0)
-        + s(0, 0, w) + s(0, w, 0) + s(w, 0, 0) - s(0, 0, 0)
-    )
+    return s(w, w, w) - s(0, w, w) - s(w, 0, w) - s(w, w, 0) + s(0, 0, w) + s(0, w, 0) + s(w, 0, 0) - s(0, 0, 0)
 
 
 def label_tiles(
@@ -170,10 +167,11 @@ def label_tiles(
     """
     from scipy.ndimage import minimum_filter1d
 
-    from . import _kernels
+    import o3d_fluidsurf.kernels.pruning as _pruning
+    import o3d_fluidsurf.kernels.runtime as _runtime
 
     if compiled is None:
-        compiled = _kernels.HAVE_NUMBA
+        compiled = _runtime.HAVE_NUMBA
     if compiled:
         tiles = np.asarray(tiles, np.int64).reshape(-1, 3)
         if occupancy.data.dtype != np.uint8:
@@ -181,7 +179,7 @@ def label_tiles(
         edge = tile + 2 * margin
         lows = np.ascontiguousarray(tiles * tile - margin - _HALF)
         threshold = float(inside_fraction * WINDOW_FINE**3)
-        return _kernels.tile_labels(occupancy.keys, occupancy.data, lows, edge + WINDOW_FINE, edge, threshold, margin)
+        return _pruning.tile_labels(occupancy.keys, occupancy.data, lows, edge + WINDOW_FINE, edge, threshold, margin)
 
     counts = window_counts(occupancy, tiles, tile, pad=margin)
     labels = classify(counts, inside_fraction)
@@ -239,15 +237,16 @@ def feature_inside(
     """
     from numpy.lib.stride_tricks import sliding_window_view
 
-    from . import _kernels
+    import o3d_fluidsurf.kernels.pruning as _pruning
+    import o3d_fluidsurf.kernels.runtime as _runtime
 
     if compiled is None:
-        compiled = _kernels.HAVE_NUMBA
+        compiled = _runtime.HAVE_NUMBA
     cells = np.asarray(cells)
     if cells.ndim != 4 or len(set(cells.shape[1:])) != 1 or cells.shape[1] < tile:
         raise ValueError(f"cells must be (T, E, E, E) boxes with E >= tile = {tile}, got shape {cells.shape}")
     if compiled:
-        kernel = _kernels.window_min if parallel else _kernels.window_min_serial
+        kernel = _pruning.window_min if parallel else _pruning.window_min_serial
         return kernel(np.ascontiguousarray(cells, np.float32), int(tile), np.float32(threshold))
     w = cells.shape[1] - tile + 1  # window edge 8 + 2k
     m = cells

@@ -28,13 +28,12 @@ from typing import TYPE_CHECKING
 
 import numpy as np
 
-from .blocks import pack_keys, unpack_keys
-from .errors import InputError, InputTypeError, MeshError
+from o3d_fluidsurf.errors import InputError, InputTypeError, MeshError
+from o3d_fluidsurf.structures.blocks import pack_keys, unpack_keys
+from o3d_fluidsurf.structures.level_set import LevelSet
 
 if TYPE_CHECKING:  # pragma: no cover
     import open3d as o3d
-
-    from .surface import FluidSurface
 
 __all__ = ["extract_mesh", "marching_cubes_band"]
 
@@ -76,9 +75,7 @@ def _node_pattern(nodes: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     return parity, noise
 
 
-def _condition(
-    values: np.ndarray, low_nodes: np.ndarray, iso: float, delta: float, amp: float
-) -> np.ndarray:
+def _condition(values: np.ndarray, low_nodes: np.ndarray, iso: float, delta: float, amp: float) -> np.ndarray:
     """Node values as marching cubes gets them: tie-broken, and kept ``delta`` off ``iso``.
 
     A pure function of (value, global node), so every block that holds a node agrees.
@@ -112,13 +109,13 @@ def _condition(
 def _compiled_kernels() -> ModuleType | None:
     """The :mod:`._mc_kernels` module, or None without numba (the reference path runs then)."""
     try:
-        from . import _mc_kernels
+        from o3d_fluidsurf.kernels import meshing as _mc_kernels
     except ImportError:  # pragma: no cover - numba is a dependency
         return None
     return _mc_kernels
 
 
-def _candidates(surface: "FluidSurface", iso: float) -> tuple[np.ndarray, np.ndarray]:
+def _candidates(surface: "LevelSet", iso: float) -> tuple[np.ndarray, np.ndarray]:
     """Blocks whose 9³ box may straddle ``iso``, and where their box's nodes are stored.
 
     A cell belongs to the block of its lowest corner; cells touching a stored block may
@@ -150,9 +147,7 @@ def _candidates(surface: "FluidSurface", iso: float) -> tuple[np.ndarray, np.nda
     return cand[keep], src[keep]
 
 
-def marching_cubes_band(
-    surface: "FluidSurface", iso: float = 0.0, method: str = "fast"
-) -> tuple[np.ndarray, np.ndarray]:
+def marching_cubes_band(surface: "LevelSet", iso: float = 0.0, method: str = "fast") -> tuple[np.ndarray, np.ndarray]:
     """Welded marching-cubes triangles of the ``iso`` level of ``surface``.
 
     Node values are conditioned first (:func:`_condition`): a fixed pattern of
@@ -183,7 +178,7 @@ def marching_cubes_band(
 
 
 def _marching_cubes_band_fast(
-    surface: "FluidSurface", iso: float, timings: dict[str, float] | None = None
+    surface: "LevelSet", iso: float, timings: dict[str, float] | None = None
 ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """:func:`marching_cubes_band` by the compiled kernels of :mod:`._mc_kernels`.
 
@@ -231,8 +226,19 @@ def _marching_cubes_band_fast(
     boxes = np.empty((n, 9, 9, 9), np.float32)
     straddle = np.empty(n, np.bool_)
     # The fill in the grid's dtype, as BlockGrid.gather_boxes hands it to the reference.
-    mck.condition_boxes(data, data.dtype.type(sgrid.fill), np.ascontiguousarray(src), np.ascontiguousarray(cand),
-                        origin, band, iso, delta, _TIE_BREAK * band, boxes, straddle)
+    mck.condition_boxes(
+        data,
+        data.dtype.type(sgrid.fill),
+        np.ascontiguousarray(src),
+        np.ascontiguousarray(cand),
+        origin,
+        band,
+        iso,
+        delta,
+        _TIE_BREAK * band,
+        boxes,
+        straddle,
+    )
     lap("condition")
     edge_rank = np.empty((n, 8, 8, 8, 3), np.int16)  # ≤ 1536 edges per block
     cell_row = np.empty((n, 512), np.int16)  # < 4,096 tiling rows
@@ -255,8 +261,24 @@ def _marching_cubes_band_fast(
     faces = np.empty((int(t_base[-1]), 3), np.int64)
     flags = np.empty(int(t_base[-1]), np.uint8)
     errors = np.zeros(n, np.int64)
-    mck.emit_mesh(boxes, straddle, cand, nbr, edge_rank, cell_row, e_base, t_base, c_base, iso, origin,
-                  float(surface.voxel_size), vertices, faces, flags, errors)
+    mck.emit_mesh(
+        boxes,
+        straddle,
+        cand,
+        nbr,
+        edge_rank,
+        cell_row,
+        e_base,
+        t_base,
+        c_base,
+        iso,
+        origin,
+        float(surface.voxel_size),
+        vertices,
+        faces,
+        flags,
+        errors,
+    )
     lap("emit")
     if errors.any():
         raise MeshError("internal error: a marching-cubes triangle uses a grid edge that does not cross iso")
@@ -276,7 +298,7 @@ def _marching_cubes_band_fast(
     return vertices, faces, flags
 
 
-def _marching_cubes_band_reference(surface: "FluidSurface", iso: float = 0.0) -> tuple[np.ndarray, np.ndarray]:
+def _marching_cubes_band_reference(surface: "LevelSet", iso: float = 0.0) -> tuple[np.ndarray, np.ndarray]:
     """:func:`marching_cubes_band` the slow, obviously correct way: scikit-image per 9³ box, welded.
 
     Kept as the fast path's reference (``tests/test_mesh.py`` compares the two).
@@ -390,9 +412,7 @@ def _clean(vertices: np.ndarray, faces: np.ndarray) -> tuple[np.ndarray, np.ndar
     try:
         import pymeshlab
     except ImportError as exc:
-        raise MeshError(
-            "mesh clean-up needs pymeshlab (pip install pymeshlab); or call with clean=False"
-        ) from exc
+        raise MeshError("mesh clean-up needs pymeshlab (pip install pymeshlab); or call with clean=False") from exc
     ms = pymeshlab.MeshSet()
     ms.add_mesh(pymeshlab.Mesh(vertex_matrix=vertices, face_matrix=faces.astype(np.int32)))
     ms.meshing_remove_duplicate_vertices()
@@ -485,7 +505,7 @@ def _same_mesh(va: np.ndarray, fa: np.ndarray, vb: np.ndarray, fb: np.ndarray, a
 
 
 def extract_mesh(
-    surface: "FluidSurface", iso: float = 0.0, clean: bool = True, method: str = "fast"
+    surface: "LevelSet", iso: float = 0.0, clean: bool = True, method: str = "fast"
 ) -> "o3d.geometry.TriangleMesh":
     """Mesh the ``iso`` level of ``surface`` (marching cubes over the narrow band).
 
@@ -516,9 +536,7 @@ def extract_mesh(
     """
     import open3d as o3d
 
-    from .surface import FluidSurface
-
-    if not isinstance(surface, FluidSurface):
+    if not isinstance(surface, LevelSet):
         raise InputTypeError(f"surface must be a FluidSurface, got {type(surface).__name__}")
     if isinstance(iso, bool) or not isinstance(iso, (int, float, np.integer, np.floating)):
         raise InputError(f"iso must be a real number, got {type(iso).__name__}")

@@ -1,121 +1,23 @@
-"""Per-particle attributes on arbitrary points: SPH-weighted averages (as splashsurf does).
-
-A value at a point ``x`` (a mesh vertex, a VDB voxel) is the normalised kernel-weighted
-average of the particles within the compact support radius ``R``::
-
-    A(x) = Σ_j w_j A_j / Σ_j w_j,        w_j = V_j · W(|x − x_j|, R)
-
-with splashsurf's cubic spline kernel ``W`` (compact support ``R``, see
-:func:`cubic_spline`) and particle volumes ``V_j``:
-
-- ``densities=None`` (the default): ``V_j = 1``, plain normalised kernel weights.
-  Needs no density, whose units and meaning differ between files (SPlisHSPlasH writes a
-  mass density in kg/m³, other tools a number density or nothing), and for the nearly
-  uniform spacing of SPH output it differs from the volume-weighted form only where
-  particles clump.
-- ``densities=ρ``: ``V_j = 1/ρ_j`` (the mass is constant and cancels), Shepard-corrected
-  SPH interpolation; identical to ``pysplashsurf.SphInterpolator.interpolate_quantity(...,
-  first_order_correction=True)`` — tests/test_attributes.py compares the two.
-
-A point with no particle within ``R`` gets the value of its nearest particle, so every
-vertex gets a value. Floating-point attributes are averaged; integer, boolean and
-string attributes are labels (ids, flags, phases) and take the nearest particle's value
-everywhere, as an average of labels means nothing.
-
-The sum is evaluated as ``A_n + Σ w_j (A_j − A_n) / Σ w_j`` around the nearest
-particle's value ``A_n``: mathematically the same, but a constant attribute comes out
-exactly constant (no rounding), and large offsets (e.g. ids, world coordinates) lose no
-precision to cancellation.
-
-Default radius: the feature kernel radius ``3 Δx`` of the reconstruction
-(``3 · surface.stats["feature_voxel_size"]``), in world length units
-(:func:`default_radius`).
-"""
+"""Particle attributes onto any points (mesh vertices, voxels): SPH averages."""
 
 from __future__ import annotations
 
 import math
-from typing import TYPE_CHECKING, Any, Iterable, Sequence
+from collections.abc import Sequence
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
-from .errors import InputError, InputTypeError
-from .particles import as_positions
+from o3d_fluidsurf.errors import InputError, InputTypeError
+from o3d_fluidsurf.structures.level_set import LevelSet
+from o3d_fluidsurf.structures.particles import as_positions, resolve_attribute
 
 if TYPE_CHECKING:  # pragma: no cover
-    from .io import ParticleData
-    from .surface import FluidSurface
-
-__all__ = [
-    "ATTRIBUTE_ALIASES",
-    "resolve_attribute",
-    "cubic_spline",
-    "default_radius",
-    "interpolate",
-    "interpolate_attributes",
-]
-
-#: Groups of names that mean the same attribute (compared case-insensitively); the
-#: first of each group is the canonical name. ``P``/``p`` is deliberately absent:
-#: Houdini's ``P`` is the position.
-ATTRIBUTE_ALIASES: tuple[tuple[str, ...], ...] = (
-    ("velocity", "velocities", "vel", "v"),
-    ("density", "densities", "rho", "dens"),
-    ("id", "ids", "particle_id", "pid", "index"),
-    ("pressure", "pres"),
-    ("mass", "masses", "m"),
-    ("radius", "pscale"),
-    ("normals", "normal", "n"),
-    ("colors", "color", "colours", "colour", "cd"),
-    ("temperature", "temp"),
-    ("vorticity", "vort"),
-)
+    from o3d_fluidsurf.structures.particles import ParticleData
 
 #: Points handled per batch of the KD-tree search: bounds the pair arrays (≈ 24 bytes
 #: per particle–point pair, ~100–250 pairs per point at the default radius).
 _BATCH_POINTS = 8192
-
-
-def _alias_group(name: str) -> tuple[str, ...]:
-    low = name.lower()
-    for group in ATTRIBUTE_ALIASES:
-        if low in group:
-            return group
-    return (low,)
-
-
-def resolve_attribute(name: str, available: Iterable[str], *, where: str = "the particle data") -> str:
-    """The name in ``available`` that ``name`` refers to.
-
-    Tried in order: the exact name, the name ignoring case, then any alias of it from
-    :data:`ATTRIBUTE_ALIASES` (ignoring case): ``"vel"``, ``"v"``, ``"Velocity"`` all
-    find ``"velocity"``.
-
-    Raises
-    ------
-    InputError
-        No or several attributes match; the message names ``where`` and lists the
-        available attributes.
-    InputTypeError
-        ``name`` is not a str.
-    """
-    if not isinstance(name, str):
-        raise InputTypeError(f"attribute name must be a str, got {type(name).__name__}")
-    names = list(available)
-    if name in names:
-        return name
-    shown = ", ".join(names) if names else "none"
-    for candidates in (
-        [n for n in names if n.lower() == name.lower()],
-        [n for n in names if n.lower() in _alias_group(name)],
-    ):
-        if len(candidates) == 1:
-            return candidates[0]
-        if len(candidates) > 1:
-            raise InputError(f"{where}: attribute {name!r} is ambiguous: it matches {', '.join(candidates)}")
-    group = _alias_group(name)
-    tried = f" (or its aliases {', '.join(a for a in group if a != name.lower())})" if len(group) > 1 else ""
-    raise InputError(f"{where}: no particle attribute {name!r}{tried}; available: {shown}")
 
 
 def cubic_spline(r: np.ndarray, radius: float) -> np.ndarray:
@@ -140,7 +42,7 @@ def cubic_spline(r: np.ndarray, radius: float) -> np.ndarray:
     return c * np.where(q <= 0.5, inner, outer)
 
 
-def default_radius(surface: "FluidSurface") -> float:
+def default_radius(surface: "LevelSet") -> float:
     """The default interpolation radius for a reconstruction: the feature kernel radius.
 
     ``3 Δx`` with ``Δx = surface.stats["feature_voxel_size"]`` when the reconstruction
@@ -343,7 +245,7 @@ def interpolate_attributes(
     InputError
         A name matches no attribute (the message lists the available ones).
     """
-    from .io import ParticleData
+    from o3d_fluidsurf.structures.particles import ParticleData
 
     if not isinstance(particles, ParticleData):
         raise InputTypeError(f"particles must be a ParticleData, got {type(particles).__name__}")

@@ -169,7 +169,7 @@ class BlockGrid:
         lows : (T, 3) int64, lower corner of each box in grid points.
         size : int, edge of the boxes (in samples).
         stride : int (≥ 1), step between samples (2 reads one stagger of a fine
-            feature grid, see :func:`o3d_fluidsurf.features.fine_features`).
+            feature grid, see :func:`o3d_fluidsurf.engine.features.fine_features`).
         compiled : bool or None, the numba kernel (one pass, parallel over boxes; None:
             when numba is installed and blocks are 8³, or 16³ for strided boxes) or the
             numpy version (same values).
@@ -181,20 +181,23 @@ class BlockGrid:
         if isinstance(stride, bool) or not isinstance(stride, (int, np.integer)) or stride < 1:
             raise ValueError(f"stride must be a positive integer, got {stride!r}")
         if compiled is None:
-            from ._kernels import HAVE_NUMBA
+            from o3d_fluidsurf.kernels.runtime import HAVE_NUMBA
 
             compiled = HAVE_NUMBA and len(self) > 0 and ((b == 8 and stride == 1) or b == 16)
         if compiled:
-            from . import _kernels
+            import o3d_fluidsurf.kernels.features as _features
+            import o3d_fluidsurf.kernels.pruning as _pruning
 
             fill = self.data.dtype.type(self.fill)
             lows = np.ascontiguousarray(lows)
             if b == 16:
-                kernel = _kernels.gather_strided if parallel else _kernels.gather_strided_serial
+                kernel = _features.gather_strided if parallel else _features.gather_strided_serial
                 return kernel(self.keys, self.data, fill, lows, int(size), int(stride))
             if b != 8 or stride != 1:
-                raise ValueError(f"the compiled gather reads 8³ blocks (stride 1) or 16³ blocks, not {b}³ with stride {stride}")
-            kernel = _kernels.gather_boxes if parallel else _kernels.gather_boxes_serial
+                raise ValueError(
+                    f"the compiled gather reads 8³ blocks (stride 1) or 16³ blocks, not {b}³ with stride {stride}"
+                )
+            kernel = _pruning.gather_boxes if parallel else _pruning.gather_boxes_serial
             return kernel(self.keys, self.data, fill, lows, int(size))
         if stride > 1:
             dense = self.gather_boxes(lows, stride * (size - 1) + 1, compiled=False)

@@ -13,18 +13,19 @@ from typing import Any
 import numpy as np
 import torch
 
-from . import pruning
-from ._kernels import HAVE_NUMBA, kernel_threads, set_thread_count, thread_count
-from ._types import Device
-from .blocks import BLOCK, KEY_LIMIT, BlockGrid, column_max, column_min, pack_keys, unpack_keys
-from .errors import InputTypeError, MemoryBudgetError
-from .features import KERNEL_RADIUS, cell_features, particle_density, stagger_features
-from .inference import prepare_model, resolve_device, resolve_precision, run_dense, torch_threads
-from .network import SHRINK, FluidSDFNet, dense_macs, head_rows, load_model
-from .params import ReconstructionParams
-from ._memory import small_pages as _small_pages
-from .particles import as_positions, check_voxel_size, grid_origin, suggest_voxel_size
-from .surface import FluidSurface
+from o3d_fluidsurf._types import Device
+from o3d_fluidsurf.engine import pruning
+from o3d_fluidsurf.engine.features import KERNEL_RADIUS, cell_features, particle_density, stagger_features
+from o3d_fluidsurf.errors import InputTypeError, MemoryBudgetError
+from o3d_fluidsurf.kernels.memory import small_pages as _small_pages
+from o3d_fluidsurf.kernels.runtime import HAVE_NUMBA, kernel_threads, set_thread_count, thread_count
+from o3d_fluidsurf.model.checkpoints import load_model
+from o3d_fluidsurf.model.inference import prepare_model, resolve_device, resolve_precision, run_dense, torch_threads
+from o3d_fluidsurf.model.network import SHRINK, FluidSDFNet, dense_macs, head_rows
+from o3d_fluidsurf.params import ReconstructionParams
+from o3d_fluidsurf.structures.blocks import BLOCK, KEY_LIMIT, BlockGrid, column_max, column_min, pack_keys, unpack_keys
+from o3d_fluidsurf.structures.particles import as_positions, check_voxel_size, grid_origin, suggest_voxel_size
+from o3d_fluidsurf.surface import FluidSurface
 
 __all__ = ["reconstruct", "estimate_memory"]
 
@@ -116,9 +117,12 @@ def reconstruct(
             return rec.run()
         # numba's thread count is per thread: the workers inherit the caller's limit here
         limit = thread_count()
-        with torch_threads(1), ThreadPoolExecutor(
-            workers, thread_name_prefix="o3d_fluidsurf", initializer=set_thread_count, initargs=(limit,)
-        ) as pool:
+        with (
+            torch_threads(1),
+            ThreadPoolExecutor(
+                workers, thread_name_prefix="o3d_fluidsurf", initializer=set_thread_count, initargs=(limit,)
+            ) as pool,
+        ):
             rec.pool = pool
             return rec.run()
 
@@ -127,10 +131,11 @@ def _touch_mask(u: np.ndarray, keys: np.ndarray) -> np.ndarray:
     """Particles whose kernel stencil, on any stagger, meets a block in ``keys``.
 
     On stagger ``s ∈ {0, ½}³`` a particle reaches the cells ``floor(u − s − R − ½) + 1 + [0, 2R)``
-    (see :func:`o3d_fluidsurf.features.cell_features`); over all staggers that is
+    (see :func:`o3d_fluidsurf.engine.features.cell_features`); over all staggers that is
     ``[floor(u − R − 1) + 1, floor(u − R − ½) + 2R]`` per axis.
     """
-    from ._kernels import HAVE_NUMBA, touches
+    from o3d_fluidsurf.kernels.features import touches
+    from o3d_fluidsurf.kernels.runtime import HAVE_NUMBA
 
     lo_off = -KERNEL_RADIUS - 1.0
     hi_off = -KERNEL_RADIUS - 0.5 + (2 * KERNEL_RADIUS - 1)
@@ -148,7 +153,8 @@ def _touch_mask(u: np.ndarray, keys: np.ndarray) -> np.ndarray:
 def _stagger_flags(labels: np.ndarray, value: int) -> np.ndarray:
     """(T, 2, 2, 2) bool: whether tile ``t`` of ``labels`` (T, E, E, E) has a node of each
     parity (stagger) labelled ``value``: compiled, or numpy (the reference)."""
-    from ._kernels import HAVE_NUMBA, stagger_flags
+    from o3d_fluidsurf.kernels.assembly import stagger_flags
+    from o3d_fluidsurf.kernels.runtime import HAVE_NUMBA
 
     if HAVE_NUMBA:
         return stagger_flags(np.ascontiguousarray(labels), np.int8(value))
@@ -200,9 +206,7 @@ class _Reconstruction:
         self.compiled_jobs = HAVE_NUMBA
         # on the CPU with the compiled head (bfloat16 or float32): conv0 and the crops compiled
         # (else numpy copies and run_dense, the reference)
-        self.compiled_conv0 = (
-            HAVE_NUMBA and device.type == "cpu" and getattr(net, "compiled_head", None) is not None
-        )
+        self.compiled_conv0 = HAVE_NUMBA and device.type == "cpu" and getattr(net, "compiled_head", None) is not None
         self.computed = 0  # nodes the network evaluated (boxes cropped, see _crops), ≥ nodes inferred
         self.flops = 0  # multiply-adds × 2 of those evaluations (network_flops in the stats)
         self._macs_cache: dict[tuple[int, int, int], tuple[int, int]] = {}
@@ -350,7 +354,7 @@ class _Reconstruction:
         """The network's jobs on one stagger, to run in any order: each writes its nodes
         into ``labels`` and ``values`` and returns (nodes inferred, nodes computed, FLOPs).
 
-        ``feats`` is the :class:`~o3d_fluidsurf.features.StaggeredFeatures` of
+        ``feats`` is the :class:`~o3d_fluidsurf.engine.features.StaggeredFeatures` of
         :func:`stagger_features` (doubling) or the grid of :func:`cell_features`;
         ``need`` (T,) bool, the tiles with a node of this stagger labelled to infer by
         pruning's occupancy rule (the feature rule, applied in the jobs, may prune more).
@@ -358,7 +362,9 @@ class _Reconstruction:
         p = self.params
         tile = p.tile_nodes
         a, b, c = abc
-        view = (slice(None), slice(a, None, 2), slice(b, None, 2), slice(c, None, 2)) if p.doubling else (slice(None),) * 4
+        view = (
+            (slice(None), slice(a, None, 2), slice(b, None, 2), slice(c, None, 2)) if p.doubling else (slice(None),) * 4
+        )
         todo = np.flatnonzero(need)
         if todo.size == 0:
             return []
@@ -384,7 +390,7 @@ class _Reconstruction:
             deep = pruning.feature_inside(big, edge, p.prune_feature_min, parallel=par) if k else None
             if self.compiled_jobs:
                 # label gather and store compiled: no GIL held between the two workers
-                from ._kernels import job_labels, job_store
+                from o3d_fluidsurf.kernels.assembly import job_labels, job_store
 
                 empty = np.zeros((0, 1, 1, 1), np.bool_)
                 sub_labels = job_labels(labels, mem, tile, a, b, c, step, empty if deep is None else deep)
@@ -392,8 +398,12 @@ class _Reconstruction:
                 run = np.flatnonzero(infer.reshape(len(org), -1).any(axis=1))
                 phi = np.zeros(0, np.float32)
                 if run.size:
-                    phi = self._network(big if run.size == len(org) else big[run], k, edge, infer[run], crop_lo[run], crop)
-                n = job_store(labels, values, mem, tile, a, b, c, step, sub_labels, phi, np.float32(self.dx), np.float32(band))
+                    phi = self._network(
+                        big if run.size == len(org) else big[run], k, edge, infer[run], crop_lo[run], crop
+                    )
+                n = job_store(
+                    labels, values, mem, tile, a, b, c, step, sub_labels, phi, np.float32(self.dx), np.float32(band)
+                )
                 return int(n), int(run.size) * int(np.prod(crop)), self._flops(crop, run.size, int(n))
             # the numpy twin (the reference of the compiled pair above)
             sub_labels = np.full((len(org), edge, edge, edge), pruning.OUTSIDE, np.int8)
@@ -402,7 +412,12 @@ class _Reconstruction:
             for i, j, l in itertools.product(range(g), repeat=3):
                 m = mem[:, i, j, l]
                 ok = np.flatnonzero(m >= 0)
-                part = (ok, slice(i * tile, (i + 1) * tile), slice(j * tile, (j + 1) * tile), slice(l * tile, (l + 1) * tile))
+                part = (
+                    ok,
+                    slice(i * tile, (i + 1) * tile),
+                    slice(j * tile, (j + 1) * tile),
+                    slice(l * tile, (l + 1) * tile),
+                )
                 sub_labels[part] = lv[m[ok]]
                 sub_values[part] = vv[m[ok]]
                 parts.append((m[ok], part))
@@ -543,7 +558,7 @@ class _Reconstruction:
         rel = np.stack(np.meshgrid(r, r, r, indexing="ij"), axis=-1).reshape(-1, 3)
         coords = (tiles[:, None, :] * per + rel[None]).reshape(-1, 3)
         if HAVE_NUMBA:
-            from ._kernels import block_flags, label_counts, take_blocks
+            from o3d_fluidsurf.kernels.assembly import block_flags, label_counts, take_blocks
 
             # the blocks below +band, straight from the tiles into key order (no copy of
             # every tile, no (T, E, E, E) temporaries: fresh memory costs page faults)

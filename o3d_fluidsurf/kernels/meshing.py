@@ -4,7 +4,7 @@ The triangulation is Lewiner et al.'s (*Efficient implementation of marching cub
 cases with topological guarantees*, JGT 2003), decision for decision the one
 scikit-image's ``marching_cubes`` makes, driven by scikit-image's own look-up tables
 (``skimage.measure._marching_cubes_lewiner_luts``): the reference path of
-:mod:`o3d_fluidsurf.mesh` calls scikit-image per 9³ box, and ``tests/test_mesh.py``
+:mod:`o3d_fluidsurf.formats.meshing` calls scikit-image per 9³ box, and ``tests/test_mesh.py``
 checks that both give the same triangles. What changes is the bookkeeping: vertices are
 keyed by their grid edge while meshing (one vertex per sign-changing edge, numbered by
 the block that holds the edge's lower node), so no welding pass is needed afterwards.
@@ -46,16 +46,26 @@ _EDGE_ENDS = np.array(
 _EDGE_LOW = np.minimum(_CORNER[_EDGE_ENDS[:, 0]], _CORNER[_EDGE_ENDS[:, 1]])
 _EDGE_AXIS = np.argmax(np.abs(_CORNER[_EDGE_ENDS[:, 0]] - _CORNER[_EDGE_ENDS[:, 1]]), axis=1).astype(np.int64)
 #: Lewiner's faces 1–6 as corners (A, B, C, D) in order around the face.
-_FACE = np.array([[0, 0, 0, 0], [0, 4, 5, 1], [1, 5, 6, 2], [2, 6, 7, 3], [3, 7, 4, 0], [0, 3, 2, 1], [4, 7, 6, 5]],
-                 dtype=np.int64)
+_FACE = np.array(
+    [[0, 0, 0, 0], [0, 4, 5, 1], [1, 5, 6, 2], [2, 6, 7, 3], [3, 7, 4, 0], [0, 3, 2, 1], [4, 7, 6, 5]], dtype=np.int64
+)
 #: The interior test of cases 6, 7, 12, 13 along a reference edge ``e``: ``t`` is where φ
 #: vanishes on the edge between corners p and q, and B, C, D are interpolated at ``t``
 #: along the three parallel edges, each ``(from, to)``; A is 0 there by construction.
 _EDGE_TEST = np.array(
     [  # p, q, B0, B1, C0, C1, D0, D1
-        [0, 1, 3, 2, 7, 6, 4, 5], [1, 2, 0, 3, 4, 7, 5, 6], [2, 3, 1, 0, 5, 4, 6, 7], [3, 0, 2, 1, 6, 5, 7, 4],
-        [4, 5, 7, 6, 3, 2, 0, 1], [5, 6, 4, 7, 0, 3, 1, 2], [6, 7, 5, 4, 1, 0, 2, 3], [7, 4, 6, 5, 2, 1, 3, 0],
-        [0, 4, 3, 7, 2, 6, 1, 5], [1, 5, 0, 4, 3, 7, 2, 6], [2, 6, 1, 5, 0, 4, 3, 7], [3, 7, 2, 6, 1, 5, 0, 4],
+        [0, 1, 3, 2, 7, 6, 4, 5],
+        [1, 2, 0, 3, 4, 7, 5, 6],
+        [2, 3, 1, 0, 5, 4, 6, 7],
+        [3, 0, 2, 1, 6, 5, 7, 4],
+        [4, 5, 7, 6, 3, 2, 0, 1],
+        [5, 6, 4, 7, 0, 3, 1, 2],
+        [6, 7, 5, 4, 1, 0, 2, 3],
+        [7, 4, 6, 5, 2, 1, 3, 0],
+        [0, 4, 3, 7, 2, 6, 1, 5],
+        [1, 5, 0, 4, 3, 7, 2, 6],
+        [2, 6, 1, 5, 0, 4, 3, 7],
+        [3, 7, 2, 6, 1, 5, 0, 4],
     ],
     dtype=np.int64,
 )
@@ -86,11 +96,43 @@ def _lut(name: str) -> np.ndarray:
 # Every tiling table, flattened into one list of rows; a tiling is addressed by its base
 # row plus ``config`` (times the sub-table count, plus the sub-table, for 3-D tables).
 _TILINGS = (
-    "TILING1", "TILING2", "TILING3_1", "TILING3_2", "TILING4_1", "TILING4_2", "TILING5", "TILING6_1_1",
-    "TILING6_1_2", "TILING6_2", "TILING7_1", "TILING7_2", "TILING7_3", "TILING7_4_1", "TILING7_4_2", "TILING8",
-    "TILING9", "TILING10_1_1", "TILING10_1_1_", "TILING10_1_2", "TILING10_2", "TILING10_2_", "TILING11",
-    "TILING12_1_1", "TILING12_1_1_", "TILING12_1_2", "TILING12_2", "TILING12_2_", "TILING13_1", "TILING13_1_",
-    "TILING13_2", "TILING13_2_", "TILING13_3", "TILING13_3_", "TILING13_4", "TILING13_5_1", "TILING13_5_2",
+    "TILING1",
+    "TILING2",
+    "TILING3_1",
+    "TILING3_2",
+    "TILING4_1",
+    "TILING4_2",
+    "TILING5",
+    "TILING6_1_1",
+    "TILING6_1_2",
+    "TILING6_2",
+    "TILING7_1",
+    "TILING7_2",
+    "TILING7_3",
+    "TILING7_4_1",
+    "TILING7_4_2",
+    "TILING8",
+    "TILING9",
+    "TILING10_1_1",
+    "TILING10_1_1_",
+    "TILING10_1_2",
+    "TILING10_2",
+    "TILING10_2_",
+    "TILING11",
+    "TILING12_1_1",
+    "TILING12_1_1_",
+    "TILING12_1_2",
+    "TILING12_2",
+    "TILING12_2_",
+    "TILING13_1",
+    "TILING13_1_",
+    "TILING13_2",
+    "TILING13_2_",
+    "TILING13_3",
+    "TILING13_3_",
+    "TILING13_4",
+    "TILING13_5_1",
+    "TILING13_5_2",
     "TILING14",
 )
 
@@ -149,9 +191,46 @@ _TEST13 = _T["TEST13"]
 _SUB13 = _T["SUBCONFIG13"]
 _LUT13_5_1 = _T["T13_5_1"]
 # Indices into _TILINGS, named for the decision code.
-(_T1, _T2, _T3_1, _T3_2, _T4_1, _T4_2, _T5, _T6_1_1, _T6_1_2, _T6_2, _T7_1, _T7_2, _T7_3, _T7_4_1, _T7_4_2, _T8,
- _T9, _T10_1_1, _T10_1_1_, _T10_1_2, _T10_2, _T10_2_, _T11, _T12_1_1, _T12_1_1_, _T12_1_2, _T12_2, _T12_2_,
- _T13_1, _T13_1_, _T13_2, _T13_2_, _T13_3, _T13_3_, _T13_4, _T13_5_1, _T13_5_2, _T14) = range(len(_TILINGS))
+(
+    _T1,
+    _T2,
+    _T3_1,
+    _T3_2,
+    _T4_1,
+    _T4_2,
+    _T5,
+    _T6_1_1,
+    _T6_1_2,
+    _T6_2,
+    _T7_1,
+    _T7_2,
+    _T7_3,
+    _T7_4_1,
+    _T7_4_2,
+    _T8,
+    _T9,
+    _T10_1_1,
+    _T10_1_1_,
+    _T10_1_2,
+    _T10_2,
+    _T10_2_,
+    _T11,
+    _T12_1_1,
+    _T12_1_1_,
+    _T12_1_2,
+    _T12_2,
+    _T12_2_,
+    _T13_1,
+    _T13_1_,
+    _T13_2,
+    _T13_2_,
+    _T13_3,
+    _T13_3_,
+    _T13_4,
+    _T13_5_1,
+    _T13_5_2,
+    _T14,
+) = range(len(_TILINGS))
 
 
 # ------------------------------------------------------------------ decisions
@@ -329,8 +408,18 @@ def _load_cell(box: np.ndarray, i: int, j: int, k: int, iso: float, v: np.ndarra
 # transform then only sees one call, which keeps compile time to seconds.
 @njit(cache=True)
 def _condition_block(
-    c: int, data: np.ndarray, fill: np.float32, src: np.ndarray, cand: np.ndarray, origin: np.ndarray,
-    band: float, iso: float, delta: float, amp: float, boxes: np.ndarray, straddle: np.ndarray,
+    c: int,
+    data: np.ndarray,
+    fill: np.float32,
+    src: np.ndarray,
+    cand: np.ndarray,
+    origin: np.ndarray,
+    band: float,
+    iso: float,
+    delta: float,
+    amp: float,
+    boxes: np.ndarray,
+    straddle: np.ndarray,
 ) -> None:
     lo = np.inf
     hi = -np.inf
@@ -363,8 +452,17 @@ def _condition_block(
 
 @njit(cache=True, parallel=True)
 def condition_boxes(
-    data: np.ndarray, fill: np.float32, src: np.ndarray, cand: np.ndarray, origin: np.ndarray,
-    band: float, iso: float, delta: float, amp: float, boxes: np.ndarray, straddle: np.ndarray,
+    data: np.ndarray,
+    fill: np.float32,
+    src: np.ndarray,
+    cand: np.ndarray,
+    origin: np.ndarray,
+    band: float,
+    iso: float,
+    delta: float,
+    amp: float,
+    boxes: np.ndarray,
+    straddle: np.ndarray,
 ) -> None:
     """9³ node boxes of the candidate blocks, conditioned as ``mesh._condition`` does.
 
@@ -384,8 +482,14 @@ def condition_boxes(
 
 @njit(cache=True)
 def _count_block(
-    c: int, boxes: np.ndarray, iso: float, edge_rank: np.ndarray, cell_row: np.ndarray,
-    n_edge: np.ndarray, n_tri: np.ndarray, n_centre: np.ndarray,
+    c: int,
+    boxes: np.ndarray,
+    iso: float,
+    edge_rank: np.ndarray,
+    cell_row: np.ndarray,
+    n_edge: np.ndarray,
+    n_tri: np.ndarray,
+    n_centre: np.ndarray,
 ) -> None:
     box = boxes[c]
     above = np.empty((9, 9, 9), np.uint8)
@@ -428,8 +532,14 @@ def _count_block(
 
 @njit(cache=True, parallel=True)
 def count_cells(
-    boxes: np.ndarray, straddle: np.ndarray, iso: float, edge_rank: np.ndarray, cell_row: np.ndarray,
-    n_edge: np.ndarray, n_tri: np.ndarray, n_centre: np.ndarray,
+    boxes: np.ndarray,
+    straddle: np.ndarray,
+    iso: float,
+    edge_rank: np.ndarray,
+    cell_row: np.ndarray,
+    n_edge: np.ndarray,
+    n_tri: np.ndarray,
+    n_centre: np.ndarray,
 ) -> None:
     """Number the sign-changing edges each block owns, and triangulate its cells.
 
@@ -458,9 +568,22 @@ def count_cells(
 
 @njit(cache=True)
 def _emit_block(
-    c: int, boxes: np.ndarray, cand: np.ndarray, nbr: np.ndarray, edge_rank: np.ndarray, cell_row: np.ndarray,
-    e_base: np.ndarray, t_base: np.ndarray, c_base: np.ndarray, iso: float, origin: np.ndarray, h: float,
-    vertices: np.ndarray, faces: np.ndarray, flags: np.ndarray, errors: np.ndarray,
+    c: int,
+    boxes: np.ndarray,
+    cand: np.ndarray,
+    nbr: np.ndarray,
+    edge_rank: np.ndarray,
+    cell_row: np.ndarray,
+    e_base: np.ndarray,
+    t_base: np.ndarray,
+    c_base: np.ndarray,
+    iso: float,
+    origin: np.ndarray,
+    h: float,
+    vertices: np.ndarray,
+    faces: np.ndarray,
+    flags: np.ndarray,
+    errors: np.ndarray,
 ) -> None:
     box = boxes[c]
     lx, ly, lz = cand[c, 0] * 8, cand[c, 1] * 8, cand[c, 2] * 8
@@ -540,9 +663,22 @@ def _emit_block(
 
 @njit(cache=True, parallel=True)
 def emit_mesh(
-    boxes: np.ndarray, straddle: np.ndarray, cand: np.ndarray, nbr: np.ndarray, edge_rank: np.ndarray,
-    cell_row: np.ndarray, e_base: np.ndarray, t_base: np.ndarray, c_base: np.ndarray, iso: float,
-    origin: np.ndarray, h: float, vertices: np.ndarray, faces: np.ndarray, flags: np.ndarray, errors: np.ndarray,
+    boxes: np.ndarray,
+    straddle: np.ndarray,
+    cand: np.ndarray,
+    nbr: np.ndarray,
+    edge_rank: np.ndarray,
+    cell_row: np.ndarray,
+    e_base: np.ndarray,
+    t_base: np.ndarray,
+    c_base: np.ndarray,
+    iso: float,
+    origin: np.ndarray,
+    h: float,
+    vertices: np.ndarray,
+    faces: np.ndarray,
+    flags: np.ndarray,
+    errors: np.ndarray,
 ) -> None:
     """Write the vertices and triangles :func:`count_cells` counted.
 
@@ -558,8 +694,24 @@ def emit_mesh(
     """
     for c in prange(boxes.shape[0]):
         if straddle[c]:
-            _emit_block(c, boxes, cand, nbr, edge_rank, cell_row, e_base, t_base, c_base, iso, origin, h,
-                        vertices, faces, flags, errors)
+            _emit_block(
+                c,
+                boxes,
+                cand,
+                nbr,
+                edge_rank,
+                cell_row,
+                e_base,
+                t_base,
+                c_base,
+                iso,
+                origin,
+                h,
+                vertices,
+                faces,
+                flags,
+                errors,
+            )
 
 
 @njit(cache=True)

@@ -10,16 +10,17 @@ from __future__ import annotations
 
 import contextlib
 import os
+from collections.abc import Sequence
 from pathlib import Path
-from typing import TYPE_CHECKING, Any, Sequence, cast
+from typing import Any, cast
 
 import numpy as np
 
-from .errors import InputError, InputTypeError
-from .io import ATTRIBUTE_MESH_EXTENSIONS, ParticleData, atomic_output, write_mesh
-
-if TYPE_CHECKING:  # pragma: no cover
-    from .surface import FluidSurface
+from o3d_fluidsurf.errors import InputError, InputTypeError
+from o3d_fluidsurf.formats.atomic import atomic_output
+from o3d_fluidsurf.formats.mesh_files import ATTRIBUTE_MESH_EXTENSIONS, write_mesh
+from o3d_fluidsurf.structures.level_set import LevelSet
+from o3d_fluidsurf.structures.particles import ParticleData
 
 __all__ = ["VDB_GRID_NAMES", "check_attributes", "vdb_grid_name", "write_frame"]
 
@@ -30,7 +31,7 @@ VDB_GRID_NAMES = {"velocity": "vel"}
 
 def vdb_grid_name(attribute: str) -> str:
     """The extra-grid name for a particle attribute: ``vel`` for any velocity alias, else the name."""
-    from .attributes import ATTRIBUTE_ALIASES
+    from o3d_fluidsurf.structures.particles import ATTRIBUTE_ALIASES
 
     low = attribute.lower()
     for group in ATTRIBUTE_ALIASES:
@@ -40,7 +41,7 @@ def vdb_grid_name(attribute: str) -> str:
 
 
 def write_frame(
-    surface: "FluidSurface",
+    surface: "LevelSet",
     *,
     vdb_path: str | os.PathLike[str] | None,
     mesh_path: str | os.PathLike[str] | None = None,
@@ -56,14 +57,14 @@ def write_frame(
     vdb_path : path of the OpenVDB level set, or None for no VDB.
     mesh_path : path of the mesh (extension picks the format), or None for no mesh.
     particles : ParticleData, the frame's particles (positions and per-particle
-        attributes, :func:`o3d_fluidsurf.io.read_particle_data`); needed only when
+        attributes, :func:`o3d_fluidsurf.formats.particle_files.read_particle_data`); needed only when
         ``attributes`` is not empty.
     attributes : names (or aliases: ``"vel"``, ``"v"`` find ``"velocity"``) of
         per-particle attributes to interpolate onto the mesh vertices (mesh formats
-        :data:`~o3d_fluidsurf.io.ATTRIBUTE_MESH_EXTENSIONS`) and to write as extra VDB
+        :data:`~o3d_fluidsurf.formats.mesh_files.ATTRIBUTE_MESH_EXTENSIONS`) and to write as extra VDB
         grids (float scalars → FloatGrid, float 3-vectors → Vec3SGrid).
     radius : float or None, the interpolation kernel's support in world units;
-        default :func:`o3d_fluidsurf.attributes.default_radius` (``3 Δx``).
+        default :func:`o3d_fluidsurf.formats.attributes.default_radius` (``3 Δx``).
 
     Returns
     -------
@@ -88,13 +89,13 @@ def write_frame(
     extra_grids: dict[str, np.ndarray] = {}
     mesh = surface.to_mesh() if mesh_path is not None else None
     if names:
-        from .attributes import default_radius, interpolate_attributes
+        from o3d_fluidsurf.formats.attributes import default_radius, interpolate_attributes
 
         particles = cast(ParticleData, particles)  # checked above
         r = default_radius(surface) if radius is None else radius
         vertices = np.asarray(mesh.vertices) if mesh is not None else np.zeros((0, 3))
         if vdb_path is not None:
-            from .vdb import band_nodes
+            from o3d_fluidsurf.formats.vdb import band_nodes
 
             voxels = band_nodes(surface) * float(surface.voxel_size)
         else:
@@ -116,7 +117,7 @@ def write_frame(
         if vdb_path is not None:
             tmp_vdb = stack.enter_context(atomic_output(vdb_path))
             if extra_grids:
-                from .vdb import write_vdb
+                from o3d_fluidsurf.formats.vdb import write_vdb
 
                 write_vdb(surface, tmp_vdb, extra_grids=extra_grids)
             else:
@@ -140,7 +141,9 @@ def check_attributes(particles: Any, attributes: Any, *, vdb_path: Any, mesh_pat
     names : the attribute names as stored in ``particles`` (aliases resolved, no repeats).
     """
     if isinstance(attributes, str):
-        raise InputTypeError(f"attributes must be a sequence of names, not a str ({attributes!r}); use [{attributes!r}]")
+        raise InputTypeError(
+            f"attributes must be a sequence of names, not a str ({attributes!r}); use [{attributes!r}]"
+        )
     names = list(attributes or ())
     if not names:
         return []
@@ -150,9 +153,9 @@ def check_attributes(particles: Any, attributes: Any, *, vdb_path: Any, mesh_pat
         raise InputError(f"attributes {', '.join(names)} requested but no particles given (particles=ParticleData)")
     if not isinstance(particles, ParticleData):
         raise InputTypeError(
-            f"particles must be a ParticleData (o3d_fluidsurf.io.read_particle_data), got {type(particles).__name__}"
+            f"particles must be a ParticleData (o3d_fluidsurf.formats.particle_files.read_particle_data), got {type(particles).__name__}"
         )
-    from .attributes import resolve_attribute
+    from o3d_fluidsurf.structures.particles import resolve_attribute
 
     where = str(particles.source) if particles.source is not None else "the particle data"
     resolved = list(dict.fromkeys(resolve_attribute(a, particles.attributes, where=where) for a in names))

@@ -12,10 +12,10 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from ._types import NeighborMethod
-from .blocks import KEY_LIMIT, BlockGrid, bounding_box, linear_index, pack_keys, unpack_keys
-from .errors import InputError, MemoryBudgetError
-from .neighbors import radius_pairs
+from o3d_fluidsurf._types import NeighborMethod
+from o3d_fluidsurf.engine.neighbors import radius_pairs
+from o3d_fluidsurf.errors import InputError, MemoryBudgetError
+from o3d_fluidsurf.structures.blocks import KEY_LIMIT, BlockGrid, bounding_box, linear_index, pack_keys, unpack_keys
 
 __all__ = [
     "KERNEL_RADIUS",
@@ -38,9 +38,7 @@ KERNEL_RADIUS = 3.0
 # Cell offsets a particle can reach: centres (c + ½) within R of u need
 # c ∈ (u − R − ½, u + R − ½), i.e. 2R = 6 integers from floor(u − R − ½) + 1.
 _REACH = int(2 * KERNEL_RADIUS)
-_STENCIL = np.stack(
-    np.meshgrid(*(np.arange(_REACH),) * 3, indexing="ij"), axis=-1
-).reshape(-1, 3).astype(np.int64)
+_STENCIL = np.stack(np.meshgrid(*(np.arange(_REACH),) * 3, indexing="ij"), axis=-1).reshape(-1, 3).astype(np.int64)
 
 # Cell list for the densities: cells of R/2 searched ±2 (125 cells of (R/2)³ hold ~1.9×
 # the particles inside the kernel sphere, against ~6.4× for cells of R searched ±1).
@@ -70,16 +68,14 @@ def poly6(r2: np.ndarray, radius: float = KERNEL_RADIUS) -> np.ndarray:
     return c * d * d * d
 
 
-def particle_density(
-    u: np.ndarray, *, method: NeighborMethod = "cells", mask: np.ndarray | None = None
-) -> np.ndarray:
+def particle_density(u: np.ndarray, *, method: NeighborMethod = "cells", mask: np.ndarray | None = None) -> np.ndarray:
     """Kernel density ``ρ_p = Σ_q W(|u_p − u_q|, R)`` of each particle, ``q = p`` included.
 
     Parameters
     ----------
     u : (N, 3) float64, particle positions in cell units.
     method : ``"cells"`` (compiled cell list, the fastest measured here; falls back to
-        open3d without numba) or a back end of :mod:`o3d_fluidsurf.neighbors`.
+        open3d without numba) or a back end of :mod:`o3d_fluidsurf.engine.neighbors`.
     mask : (N,) bool or None; only ``ρ_p`` with ``mask[p]`` are computed (every
         particle still counts as a neighbour), the others are 0.
 
@@ -93,7 +89,8 @@ def particle_density(
         if mask.shape != (n,):
             raise InputError(f"mask must have shape ({n},) like the particles, got {mask.shape}")
     if method == "cells":
-        from ._kernels import HAVE_NUMBA, density
+        from o3d_fluidsurf.kernels.features import density
+        from o3d_fluidsurf.kernels.runtime import HAVE_NUMBA
 
         if HAVE_NUMBA:
             cells = np.floor(u / _DENSITY_CELL).astype(np.int64)
@@ -181,10 +178,10 @@ def cell_features(
         every cell within R of a particle (and only blocks touching one), else the
         blocks asked for (all of them, zeros included).
     """
-    from . import _kernels
+    import o3d_fluidsurf.kernels.runtime as _runtime
 
     if compiled is None:
-        compiled = _kernels.HAVE_NUMBA
+        compiled = _runtime.HAVE_NUMBA
     if compiled:
         return _cell_features_compiled(u, inv_rho, blocks)
     keys_parts: list[np.ndarray] = []
@@ -217,7 +214,7 @@ def cell_features(
 
 
 def _cell_features_compiled(u: np.ndarray, inv_rho: np.ndarray, blocks: np.ndarray | None) -> BlockGrid:
-    from ._kernels import splat
+    from o3d_fluidsurf.kernels.features import splat
 
     if u.shape[0] == 0 and blocks is None:
         return BlockGrid.empty(0.0)
@@ -238,8 +235,15 @@ def _cell_features_compiled(u: np.ndarray, inv_rho: np.ndarray, blocks: np.ndarr
         order = np.argsort(sx, kind="stable")
         lo = int(sx.min())
         slab_starts = np.searchsorted(sx[order], np.arange(lo, int(sx.max()) + 2)).astype(np.int64)
-        splat(np.ascontiguousarray(u, np.float64), np.ascontiguousarray(inv_rho, np.float64), keys, data,
-              KERNEL_RADIUS, slab_starts, order)
+        splat(
+            np.ascontiguousarray(u, np.float64),
+            np.ascontiguousarray(inv_rho, np.float64),
+            keys,
+            data,
+            KERNEL_RADIUS,
+            slab_starts,
+            order,
+        )
     if blocks is None:
         live = data.reshape(len(keys), -1).any(axis=1)
         return BlockGrid(keys[live], data[live].astype(np.float32), 0.0)
@@ -252,7 +256,7 @@ class StaggeredFeatures:
 
     Attributes
     ----------
-    keys : (K,) int64, sorted packed coordinates (:func:`~o3d_fluidsurf.blocks.pack_keys`)
+    keys : (K,) int64, sorted packed coordinates (:func:`~o3d_fluidsurf.structures.blocks.pack_keys`)
         of 8³ blocks of coarse cells.
     data : (2, 2, 2, K, 8, 8, 8) float32, ``data[a, b, c, k]`` the features of block
         ``keys[k]`` on stagger ``(a, b, c)``: each stagger's blocks are contiguous.
@@ -283,7 +287,9 @@ class StaggeredFeatures:
         (per axis) holds cell ``c`` of stagger ``a`` (what :func:`fine_features` returns)."""
         k = len(self)
         fine = self.data.transpose(3, 4, 0, 5, 1, 6, 2)  # [k, i, a, j, b, l, c]
-        return BlockGrid(self.keys, np.ascontiguousarray(fine).reshape(k, FINE_BLOCK, FINE_BLOCK, FINE_BLOCK), self.fill)
+        return BlockGrid(
+            self.keys, np.ascontiguousarray(fine).reshape(k, FINE_BLOCK, FINE_BLOCK, FINE_BLOCK), self.fill
+        )
 
 
 def stagger_features(
@@ -309,12 +315,13 @@ def stagger_features(
     StaggeredFeatures with the blocks asked for (all of them, zeros included) or, with
     ``blocks=None``, the blocks non-zero on some stagger.
     """
-    from . import _kernels
+    import o3d_fluidsurf.kernels.features as _features
+    import o3d_fluidsurf.kernels.runtime as _runtime
 
     u = np.asarray(u, np.float64)
     inv_rho = np.asarray(inv_rho, np.float64)
     if compiled is None:
-        compiled = _kernels.HAVE_NUMBA
+        compiled = _runtime.HAVE_NUMBA
     live = inv_rho > 0.0
     g = 2.0 * u[live] - 1.0  # the fine frame: point G at G + 1 half-cells
     if blocks is None:
@@ -328,7 +335,9 @@ def stagger_features(
     if not compiled:
         data = np.zeros((2, 2, 2, keys.shape[0], 8, 8, 8), np.float32)
         for abc in np.ndindex(2, 2, 2):
-            shifted = cell_features(u - 0.5 * np.asarray(abc, np.float64), inv_rho, blocks=unpack_keys(keys), compiled=False)
+            shifted = cell_features(
+                u - 0.5 * np.asarray(abc, np.float64), inv_rho, blocks=unpack_keys(keys), compiled=False
+            )
             data[abc] = shifted.data
     else:
         pkeys_all = pack_keys(np.floor_divide(np.floor(g).astype(np.int64), FINE_BLOCK))
@@ -338,7 +347,9 @@ def stagger_features(
         radius = 2.0 * KERNEL_RADIUS  # in half-cells
         # W in cell units: (R² − r²)³ = ((2R)² − (2r)²)³ / 64
         w = inv_rho[live][order] * (315.0 / (64.0 * math.pi * KERNEL_RADIUS**9) / 64.0)
-        data = _kernels.splat_fine(np.ascontiguousarray(g[order]), np.ascontiguousarray(w), pk[pstarts[:-1]], pstarts, keys, radius)
+        data = _features.splat_fine(
+            np.ascontiguousarray(g[order]), np.ascontiguousarray(w), pk[pstarts[:-1]], pstarts, keys, radius
+        )
     if blocks is None:
         nonzero = data.reshape(8, len(keys), -1).any(axis=(0, 2))
         return StaggeredFeatures(keys[nonzero], np.ascontiguousarray(data[:, :, :, nonzero]))

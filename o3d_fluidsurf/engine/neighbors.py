@@ -12,8 +12,8 @@ from collections.abc import Iterator
 
 import numpy as np
 
-from ._types import NeighborMethod
-from .errors import InputError
+from o3d_fluidsurf._types import NeighborMethod
+from o3d_fluidsurf.errors import InputError
 
 __all__ = ["radius_pairs"]
 

@@ -1,0 +1,272 @@
+"""Is an output complete? VDB and mesh files checked to their last byte; stale temporaries."""
+
+from __future__ import annotations
+
+import os
+import re
+import struct
+from collections.abc import Sequence
+from pathlib import Path
+from typing import TYPE_CHECKING, Any
+
+import numpy as np
+
+if TYPE_CHECKING:  # pragma: no cover
+    pass
+
+
+# --------------------------------------------------------------------- output checks
+_VDB_MAGIC = 0x56444220  # "VDB " as the little-endian int64 OpenVDB files start with
+
+
+# File format versions (openvdb/version.h): grid instancing adds a descriptor field at
+# 216; per-grid compression flags precede the grid metadata from 222 on.
+_VDB_FILE_VERSION_INSTANCING = 216
+
+
+_VDB_FILE_VERSION_NODE_MASK_COMPRESSION = 222
+
+
+class _Reader:
+    """Bounds-checked little-endian reads from a file, for the header walk."""
+
+    def __init__(self, fh: Any, size: int) -> None:
+        self.fh = fh
+        self.size = size
+
+    def read(self, n: int) -> bytes:
+        if n < 0 or self.fh.tell() + n > self.size:
+            raise ValueError(f"truncated at byte {self.fh.tell():,} (needs {n:,} more bytes, file has {self.size:,})")
+        return self.fh.read(n)
+
+    def unpack(self, fmt: str) -> tuple[Any, ...]:
+        return struct.unpack(fmt, self.read(struct.calcsize(fmt)))
+
+    def string(self) -> bytes:
+        (n,) = self.unpack("<I")
+        if n > 1 << 20:
+            raise ValueError(f"implausible string length {n:,} at byte {self.fh.tell() - 4:,}")
+        return self.read(n)
+
+    def metamap(self) -> dict[str, tuple[str, bytes]]:
+        (count,) = self.unpack("<i")
+        if not 0 <= count < 1 << 16:
+            raise ValueError(f"implausible metadata count {count}")
+        out = {}
+        for _ in range(count):
+            name = self.string().decode("utf-8", errors="replace")
+            kind = self.string().decode("utf-8", errors="replace")
+            (n,) = self.unpack("<i")
+            if n < 0:
+                raise ValueError(f"negative metadata size for {name!r}")
+            out[name] = (kind, self.read(n))
+        return out
+
+
+def check_vdb_file(path: str | os.PathLike[str]) -> str | None:
+    """Whether ``path`` is a complete OpenVDB file, from its header and grid table.
+
+    Walks the file header, the file metadata and every grid descriptor: OpenVDB writes
+    each grid's start, data and end offsets after the grid itself, and the next
+    descriptor starts at the previous grid's end, so a file cut short anywhere, or one
+    whose grids were never finished, fails the walk. Reads a few hundred bytes, not the
+    voxels (:func:`o3d_fluidsurf.formats.vdb_read.read_vdb` is the full check; the tests compare them).
+
+    Returns
+    -------
+    reason : None if the file is complete, else why not (one line).
+    """
+    p = Path(path)
+    try:
+        size = p.stat().st_size
+        with open(p, "rb") as fh:
+            r = _Reader(fh, size)
+            (magic,) = r.unpack("<q")
+            if magic != _VDB_MAGIC:
+                return "not an OpenVDB file (no 'VDB' magic number)"
+            version, _major, _minor = r.unpack("<III")
+            (has_offsets,) = r.unpack("<B")
+            if not has_offsets:
+                return "no grid offsets (a stream, not a file): cannot be checked cheaply"
+            r.read(36)  # UUID
+            r.metamap()
+            (n_grids,) = r.unpack("<i")
+            if n_grids < 1:
+                return f"holds {n_grids} grids"
+            for g in range(n_grids):
+                name = r.string().decode("utf-8", errors="replace")
+                r.string()  # grid type
+                if version >= _VDB_FILE_VERSION_INSTANCING:
+                    r.string()  # instance parent
+                grid_pos, block_pos, end_pos = r.unpack("<qqq")
+                here = fh.tell()
+                if not here <= grid_pos <= block_pos <= end_pos:
+                    return f"grid {g} ({name!r}) has inconsistent offsets {grid_pos}, {block_pos}, {end_pos}"
+                if end_pos > size:
+                    return f"truncated: grid {name!r} ends at byte {end_pos:,}, the file has {size:,}"
+                fh.seek(grid_pos)
+                if version >= _VDB_FILE_VERSION_NODE_MASK_COMPRESSION:
+                    r.unpack("<I")  # compression flags
+                r.metamap()
+                fh.seek(end_pos)
+    except OSError as exc:
+        return f"cannot read ({exc.strerror or exc})"
+    except ValueError as exc:
+        return str(exc)
+    return None
+
+
+def vdb_feature_voxel_size(path: str | os.PathLike[str]) -> float | None:
+    """The ``feature_voxel_size`` (Δx) metadata of the first grid of an o3d_fluidsurf VDB, or None."""
+    from o3d_fluidsurf.formats.vdb import META_FEATURE_VOXEL_SIZE
+
+    try:
+        with open(path, "rb") as fh:
+            r = _Reader(fh, os.fstat(fh.fileno()).st_size)
+            r.unpack("<q")
+            version, _major, _minor = r.unpack("<III")
+            r.unpack("<B")
+            r.read(36)
+            r.metamap()
+            r.unpack("<i")
+            r.string()
+            r.string()
+            if version >= _VDB_FILE_VERSION_INSTANCING:
+                r.string()
+            grid_pos, _block, _end = r.unpack("<qqq")
+            fh.seek(grid_pos)
+            if version >= _VDB_FILE_VERSION_NODE_MASK_COMPRESSION:
+                r.unpack("<I")
+            meta = r.metamap()
+    except (OSError, ValueError, struct.error):
+        return None
+    kind, data = meta.get(META_FEATURE_VOXEL_SIZE, ("", b""))
+    if kind == "double" and len(data) == 8:
+        return float(struct.unpack("<d", data)[0])
+    if kind == "float" and len(data) == 4:
+        return float(struct.unpack("<f", data)[0])
+    return None
+
+
+# PLY property type → bytes (both spellings of the PLY spec).
+_PLY_TYPE_SIZES = {
+    "char": 1, "int8": 1, "uchar": 1, "uint8": 1, "short": 2, "int16": 2, "ushort": 2, "uint16": 2,
+    "int": 4, "int32": 4, "uint": 4, "uint32": 4, "float": 4, "float32": 4, "double": 8, "float64": 8,
+}  # fmt: skip
+
+
+def check_mesh_file(path: str | os.PathLike[str]) -> str | None:
+    """Whether ``path`` is a complete, non-empty triangle mesh file.
+
+    Binary PLY (what :func:`o3d_fluidsurf.formats.mesh_files.write_mesh` writes) and binary STL are
+    checked from their headers: the file size must be exactly what the header's
+    counts imply for a triangle mesh, and every PLY face must have three corners.
+    Other formats are loaded with Open3D and must hold at least one triangle.
+
+    Returns
+    -------
+    reason : None if the file is complete, else why not (one line).
+    """
+    p = Path(path)
+    try:
+        size = p.stat().st_size
+        if size == 0:
+            return "empty file"
+        with open(p, "rb") as fh:
+            head = fh.read(4096)
+        ext = p.suffix.lower()
+        if ext == ".ply" and head.startswith(b"ply") and b"binary_" in head.split(b"end_header")[0]:
+            return _check_binary_ply(p, head, size)
+        if ext == ".stl" and not head[:5].lower().startswith(b"solid") and size >= 84:
+            (n,) = struct.unpack_from("<I", head, 80)
+            if n == 0:
+                return "binary STL with no triangles"
+            if size != 84 + 50 * n:
+                return f"binary STL of {n:,} triangles should have {84 + 50 * n:,} bytes, has {size:,}"
+            return None
+    except OSError as exc:
+        return f"cannot read ({exc.strerror or exc})"
+    return _check_mesh_open3d(p)
+
+
+def _check_binary_ply(p: Path, head: bytes, size: int) -> str | None:
+    end = head.find(b"end_header")
+    if end < 0:
+        return "PLY header without end_header in the first 4 KiB"
+    body = end + len(b"end_header")
+    body += 2 if head[body : body + 2] == b"\r\n" else 1
+    if b"binary_little_endian" not in head[:end]:
+        return _check_mesh_open3d(p)  # big-endian PLY: rare, let Open3D judge
+    elements: list[list[Any]] = []  # [name, count, fixed bytes, list (count size, index size) or None]
+    for line in head[:end].decode("ascii", errors="replace").splitlines():
+        w = line.split()
+        if not w:
+            continue
+        if w[0] == "element" and len(w) == 3:
+            elements.append([w[1], int(w[2]), 0, None])
+        elif w[0] == "property" and elements:
+            if w[1] == "list" and len(w) == 5:
+                elements[-1][3] = (_PLY_TYPE_SIZES[w[2]], _PLY_TYPE_SIZES[w[3]])
+            elif len(w) == 3:
+                elements[-1][2] += _PLY_TYPE_SIZES[w[1]]
+    counts = {e[0]: e[1] for e in elements}
+    if counts.get("vertex", 0) <= 0 or counts.get("face", 0) <= 0:
+        return f"PLY with {counts.get('vertex', 0)} vertices and {counts.get('face', 0)} faces"
+    offset = body
+    for name, count, fixed, lst in elements:
+        if lst is None:
+            offset += count * fixed
+            continue
+        csize, isize = lst
+        if fixed:
+            return _check_mesh_open3d(p)  # list plus other face properties: not our writer's layout
+        # triangles only: each face is a count (= 3) followed by three indices
+        stride = csize + 3 * isize
+        if offset + count * stride != size:
+            return f"PLY of {counts['vertex']:,} vertices and {count:,} triangles should have {offset + count * stride:,} bytes, has {size:,}"
+        with open(p, "rb") as fh:
+            fh.seek(offset)
+            table = np.frombuffer(fh.read(count * stride), dtype=np.uint8).reshape(count, stride)
+        corners = table[:, :csize].copy().view(f"<u{csize}").reshape(-1)
+        if not (corners == 3).all():
+            return f"PLY {name} {int(np.flatnonzero(corners != 3)[0])} is not a triangle"
+        offset += count * stride
+    if offset != size:
+        return f"PLY should have {offset:,} bytes, has {size:,}"
+    return None
+
+
+def _check_mesh_open3d(p: Path) -> str | None:
+    import open3d as o3d
+
+    with o3d.utility.VerbosityContextManager(o3d.utility.VerbosityLevel.Error):
+        mesh = o3d.io.read_triangle_mesh(os.fspath(p))
+    if len(mesh.triangles) == 0:
+        return "Open3D reads no triangles"
+    return None
+
+
+def stale_temp_files(target: str | os.PathLike[str]) -> list[Path]:
+    """Temporary files :func:`o3d_fluidsurf.formats.atomic.atomic_output` may have left for ``target``.
+
+    The atomic writer stages ``dir/name.ext`` as ``dir/.name.tmpXXXXXXXX.ext`` (mkstemp's
+    eight random characters); a killed run leaves such files behind.
+    """
+    t = Path(target)
+    rx = re.compile(re.escape(f".{t.stem}.tmp") + r"[A-Za-z0-9_]{8}" + re.escape(t.suffix))
+    try:
+        names = os.listdir(t.parent)
+    except OSError:
+        return []
+    return sorted(t.parent / n for n in names if rx.fullmatch(n))
+
+
+def outputs_complete(paths: Sequence[Path]) -> str | None:
+    """None when every output exists and passes its check, else the first problem."""
+    for out in paths:
+        if not out.exists():
+            return f"{out} missing"
+        reason = check_vdb_file(out) if out.suffix.lower() == ".vdb" else check_mesh_file(out)
+        if reason is not None:
+            return f"{out}: {reason}"
+    return None

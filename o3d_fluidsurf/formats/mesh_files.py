@@ -1,0 +1,258 @@
+"""Mesh files out: PLY, OBJ, STL, OFF, glTF/GLB through Open3D; VTK/VTU through meshio."""
+
+from __future__ import annotations
+
+import os
+from collections.abc import Mapping
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from o3d_fluidsurf.errors import InputError, InputTypeError, MeshError
+from o3d_fluidsurf.formats.atomic import write_atomic
+
+#: Extensions :func:`write_mesh` writes: Open3D's triangle-mesh writers, and meshio's
+#: legacy-VTK and VTU writers.
+MESH_EXTENSIONS = (".ply", ".obj", ".stl", ".off", ".gltf", ".glb", ".vtk", ".vtu")
+
+
+#: The mesh formats that keep per-vertex attributes (:func:`write_mesh`'s ``attributes``).
+#: Open3D 0.20's writers drop every vertex attribute but normals and colours, also from
+#: a tensor mesh (it is converted to a legacy mesh first), so PLY with attributes is
+#: written by our own PLY writer, and VTK/VTU by meshio.
+ATTRIBUTE_MESH_EXTENSIONS = (".ply", ".vtk", ".vtu")
+
+
+def write_mesh(
+    mesh: Any,
+    path: str | os.PathLike[str],
+    *,
+    write_ascii: bool = False,
+    attributes: Mapping[str, Any] | None = None,
+) -> Path:
+    """Write a triangle mesh, atomically, optionally with per-vertex attributes.
+
+    Formats (by extension):
+
+    ========  ===========================  =========================================
+    ext       writer                        kept besides vertices and triangles
+    ========  ===========================  =========================================
+    .ply      Open3D; ours with attributes  normals, colours, **attributes**
+    .vtk      meshio, legacy VTK 4.2        normals, colours, **attributes**
+    .vtu      meshio, VTK XML (zlib)        normals, colours, **attributes**
+    .obj      Open3D                        normals, colours
+    .off      Open3D                        colours
+    .stl      Open3D                        face normals
+    .gltf     Open3D                        normals, colours
+    .glb      Open3D                        normals, colours
+    ========  ===========================  =========================================
+
+    PLY with attributes: binary little-endian (or ASCII) with vertex properties ``x y
+    z`` (double), ``nx ny nz`` (double), ``red green blue`` (uchar), then each scalar
+    attribute as one property and each k-vector as ``name_0 … name_{k-1}`` (the
+    convention of Open3D's tensor PLY I/O: ``o3d.t.io.read_point_cloud`` and
+    :func:`read_particle_data` read them back). Faces are ``list uchar int
+    vertex_indices``. VTK/VTU keep each attribute as one point-data array (normals as
+    ``normals``, colours in [0, 1] as ``colors``).
+
+    Parameters
+    ----------
+    mesh : open3d.geometry.TriangleMesh or open3d.t.geometry.TriangleMesh
+        Vertices ``(V, 3)``, triangles ``(T, 3)``. A tensor mesh's vertex attributes
+        other than ``positions``, ``normals`` and ``colors`` are written as attributes.
+    path : str or os.PathLike, ending in one of :data:`MESH_EXTENSIONS`.
+    write_ascii : bool, text instead of binary where the format has both (PLY, STL, VTK, VTU).
+    attributes : mapping name → ``(V,)`` or ``(V, k)`` array, or None
+        Per-vertex values (float32/float64, integers that fit int32, bool, uint8);
+        only for :data:`ATTRIBUTE_MESH_EXTENSIONS`. Names: non-empty, no whitespace,
+        not a standard column (``x``, ``nx``, ``red``, ...).
+
+    Returns
+    -------
+    path : Path, the file written.
+
+    Raises
+    ------
+    InputError
+        Unsupported extension; attributes for a format that cannot keep them; an
+        attribute of the wrong length, dtype or name.
+    InputTypeError
+        ``mesh`` is not an Open3D triangle mesh.
+    MeshError
+        Open3D refused to write the mesh (for example an empty mesh as PLY).
+    OSError
+        The directory does not exist or is not writable.
+    """
+    import open3d as o3d
+
+    target = Path(path)
+    ext = target.suffix.lower()
+    if ext not in MESH_EXTENSIONS:
+        raise InputError(
+            f"{target}: unsupported mesh extension {target.suffix or '(none)'!r}; "
+            f"supported: {', '.join(MESH_EXTENSIONS)}"
+        )
+    if attributes is not None and not isinstance(attributes, Mapping):
+        raise InputTypeError(f"attributes must be a mapping name → array, got {type(attributes).__name__}")
+    extra: dict[str, Any] = dict(attributes or {})
+    if isinstance(mesh, o3d.t.geometry.TriangleMesh):
+        for key in mesh.vertex:
+            if key in ("positions", "normals", "colors"):
+                continue
+            if key in extra:
+                raise InputError(
+                    f"attribute {key!r} is given both as an argument and as a vertex attribute of the mesh"
+                )
+            extra[key] = mesh.vertex[key].cpu().numpy()
+        mesh = mesh.to_legacy()
+    if not isinstance(mesh, o3d.geometry.TriangleMesh):
+        raise InputTypeError(f"mesh must be an open3d TriangleMesh, got {type(mesh).__name__}")
+    n_vertices = len(mesh.vertices)
+    checked = {name: _mesh_attribute(name, value, n_vertices, target) for name, value in extra.items()}
+    if checked and ext not in ATTRIBUTE_MESH_EXTENSIONS:
+        raise InputError(
+            f"{target}: {ext} keeps no per-vertex attributes (asked for {', '.join(checked)}); "
+            f"use one of {', '.join(ATTRIBUTE_MESH_EXTENSIONS)}"
+        )
+    if ext in (".vtk", ".vtu"):
+        return write_atomic(target, lambda tmp: _write_meshio(tmp, mesh, checked, ext, write_ascii))
+    if ext == ".ply" and checked:
+        return write_atomic(target, lambda tmp: _write_ply(tmp, mesh, checked, write_ascii))
+    if ext == ".stl" and not mesh.has_triangle_normals():
+        mesh = o3d.geometry.TriangleMesh(mesh)  # Open3D's STL writer needs face normals; leave the caller's mesh alone
+        mesh.compute_triangle_normals()
+
+    def _write(tmp: str) -> None:
+        with o3d.utility.VerbosityContextManager(o3d.utility.VerbosityLevel.Error):
+            ok = o3d.io.write_triangle_mesh(tmp, mesh, write_ascii=write_ascii)
+        if not ok:
+            raise MeshError(
+                f"{target}: Open3D could not write the mesh ({len(mesh.vertices)} vertices, "
+                f"{len(mesh.triangles)} triangles) as {ext}"
+            )
+
+    return write_atomic(target, _write)
+
+
+# Vertex columns of our PLY writer that attribute names must not shadow.
+_PLY_RESERVED = {"x", "y", "z", "nx", "ny", "nz", "red", "green", "blue", "alpha"}
+
+
+# numpy dtype → PLY property type.
+_PLY_TYPES = {"f4": "float", "f8": "double", "i1": "char", "u1": "uchar", "i2": "short", "u2": "ushort",
+              "i4": "int", "u4": "uint"}  # fmt: skip
+
+
+def _mesh_attribute(name: Any, value: Any, n_vertices: int, target: Path) -> np.ndarray:
+    """A per-vertex attribute as a ``(V,)`` or ``(V, k)`` array of a PLY/VTK-storable dtype."""
+    if not isinstance(name, str) or not name or any(ch.isspace() for ch in name):
+        raise InputError(f"{target}: attribute names must be non-empty and without whitespace, got {name!r}")
+    if name in _PLY_RESERVED or name in ("normals", "colors"):
+        raise InputError(f"{target}: attribute name {name!r} is reserved for the mesh's own columns; rename it")
+    arr = np.asarray(value)
+    if arr.ndim == 2 and arr.shape[1] == 1:
+        arr = arr[:, 0]
+    if arr.ndim not in (1, 2) or arr.shape[0] != n_vertices or (arr.ndim == 2 and arr.shape[1] == 0):
+        raise InputError(
+            f"{target}: attribute {name!r} must have shape ({n_vertices},) or ({n_vertices}, k), got {arr.shape}"
+        )
+    kind = arr.dtype.kind
+    if kind == "b":
+        arr = arr.astype(np.uint8)
+    elif kind in "iu" and arr.dtype.itemsize == 8:
+        info = np.iinfo(np.int32)
+        if arr.size and (int(arr.min()) < info.min or int(arr.max()) > info.max):
+            raise InputError(f"{target}: attribute {name!r} has integers beyond 32 bits, which PLY/VTK cannot store")
+        arr = arr.astype(np.int32)
+    elif kind == "f" and arr.dtype.itemsize not in (4, 8):
+        # PLY and VTK store 32- and 64-bit floats only (float16, longdouble)
+        arr = arr.astype(np.float32 if arr.dtype.itemsize < 4 else np.float64)
+    elif kind not in "fiu":
+        raise InputError(f"{target}: attribute {name!r} has dtype {arr.dtype}; need floats, integers or booleans")
+    return np.ascontiguousarray(arr.astype(arr.dtype.newbyteorder("=")))
+
+
+def _columns(mesh: Any, attributes: dict[str, np.ndarray]) -> list[tuple[str, np.ndarray]]:
+    """The PLY vertex columns ``(name, (V,) array)`` in order."""
+    v = np.asarray(mesh.vertices, dtype=np.float64)
+    cols = [("x", v[:, 0]), ("y", v[:, 1]), ("z", v[:, 2])]
+    if mesh.has_vertex_normals():
+        nrm = np.asarray(mesh.vertex_normals, dtype=np.float64)
+        cols += [("nx", nrm[:, 0]), ("ny", nrm[:, 1]), ("nz", nrm[:, 2])]
+    if mesh.has_vertex_colors():
+        # Open3D's own PLY writer rounds the same way.
+        rgb = np.clip(np.rint(np.asarray(mesh.vertex_colors) * 255.0), 0, 255).astype(np.uint8)
+        cols += [("red", rgb[:, 0]), ("green", rgb[:, 1]), ("blue", rgb[:, 2])]
+    for name, arr in attributes.items():
+        if arr.ndim == 1:
+            cols.append((name, arr))
+        else:
+            cols += [(f"{name}_{c}", arr[:, c]) for c in range(arr.shape[1])]
+    names = [n for n, _ in cols]
+    dup = sorted({n for n in names if names.count(n) > 1})
+    if dup:
+        raise InputError(f"attribute columns collide: {', '.join(dup)} (a vector's name_<i> clashes with another name)")
+    return cols
+
+
+def _write_ply(tmp: str, mesh: Any, attributes: dict[str, np.ndarray], write_ascii: bool) -> None:
+    cols = _columns(mesh, attributes)
+    tris = np.asarray(mesh.triangles, dtype=np.int64)
+    n_v, n_t = cols[0][1].shape[0], tris.shape[0]
+    header = [
+        "ply",
+        f"format {'ascii' if write_ascii else 'binary_little_endian'} 1.0",
+        "comment Created by o3d_fluidsurf",
+    ]
+    header.append(f"element vertex {n_v}")
+    header += [f"property {_PLY_TYPES[a.dtype.str[1:]]} {name}" for name, a in cols]
+    header += [f"element face {n_t}", "property list uchar int vertex_indices", "end_header"]
+    with open(tmp, "wb") as fh:
+        fh.write(("\n".join(header) + "\n").encode("ascii"))
+        if write_ascii:
+            import io as _io
+
+            fmts = ["%.17g" if a.dtype.kind == "f" and a.dtype.itemsize == 8 else "%.9g" if a.dtype.kind == "f" else "%d"
+                    for _, a in cols]  # fmt: skip  # round-trip precision per type
+            table = np.empty((n_v, len(cols)), dtype=object)
+            for c, (_, a) in enumerate(cols):
+                table[:, c] = a
+            buf = _io.StringIO()
+            np.savetxt(buf, table, fmt=fmts, delimiter=" ")
+            faces = np.hstack([np.full((n_t, 1), 3, np.int64), tris])
+            np.savetxt(buf, faces, fmt="%d", delimiter=" ")
+            fh.write(buf.getvalue().encode("ascii"))
+        else:
+            vdt = np.dtype([(name, a.dtype.newbyteorder("<")) for name, a in cols])
+            vert = np.empty(n_v, dtype=vdt)
+            for name, a in cols:
+                vert[name] = a
+            fh.write(vert.tobytes())
+            face = np.empty(n_t, dtype=np.dtype([("n", "u1"), ("v", "<i4", (3,))]))
+            face["n"] = 3
+            face["v"] = tris
+            fh.write(face.tobytes())
+
+
+def _write_meshio(tmp: str, mesh: Any, attributes: dict[str, np.ndarray], ext: str, write_ascii: bool) -> None:
+    import meshio
+    from meshio import vtk as vtk_format
+    from meshio import vtu as vtu_format
+
+    point_data: dict[str, np.ndarray] = {}
+    if mesh.has_vertex_normals():
+        point_data["normals"] = np.asarray(mesh.vertex_normals, dtype=np.float64)
+    if mesh.has_vertex_colors():
+        point_data["colors"] = np.asarray(mesh.vertex_colors, dtype=np.float64)
+    point_data.update(attributes)
+    out = meshio.Mesh(
+        np.asarray(mesh.vertices, dtype=np.float64),
+        [("triangle", np.asarray(mesh.triangles, dtype=np.int64))],
+        point_data=point_data,
+    )
+    if ext == ".vtk":
+        # 4.2, not meshio's default 5.1: splashsurf (vtkio) and older ParaView read only 4.2.
+        vtk_format.write(tmp, out, fmt_version="4.2", binary=not write_ascii)
+    else:
+        vtu_format.write(tmp, out, binary=not write_ascii, compression="zlib" if not write_ascii else None)

@@ -1,0 +1,301 @@
+"""Compiled kernels of the feature stage: cell splat, particle density, fine splat, strided gathers."""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+
+from o3d_fluidsurf.kernels.runtime import HAVE_NUMBA, KEY_BITS, KEY_OFFSET, _serial_twin, _serialised, _with_slp, numba
+
+
+def _splat_py(u, inv_rho, keys, data, radius, slab_starts, order):  # pragma: no cover - compiled below
+    """Add ``W(|c + ½ − u_p|)/ρ_p`` into the cells of the blocks ``keys`` (others are skipped).
+
+    Particles come in x-slabs of one block (``order[slab_starts[s]:slab_starts[s+1]]``
+    start their stencil in block column ``s`` of the slab list). A stencil spans two
+    block columns at most, so slabs two apart never write the same block: even slabs
+    run in parallel, then odd ones. Within a slab particles go in order, so the sums —
+    and the result — do not depend on the number of threads.
+    """
+    n_slabs = slab_starts.shape[0] - 1
+    for colour in range(2):
+        for s2 in numba.prange((n_slabs - colour + 1) // 2):
+            s = 2 * s2 + colour
+            _splat_range(u, inv_rho, keys, data, radius, order, slab_starts[s], slab_starts[s + 1])
+
+
+def _splat_range_py(u, inv_rho, keys, data, radius, order, lo, hi):  # pragma: no cover - compiled below
+    R2 = radius * radius
+    c = 315.0 / (64.0 * math.pi * radius**9)
+    reach = int(2 * radius)
+    idx = np.empty((2, 2, 2), np.int64)
+    nk = keys.shape[0]
+    for t in range(lo, hi):
+        p = order[t]
+        bx = int(math.floor(u[p, 0] - radius - 0.5)) + 1
+        by = int(math.floor(u[p, 1] - radius - 0.5)) + 1
+        bz = int(math.floor(u[p, 2] - radius - 0.5)) + 1
+        b0x, b0y, b0z = bx >> 3, by >> 3, bz >> 3
+        # the stencil spans at most two blocks per axis: look the 8 up once
+        found = False
+        for i in range(2):
+            for j in range(2):
+                for k in range(2):
+                    key = (((b0x + i + KEY_OFFSET) << (2 * KEY_BITS)) | ((b0y + j + KEY_OFFSET) << KEY_BITS)) | (
+                        b0z + k + KEY_OFFSET
+                    )
+                    pos = np.searchsorted(keys, key)
+                    if pos < nk and keys[pos] == key:
+                        idx[i, j, k] = pos
+                        found = True
+                    else:
+                        idx[i, j, k] = -1
+        if not found:
+            continue
+        wp = c * inv_rho[p]
+        for i in range(reach):
+            cx = bx + i
+            dx = cx + 0.5 - u[p, 0]
+            for j in range(reach):
+                cy = by + j
+                dy = cy + 0.5 - u[p, 1]
+                for k in range(reach):
+                    cz = bz + k
+                    dz = cz + 0.5 - u[p, 2]
+                    r2 = dx * dx + dy * dy + dz * dz
+                    if r2 < R2:
+                        b = idx[(cx >> 3) - b0x, (cy >> 3) - b0y, (cz >> 3) - b0z]
+                        if b >= 0:
+                            d = R2 - r2
+                            data[b, cx & 7, cy & 7, cz & 7] += wp * d * d * d
+
+
+def _touches_py(u, keys, lo_off, hi_off):  # pragma: no cover - compiled below
+    """Whether cells ``[floor(u + lo_off) + 1, floor(u + hi_off) + 1]`` (per axis) meet a block in ``keys``."""
+    n = u.shape[0]
+    out = np.zeros(n, np.bool_)
+    nk = keys.shape[0]
+    for p in numba.prange(n):
+        lo0 = (int(math.floor(u[p, 0] + lo_off)) + 1) >> 3
+        lo1 = (int(math.floor(u[p, 1] + lo_off)) + 1) >> 3
+        lo2 = (int(math.floor(u[p, 2] + lo_off)) + 1) >> 3
+        hi0 = (int(math.floor(u[p, 0] + hi_off)) + 1) >> 3
+        hi1 = (int(math.floor(u[p, 1] + hi_off)) + 1) >> 3
+        hi2 = (int(math.floor(u[p, 2] + hi_off)) + 1) >> 3
+        hit = False
+        for i in range(lo0, hi0 + 1):
+            for j in range(lo1, hi1 + 1):
+                for k in range(lo2, hi2 + 1):
+                    key = (((i + KEY_OFFSET) << (2 * KEY_BITS)) | ((j + KEY_OFFSET) << KEY_BITS)) | (k + KEY_OFFSET)
+                    pos = np.searchsorted(keys, key)
+                    if pos < nk and keys[pos] == key:
+                        hit = True
+        out[p] = hit
+    return out
+
+
+def _density_py(xs, ys, zs, sorted_keys, queries, group_starts, radius, m, table, lo, dims):  # pragma: no cover
+    """ρ_p = Σ_q W(|u_p − u_q|) for ``p`` in ``queries``, over a cell list of cell size ``radius / m``.
+
+    Positions come as three coordinate arrays sorted by cell key (``sorted_keys``);
+    ``queries`` are sorted positions, grouped by cell (``group_starts``): a group shares
+    its ``(2m+1)²`` ranges of neighbour cells (the z-neighbours are consecutive keys), so
+    the binary searches are paid once per cell, not once per particle. With a dense
+    ``table`` of run starts over the cells ``lo + [0, dims)`` (the cells in key order,
+    the neighbours included; empty: none) the ranges are read from it instead. Groups are
+    independent: the loop runs in parallel and the result does not depend on the
+    thread count. The inner sums are vectorised, over slices (:func:`_row_sum_py`);
+    their order is fixed by the build, not by the threads.
+    """
+    R2 = radius * radius
+    c = 315.0 / (64.0 * math.pi * radius**9)
+    nq = queries.shape[0]
+    rho = np.zeros(nq, np.float64)
+    h = radius / m
+    ng = group_starts.shape[0] - 1
+    nr = (2 * m + 1) * (2 * m + 1)
+    use_table = table.shape[0] > 0
+    for g in numba.prange(ng):
+        p0 = queries[group_starts[g]]
+        gx = int(math.floor(xs[p0] / h))
+        gy = int(math.floor(ys[p0] / h))
+        gz = int(math.floor(zs[p0] / h))
+        starts = np.empty(nr, np.int64)
+        ends = np.empty(nr, np.int64)
+        r = 0
+        for i in range(-m, m + 1):
+            for j in range(-m, m + 1):
+                if use_table:
+                    c0 = ((gx + i - lo[0]) * dims[1] + (gy + j - lo[1])) * dims[2] + (gz - m - lo[2])
+                    starts[r] = table[c0]
+                    ends[r] = table[c0 + 2 * m + 1]
+                else:
+                    k0 = (((gx + i + KEY_OFFSET) << (2 * KEY_BITS)) | ((gy + j + KEY_OFFSET) << KEY_BITS)) | (
+                        gz - m + KEY_OFFSET
+                    )
+                    starts[r] = np.searchsorted(sorted_keys, k0)
+                    ends[r] = np.searchsorted(sorted_keys, k0 + 2 * m + 1)
+                r += 1
+        for t in range(group_starts[g], group_starts[g + 1]):
+            p = queries[t]
+            px = xs[p]
+            py = ys[p]
+            pz = zs[p]
+            acc = 0.0
+            for r in range(nr):
+                acc += _row_sum(px, py, pz, xs, ys, zs, starts[r], ends[r], R2)
+            rho[t] = c * acc
+    return rho
+
+
+def _row_sum_py(px, py, pz, xs, ys, zs, q0, q1, R2):  # pragma: no cover - compiled below
+    """Σ of ``(R² − r²)³₊`` between p and the particles ``[q0, q1)``.
+
+    On slices from 0: the same loop over ``xs[q]`` from a runtime offset stays scalar in
+    numba (measured: 2.5× slower at 1 M particles), over the slices it vectorises.
+    """
+    xv = xs[q0:q1]
+    yv = ys[q0:q1]
+    zv = zs[q0:q1]
+    acc = 0.0
+    for q in range(xv.shape[0]):
+        dx = px - xv[q]
+        dy = py - yv[q]
+        dz = pz - zv[q]
+        d = R2 - (dx * dx + dy * dy + dz * dz)
+        d = d if d > 0.0 else 0.0
+        acc += d * d * d
+    return acc
+
+
+def _splat_fine_py(g, w, pkeys, pstarts, bkeys, radius):  # pragma: no cover - compiled below
+    """Kernel sums on the fine lattice of all eight staggers at once, per 16³ block.
+
+    Fine point ``G`` (integer, per axis) sits at ``G + 1`` half-cells from the origin:
+    it is cell ``(G − a)/2`` of stagger ``a = G mod 2``. ``g`` holds the particles in
+    the same frame (``2u − 1``, so that ``|G − g| < radius`` is the kernel's reach),
+    sorted by the 16³ block of ``floor(g)`` (``pkeys`` unique, ``pstarts`` their runs).
+    Block ``b`` of ``bkeys`` covers ``G ∈ 16b + [0, 16)³``: every particle of the 27
+    blocks around it is tried, in a fixed order, and summed into a local block, so
+    blocks run in parallel and the sums do not depend on the thread count.
+
+    Returns (2, 2, 2, len(bkeys), 8, 8, 8) float32 of ``Σ_p w_p · max(radius² − |G − g_p|², 0)³``
+    at ``G = 16 b + 2 (i, j, k) + (a, b', c)`` in ``[a, b', c, block, i, j, k]``.
+    """
+    nb = bkeys.shape[0]
+    out = np.empty((2, 2, 2, nb, 8, 8, 8), np.float32)
+    R2 = radius * radius
+    npk = pkeys.shape[0]
+    mask = (1 << KEY_BITS) - 1
+    for bi in numba.prange(nb):
+        key0 = bkeys[bi]
+        bx = ((key0 >> (2 * KEY_BITS)) & mask) - KEY_OFFSET
+        by = ((key0 >> KEY_BITS) & mask) - KEY_OFFSET
+        bz = (key0 & mask) - KEY_OFFSET
+        acc = np.zeros((16, 16, 16), np.float64)
+        ex2 = np.empty(16)
+        ey2 = np.empty(16)
+        for nx in range(-1, 2):
+            for ny in range(-1, 2):
+                for nz in range(-1, 2):
+                    key = (((bx + nx + KEY_OFFSET) << (2 * KEY_BITS)) | ((by + ny + KEY_OFFSET) << KEY_BITS)) | (
+                        bz + nz + KEY_OFFSET
+                    )
+                    pos = np.searchsorted(pkeys, key)
+                    if pos >= npk or pkeys[pos] != key:
+                        continue
+                    for q in range(pstarts[pos], pstarts[pos + 1]):
+                        ux = g[q, 0] - 16 * bx
+                        i0 = max(0, int(math.floor(ux - radius)) + 1)
+                        i1 = min(16, int(math.ceil(ux + radius)))
+                        if i0 >= i1:
+                            continue
+                        uy = g[q, 1] - 16 * by
+                        j0 = max(0, int(math.floor(uy - radius)) + 1)
+                        j1 = min(16, int(math.ceil(uy + radius)))
+                        if j0 >= j1:
+                            continue
+                        uz = g[q, 2] - 16 * bz
+                        if uz - radius >= 15.0 or uz + radius <= 0.0:
+                            continue
+                        for i in range(i0, i1):
+                            e = i - ux
+                            ex2[i] = R2 - e * e
+                        for j in range(j0, j1):
+                            e = j - uy
+                            ey2[j] = e * e
+                        wq = w[q]
+                        for i in range(i0, i1):
+                            for j in range(j0, j1):
+                                base = ex2[i] - ey2[j]
+                                if base <= 0.0:
+                                    continue
+                                row = acc[i, j]
+                                # a whole row of 16, branch-free: vectorised (SLP)
+                                for k in range(16):
+                                    e = k - uz
+                                    d = base - e * e
+                                    d = d if d > 0.0 else 0.0
+                                    row[k] += wq * (d * d * d)
+        # stagger-major: each stagger's 8³ block contiguous, so that gathering one
+        # stagger reads only its own values (not every other one of each cache line)
+        for i in range(16):
+            for j in range(16):
+                for k in range(16):
+                    out[i & 1, j & 1, k & 1, bi, i >> 1, j >> 1, k >> 1] = acc[i, j, k]
+    return out
+
+
+def _gather_strided_py(keys, data, fill, lows, size, stride):  # pragma: no cover - compiled below
+    """Boxes ``lows[t] + stride·[0, size)³`` of a grid of 16³ blocks ``(keys, data)``, ``fill`` elsewhere."""
+    nt = lows.shape[0]
+    out = np.empty((nt, size, size, size), data.dtype)
+    nk = keys.shape[0]
+    span = stride * (size - 1)
+    for t in numba.prange(nt):
+        lx, ly, lz = lows[t, 0], lows[t, 1], lows[t, 2]
+        for bx in range(lx >> 4, ((lx + span) >> 4) + 1):
+            # outputs x with lx + stride·x in [16 bx, 16 bx + 16)
+            x0 = max(0, -((lx - 16 * bx) // stride))
+            x1 = min(size, -((lx - 16 * bx - 16) // stride))
+            for by in range(ly >> 4, ((ly + span) >> 4) + 1):
+                y0 = max(0, -((ly - 16 * by) // stride))
+                y1 = min(size, -((ly - 16 * by - 16) // stride))
+                for bz in range(lz >> 4, ((lz + span) >> 4) + 1):
+                    z0 = max(0, -((lz - 16 * bz) // stride))
+                    z1 = min(size, -((lz - 16 * bz - 16) // stride))
+                    key = (((bx + KEY_OFFSET) << (2 * KEY_BITS)) | ((by + KEY_OFFSET) << KEY_BITS)) | (bz + KEY_OFFSET)
+                    pos = np.searchsorted(keys, key)
+                    if pos < nk and keys[pos] == key:
+                        gz0 = lz - 16 * bz
+                        for x in range(x0, x1):
+                            gx = lx + stride * x - 16 * bx
+                            for y in range(y0, y1):
+                                gy = ly + stride * y - 16 * by
+                                for z in range(z0, z1):
+                                    out[t, x, y, z] = data[pos, gx, gy, gz0 + stride * z]
+                    else:
+                        for x in range(x0, x1):
+                            for y in range(y0, y1):
+                                for z in range(z0, z1):
+                                    out[t, x, y, z] = fill
+    return out
+
+
+if HAVE_NUMBA:
+    _splat_range = numba.njit(cache=True, nogil=True)(_splat_range_py)
+    splat = _serialised(numba.njit(cache=True, nogil=True, parallel=True)(_splat_py))
+    touches = _serialised(numba.njit(cache=True, nogil=True, parallel=True)(_touches_py))
+    # reassociation lets the inner sums vectorise; no other fast-math liberties
+    _row_sum = numba.njit(inline="always", fastmath={"reassoc", "nsz", "contract"})(_row_sum_py)
+    density = _serialised(
+        numba.njit(cache=True, nogil=True, parallel=True, fastmath={"reassoc", "nsz", "contract"})(_density_py)
+    )
+    splat_fine = _serialised(_with_slp(numba.njit(cache=True, nogil=True, parallel=True)(_splat_fine_py)))
+    gather_strided = _serialised(numba.njit(cache=True, nogil=True, parallel=True)(_gather_strided_py))
+    # one-thread twins for callers that already run in parallel threads (the network's
+    # workers): no launch lock, no oversubscription
+    gather_strided_serial = numba.njit(cache=True, nogil=True)(_serial_twin(_gather_strided_py))
+else:  # pragma: no cover
+    splat = touches = density = splat_fine = gather_strided = gather_strided_serial = None

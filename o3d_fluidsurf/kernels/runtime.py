@@ -1,0 +1,123 @@
+"""The numba runtime: import, threading layer, launch lock, thread counts, the block-key layout."""
+
+from __future__ import annotations
+
+import contextlib
+import functools
+import os
+import sys
+import threading
+import types
+from collections.abc import Callable, Iterator
+from typing import Any
+
+# numba's workqueue threads sleep between kernels. Its OpenMP threads spin after each
+# parallel loop and made torch's float32 convolutions 3.5× slower here (measured); the
+# Debian TBB is too old for numba (a warning). workqueue does not allow concurrent
+# launches from several threads, so launches are serialised by `_LAUNCH` below.
+# When numba is already imported, the environment is left alone and only its config is
+# set: numba reloads its whole config from the environment at the next compile when a
+# NUMBA_* variable has changed, which would undo settings made in code (the SLP switch
+# below, a thread count).
+_LAYER = os.environ.get("NUMBA_THREADING_LAYER", "workqueue")
+if "numba" not in sys.modules:
+    os.environ.setdefault("NUMBA_THREADING_LAYER", _LAYER)
+
+
+try:
+    import numba
+
+    HAVE_NUMBA = True
+    numba.config.THREADING_LAYER = _LAYER  # if numba was imported before us
+except ImportError:  # pragma: no cover - numba is a dependency, but keep working without it
+    numba = None
+    HAVE_NUMBA = False
+
+
+KEY_BITS = 21
+
+
+KEY_OFFSET = 1 << (KEY_BITS - 1)
+
+
+_LAUNCH = threading.Lock()
+
+
+def _serialised(kernel: Callable[..., Any]) -> Callable[..., Any]:
+    @functools.wraps(kernel)
+    def launch(*args: Any) -> Any:
+        with _LAUNCH:
+            return kernel(*args)
+
+    return launch
+
+
+def _serial_twin(func: Callable[..., Any]) -> Callable[..., Any]:
+    """A copy of ``func`` under its own name, to compile without ``parallel``.
+
+    numba's on-disk cache is keyed by the function's name, not by its ``parallel``
+    flag: compiled from the same function, a serial twin could load the parallel
+    build from the cache and launch threads from the network's workers (the
+    workqueue layer then aborts the process).
+    """
+    twin = types.FunctionType(
+        func.__code__, func.__globals__, func.__name__ + "_serial", func.__defaults__, func.__closure__
+    )
+    twin.__qualname__ = func.__qualname__ + "_serial"
+    twin.__doc__ = func.__doc__
+    return twin
+
+
+_SLP_LOCK = threading.Lock()
+
+
+def _with_slp(kernel: Callable[..., Any]) -> Callable[..., Any]:
+    """Compile ``kernel`` (lazily, on its first call) with LLVM's SLP vectoriser on.
+
+    numba leaves it off by default; the fine splat's unrolled 16-wide rows only
+    vectorise with it (4.5× on the row loop, measured). The setting is read when a
+    function is compiled, so it is switched on around the first call (under a lock:
+    the network's workers call some of these kernels concurrently) and restored. If a
+    NUMBA_* environment variable changed since numba last read them, its compiler
+    reloads the config and the build is made without SLP: slower, the same values.
+    """
+
+    @functools.wraps(kernel, assigned=("__name__", "__qualname__", "__doc__", "__module__"), updated=())
+    def launch(*args: Any) -> Any:
+        if kernel.signatures:  # compiled, or loaded from numba's cache, already
+            return kernel(*args)
+        with _SLP_LOCK:
+            before = numba.config.SLP_VECTORIZE
+            numba.config.SLP_VECTORIZE = 1
+            try:
+                return kernel(*args)
+            finally:
+                numba.config.SLP_VECTORIZE = before
+
+    launch.dispatcher = kernel  # type: ignore[attr-defined]
+    return launch
+
+
+def thread_count() -> int:
+    """Threads the compiled kernels use when launched from the calling thread."""
+    return numba.get_num_threads() if HAVE_NUMBA else 1
+
+
+def set_thread_count(threads: int) -> None:
+    """Set :func:`thread_count` for the calling thread (numba's setting is per thread)."""
+    if HAVE_NUMBA:
+        numba.set_num_threads(max(1, min(int(threads), numba.config.NUMBA_NUM_THREADS)))
+
+
+@contextlib.contextmanager
+def kernel_threads(threads: int | None) -> Iterator[None]:
+    """Run the compiled kernels on ``threads`` threads inside the block (None: leave as is)."""
+    if not HAVE_NUMBA or threads is None:
+        yield
+        return
+    before = numba.get_num_threads()
+    numba.set_num_threads(max(1, min(int(threads), numba.config.NUMBA_NUM_THREADS)))
+    try:
+        yield
+    finally:
+        numba.set_num_threads(before)

@@ -1,0 +1,410 @@
+"""Where frames run: in this process, in worker processes, or on a Dask cluster."""
+
+from __future__ import annotations
+
+import dataclasses
+import hashlib
+import io as _io
+import os
+import pickle
+import sys
+import time
+from collections.abc import Callable, Sequence
+from pathlib import Path
+from typing import TYPE_CHECKING, Any, Protocol
+
+import numpy as np
+
+from o3d_fluidsurf._types import Device
+from o3d_fluidsurf.errors import InputError, InputTypeError
+from o3d_fluidsurf.formats.particle_files import read_particle_data, read_particles
+from o3d_fluidsurf.params import ReconstructionParams
+from o3d_fluidsurf.sequence.frames import Frame, FrameResult
+
+if TYPE_CHECKING:  # pragma: no cover
+    from o3d_fluidsurf.model.network import FluidSDFNet
+
+
+@dataclasses.dataclass(frozen=True)
+class _ModelRef:
+    """A model that workers can load: None (shipped), a path, or serialised weights."""
+
+    key: str
+    path: str | None = None
+    blob: bytes | None = None
+
+    @classmethod
+    def of(cls, model: FluidSDFNet | str | os.PathLike[str] | None) -> _ModelRef:
+        if model is None:
+            return cls("shipped")
+        if isinstance(model, (str, os.PathLike)):
+            path = os.path.abspath(os.fspath(model))
+            if not os.path.isfile(path):  # said once here, not once per frame by every worker
+                from o3d_fluidsurf.errors import ModelError
+
+                raise ModelError(f"model file {os.fspath(model)!r} does not exist")
+            return cls(f"path:{path}", path=path)
+        from o3d_fluidsurf.model.network import FluidSDFNet
+
+        if isinstance(model, FluidSDFNet):
+            import torch
+
+            buf = _io.BytesIO()
+            torch.save(model, buf)
+            blob = buf.getvalue()
+            return cls(f"blob:{hashlib.sha256(blob).hexdigest()}", blob=blob)
+        from o3d_fluidsurf.errors import ModelError
+
+        raise ModelError(f"model must be a FluidSDFNet, a path to a model file or None, got {type(model).__name__}")
+
+    def load(self) -> FluidSDFNet:
+        from o3d_fluidsurf.model.checkpoints import load_model
+
+        if self.blob is not None:
+            import torch
+
+            return torch.load(_io.BytesIO(self.blob), weights_only=False).eval()
+        return load_model(self.path)
+
+
+@dataclasses.dataclass(frozen=True)
+class _FrameTask:
+    """Everything a worker needs for one frame (picklable)."""
+
+    frame: Frame
+    voxel_size: float | None  # None only while planning
+    params: ReconstructionParams
+    model: _ModelRef
+    device: Device
+    threads: int | None
+    vdb: str | None
+    mesh: str | None
+    attributes: tuple[str, ...]
+    keep_surface: bool
+    # The source and outputs as the caller wrote them; the paths above are absolute,
+    # since a Dask worker runs in another directory (or on another machine).
+    given_source: str = ""
+    given_outputs: tuple[Path, ...] = ()
+
+
+# Per worker process: the loaded models (so each is read once per worker) and the torch
+# thread count its executor chose.
+_MODELS: dict[str, FluidSDFNet] = {}
+
+
+_WORKER_THREADS: int | None = None
+
+
+def _thread_env(threads: int) -> dict[str, str]:
+    """Environment capping the OpenMP/BLAS/numba pools of a worker (Open3D and pymeshlab use OpenMP)."""
+    return {
+        v: str(threads) for v in ("OMP_NUM_THREADS", "MKL_NUM_THREADS", "OPENBLAS_NUM_THREADS", "NUMBA_NUM_THREADS")
+    }
+
+
+def _worker_init(threads: int) -> None:
+    """Initializer of spawned worker processes: cap every thread pool before it starts."""
+    global _WORKER_THREADS
+    _WORKER_THREADS = threads
+    os.environ.update(_thread_env(threads))
+    if "numba" in sys.modules:
+        # Importing this initializer imported numba with the default thread count. numba
+        # rereads NUMBA_* at its next compile and refuses a new thread count once its
+        # threads run: apply the cap now, before any kernel launches them.
+        import numba
+
+        from o3d_fluidsurf.kernels.runtime import _LAYER
+
+        os.environ.setdefault("NUMBA_THREADING_LAYER", _LAYER)
+        numba.core.config.reload_config()
+
+
+def _default_threads() -> int | None:
+    if _WORKER_THREADS is not None:
+        return _WORKER_THREADS
+    try:  # inside a Dask worker: share the machine's cores among its task threads
+        from distributed import get_worker
+
+        worker = get_worker()
+    except (ImportError, ValueError):
+        return None
+    return max(1, (os.cpu_count() or 1) // max(1, int(worker.state.nthreads)))
+
+
+def read_frame(source: Any, attributes: Sequence[str] = ()) -> tuple[np.ndarray, Any]:
+    """Positions and particle data of one frame.
+
+    The one adapter between sequences and the particle readers: with attributes asked
+    for, ``o3d_fluidsurf.formats.particle_files.read_particle_data`` (positions plus per-particle
+    attributes) is used; otherwise :func:`o3d_fluidsurf.formats.particle_files.read_particles`.
+
+    Returns
+    -------
+    positions : (N, 3) float64.
+    particles : what :func:`o3d_fluidsurf.formats.frame.write_frame` takes as ``particles``
+        (the reader's data object, or the positions).
+    """
+    if not isinstance(source, Path):
+        return source, source
+    if attributes:
+        data = read_particle_data(source)
+        return np.asarray(data.positions, dtype=np.float64), data
+    positions = read_particles(source)
+    return positions, positions
+
+
+def _portable(exc: BaseException) -> BaseException:
+    """``exc`` if it survives pickling (to come back from a worker), else a RuntimeError saying what it was."""
+    try:
+        pickle.loads(pickle.dumps(exc))
+        return exc
+    except Exception:
+        return RuntimeError(f"{type(exc).__name__}: {exc}")
+
+
+def _process_frame(task: _FrameTask) -> FrameResult:
+    """Read, reconstruct and write one frame; every failure becomes a failed result."""
+    t0 = time.perf_counter()
+    frame = task.frame
+    base = {
+        "index": frame.index,
+        "number": frame.number,
+        "label": frame.label,
+        "source": frame.describe(),
+        "voxel_size": task.voxel_size,
+    }
+    n: int | None = None
+    try:
+        positions, particles = read_frame(frame.source, task.attributes)
+        n = int(positions.shape[0])
+        from o3d_fluidsurf.engine.reconstruct import reconstruct
+        from o3d_fluidsurf.formats.frame import check_attributes, write_frame
+
+        if task.attributes:
+            # a misspelt name fails here, not after a whole reconstruction
+            check_attributes(particles, task.attributes, vdb_path=task.vdb, mesh_path=task.mesh)
+
+        net = _MODELS.get(task.model.key)
+        if net is None:
+            net = _MODELS[task.model.key] = task.model.load()
+        threads = task.threads if task.threads is not None else _default_threads()
+        surface = reconstruct(
+            positions, task.voxel_size, params=task.params, model=net, device=task.device, threads=threads
+        )
+        written: list[Path] = []
+        if task.vdb is not None or task.mesh is not None:
+            written = write_frame(
+                surface, vdb_path=task.vdb, mesh_path=task.mesh, particles=particles, attributes=task.attributes
+            )
+    except Exception as exc:
+        return FrameResult(**base, status="failed", error=_portable(exc), particles=n, seconds=time.perf_counter() - t0)
+    return FrameResult(
+        **base,
+        status="done",
+        surface=surface if task.keep_surface else None,
+        particles=n,
+        seconds=time.perf_counter() - t0,
+        outputs=tuple(written),
+    )
+
+
+# ------------------------------------------------------------------------- executors
+class _Future(Protocol):
+    def result(self) -> FrameResult: ...
+
+
+class FrameExecutor:
+    """Where the per-frame function runs: this process (the base class), or a subclass.
+
+    Attributes
+    ----------
+    workers : int, frames computed at the same time.
+    threads : int or None, torch threads per frame (None: the worker decides).
+    description : str, for the log.
+    """
+
+    workers = 1
+
+    def __init__(self, threads: int | None = None) -> None:
+        self.threads = threads
+        self.description = "in this process" + (f", {threads} torch threads" if threads else "")
+
+    def submit(self, fn: Callable[[_FrameTask], FrameResult], task: _FrameTask) -> _Future:
+        """Start ``fn(task)``; the inline executor runs it when the result is asked for."""
+        return _Deferred(fn, self._with_threads(task))
+
+    def _with_threads(self, task: _FrameTask) -> _FrameTask:
+        """The task with this executor's thread count, unless the task has its own."""
+        if task.threads is None and self.threads is not None:
+            return dataclasses.replace(task, threads=self.threads)
+        return task
+
+    def close(self, cancel: bool = False) -> None:
+        """Release the workers; ``cancel``: stop running frames at once (their outputs are atomic)."""
+
+    def __enter__(self) -> FrameExecutor:
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.close(cancel=exc[0] is not None)
+
+
+class _Deferred:
+    def __init__(self, fn: Callable[[_FrameTask], FrameResult], task: _FrameTask) -> None:
+        self.fn, self.task = fn, task
+
+    def result(self) -> FrameResult:
+        return self.fn(self.task)
+
+
+class _ProcessExecutor(FrameExecutor):
+    def __init__(self, jobs: int, threads: int | None) -> None:
+        import multiprocessing
+        from concurrent.futures import ProcessPoolExecutor
+
+        threads = threads if threads is not None else max(1, (os.cpu_count() or 1) // jobs)
+        super().__init__(threads)
+        self.workers = jobs
+        # spawn, not fork: torch's and OpenMP's thread pools do not survive a fork
+        self.pool = ProcessPoolExecutor(
+            max_workers=jobs,
+            mp_context=multiprocessing.get_context("spawn"),
+            initializer=_worker_init,
+            initargs=(threads,),
+        )
+        self.description = f"on {jobs} worker processes × {threads} torch thread{'s' if threads > 1 else ''}"
+
+    def submit(self, fn: Callable[[_FrameTask], FrameResult], task: _FrameTask) -> _Future:
+        return self.pool.submit(fn, self._with_threads(task))
+
+    def close(self, cancel: bool = False) -> None:
+        if not cancel:
+            self.pool.shutdown(wait=True)
+            return
+        self.pool.shutdown(wait=False, cancel_futures=True)
+        terminate = getattr(self.pool, "terminate_workers", None)  # Python ≥ 3.14
+        if terminate is not None:
+            terminate()
+            return
+        # Before 3.14 there is no public way to stop a running worker, and waiting could
+        # take a whole frame; killing is safe because every output is written atomically.
+        for proc in list((getattr(self.pool, "_processes", None) or {}).values()):
+            proc.terminate()
+
+
+_DASK_TRIM_KEY = "distributed.nanny.pre-spawn-environ.MALLOC_TRIM_THRESHOLD_"
+
+
+class _DaskExecutor(FrameExecutor):
+    def __init__(self, scheduler: Any = None, n_local: int | None = None, threads: int | None = None) -> None:
+        try:
+            import dask
+            import distributed
+        except ImportError:
+            raise InputError("Dask is not installed: pip install 'dask[distributed]'") from None
+        super().__init__(threads)
+        self.cluster = None
+        self.own_client = True
+        self.warnings: list[str] = []
+        if n_local is not None:
+            import logging
+
+            self.threads = threads if threads is not None else max(1, (os.cpu_count() or 1) // n_local)
+            # Dask's nannies export MALLOC_TRIM_THRESHOLD_=65536 to their workers, which turns
+            # off glibc's adaptive mmap threshold: every large temporary is then a fresh
+            # mmap, and a reconstruction ran 1.6-2x slower here (README, "Sequences").
+            with dask.config.set({_DASK_TRIM_KEY: None}):
+                self.cluster = distributed.LocalCluster(
+                    n_workers=n_local,
+                    threads_per_worker=1,
+                    processes=True,
+                    host="127.0.0.1",
+                    dashboard_address=None,
+                    silence_logs=logging.ERROR,
+                    env=_thread_env(self.threads),
+                )
+            self.client = distributed.Client(self.cluster)
+            self.workers = n_local
+            self.description = (
+                f"on a Dask local cluster (127.0.0.1) of {n_local} worker processes × {self.threads} torch "
+                f"thread{'s' if self.threads > 1 else ''}"
+            )
+        elif isinstance(scheduler, str):
+            self.client = distributed.Client(scheduler, timeout="30s")
+            nthreads = self.client.nthreads()
+            self.workers = max(1, sum(nthreads.values()))
+            self.description = f"on the Dask scheduler {scheduler}: {len(nthreads)} worker{'s' if len(nthreads) != 1 else ''}, {self.workers} task threads"
+        elif isinstance(scheduler, distributed.Client):
+            self.client = scheduler
+            self.own_client = False
+            self.workers = max(1, sum(scheduler.nthreads().values()))
+            self.description = f"on the Dask cluster of {scheduler.scheduler.address}: {self.workers} task threads"
+        else:
+            raise InputTypeError(
+                f"scheduler must be an address string or a distributed.Client, got {type(scheduler).__name__}"
+            )
+        if self.cluster is None:
+            trimmed = self.client.run(lambda: os.environ.get("MALLOC_TRIM_THRESHOLD_"))
+            if any(v is not None for v in trimmed.values()):
+                self.warnings.append(
+                    "the Dask workers run with MALLOC_TRIM_THRESHOLD_ set (Dask's default), which slowed "
+                    "reconstruction 1.6-2x here; start them with the dask config of the README's "
+                    "'Sequences and clusters' section"
+                )
+
+    def submit(self, fn: Callable[[_FrameTask], FrameResult], task: _FrameTask) -> _Future:
+        key = f"o3d-fluidsurf-frame-{task.frame.label}-{os.urandom(4).hex()}"
+        return self.client.submit(fn, self._with_threads(task), key=key, pure=False)
+
+    def close(self, cancel: bool = False) -> None:
+        if self.own_client:
+            self.client.close()
+        if self.cluster is not None:
+            self.cluster.close()
+
+
+def make_executor(
+    jobs: int = 1, *, scheduler: Any = None, dask_local: int | None = None, threads: int | None = None
+) -> FrameExecutor:
+    """The executor for ``jobs`` local processes, a Dask ``scheduler`` or ``dask_local`` Dask workers.
+
+    Parameters
+    ----------
+    jobs : int ≥ 1, worker processes on this machine (1: frames run in this process).
+    scheduler : str (``tcp://host:8786``) or distributed.Client, or None.
+    dask_local : int or None, start a Dask LocalCluster of that many single-threaded
+        worker processes on 127.0.0.1.
+    threads : int or None, torch threads per frame; default ``max(1, cores // workers)``
+        locally, ``cores // worker threads`` on each Dask worker.
+    """
+    _check_executor_args(jobs, scheduler, dask_local, threads)
+    if scheduler is not None or dask_local is not None:
+        return _DaskExecutor(scheduler, dask_local, threads)
+    if jobs > 1:
+        return _ProcessExecutor(jobs, threads)
+    return FrameExecutor(threads)
+
+
+def _check_executor_args(jobs: Any, scheduler: Any, dask_local: Any, threads: Any) -> None:
+    """The checks of :func:`make_executor`, without starting anything."""
+    _check_count(jobs, "jobs")
+    if threads is not None:
+        _check_count(threads, "threads")
+    if dask_local is not None:
+        _check_count(dask_local, "dask_local")
+    chosen = [
+        name
+        for name, on in (
+            ("jobs", jobs != 1),
+            ("scheduler", scheduler is not None),
+            ("dask_local", dask_local is not None),
+        )
+        if on
+    ]
+    if len(chosen) > 1:
+        raise InputError(f"choose one of jobs, scheduler and dask_local, got {' and '.join(chosen)}")
+
+
+def _check_count(value: Any, name: str) -> None:
+    if isinstance(value, bool) or not isinstance(value, (int, np.integer)) or value < 1:
+        raise InputError(f"{name} must be a positive integer, got {value!r}")

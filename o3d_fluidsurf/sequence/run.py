@@ -1,0 +1,312 @@
+"""A sequence run: plan (voxel size, outputs to skip), execute, report."""
+
+from __future__ import annotations
+
+import collections
+import dataclasses
+import os
+from collections.abc import Iterable, Iterator, Sequence
+from pathlib import Path
+from typing import TYPE_CHECKING, Any
+
+from o3d_fluidsurf._types import Device
+from o3d_fluidsurf.errors import FluidSurfError, InputError, InputTypeError
+from o3d_fluidsurf.formats.checks import outputs_complete, stale_temp_files
+from o3d_fluidsurf.params import ReconstructionParams
+from o3d_fluidsurf.sequence.executors import (
+    FrameExecutor,
+    _check_executor_args,
+    _FrameTask,
+    _Future,
+    _ModelRef,
+    _portable,
+    _process_frame,
+    make_executor,
+    read_frame,
+)
+from o3d_fluidsurf.sequence.frames import (
+    Frame,
+    FrameResult,
+    _as_frames,
+    _split_pattern,
+    output_path,
+)
+
+if TYPE_CHECKING:  # pragma: no cover
+    from o3d_fluidsurf.model.network import FluidSDFNet
+
+
+_PLY_TYPES = {
+    "char": 1,
+    "int8": 1,
+    "uchar": 1,
+    "uint8": 1,
+    "short": 2,
+    "int16": 2,
+    "ushort": 2,
+    "uint16": 2,
+    "int": 4,
+    "int32": 4,
+    "uint": 4,
+    "uint32": 4,
+    "float": 4,
+    "float32": 4,
+    "double": 8,
+    "float64": 8,
+}
+
+
+# --------------------------------------------------------------------------- running
+@dataclasses.dataclass(frozen=True)
+class _Plan:
+    """The sequence's frames, each a task to run or an already complete result.
+
+    ``removed_temps`` are the stale temporary files of earlier, killed runs that
+    planning deleted (see :func:`stale_temp_files`).
+    """
+
+    items: list[_FrameTask | FrameResult]
+    removed_temps: tuple[Path, ...] = ()
+
+    @property
+    def todo(self) -> int:
+        return sum(isinstance(i, _FrameTask) for i in self.items)
+
+    def with_voxel_size(self, voxel_size: float) -> _Plan:
+        items = [dataclasses.replace(i, voxel_size=voxel_size) if isinstance(i, _FrameTask) else i for i in self.items]
+        return _Plan(items, self.removed_temps)
+
+
+def sequence_voxel_size(frames: Sequence[Frame]) -> tuple[float, Frame]:
+    """One Δx for a whole sequence: :func:`suggest_voxel_size` of its first readable frame.
+
+    Returns
+    -------
+    voxel_size : float, and the frame it was suggested from.
+    """
+    from o3d_fluidsurf.structures.particles import suggest_voxel_size
+
+    first_error: BaseException | None = None
+    for frame in frames:
+        try:
+            positions, _ = read_frame(frame.source)
+            return suggest_voxel_size(positions), frame
+        except (FluidSurfError, OSError) as exc:
+            first_error = first_error or exc
+    raise InputError(f"no frame is readable to suggest a voxel size from (first error: {first_error})")
+
+
+def _plan(
+    frames: Sequence[Frame],
+    voxel_size: float | None,
+    *,
+    params: ReconstructionParams,
+    model: _ModelRef,
+    device: Device,
+    threads: int | None,
+    vdb: str | None,
+    mesh: str | None,
+    attributes: tuple[str, ...],
+    skip_existing: bool,
+    keep_surfaces: bool,
+) -> _Plan:
+    """Decide per frame what to do; create output directories, remove stale temporaries.
+
+    A frame is skipped when ``skip_existing`` and all its outputs pass
+    :func:`outputs_complete`. ``voxel_size`` may be None here and set later with
+    :meth:`_Plan.with_voxel_size` (it is only suggested when some frame needs work).
+    """
+    if vdb is not None and mesh is not None:
+        v0, m0 = output_path(vdb, frames[0]), output_path(mesh, frames[0])
+        if os.path.abspath(v0) == os.path.abspath(m0):
+            raise InputError(f"the VDB and the mesh pattern give the same file {v0}")
+    items: list[_FrameTask | FrameResult] = []
+    removed: list[Path] = []
+    for f in frames:
+        v = None if vdb is None else output_path(vdb, f)
+        m = None if mesh is None else output_path(mesh, f)
+        outs = [p for p in (v, m) if p is not None]
+        for out in outs:
+            if isinstance(f.source, Path) and out.exists() and os.path.samefile(out, f.source):
+                raise InputError(f"output {out} would overwrite the input file of frame {f.label}")
+            out.parent.mkdir(parents=True, exist_ok=True)
+            # Only a run killed mid-write leaves these; nothing else uses the names.
+            for tmp in stale_temp_files(out):
+                try:
+                    tmp.unlink()
+                    removed.append(tmp)
+                except FileNotFoundError:
+                    pass
+        if skip_existing and outs and outputs_complete(outs) is None:
+            items.append(FrameResult(f.index, f.number, f.label, f.describe(), "skipped", outputs=tuple(outs)))
+            continue
+        absolute = dataclasses.replace(f, source=Path(os.path.abspath(f.source))) if isinstance(f.source, Path) else f
+        items.append(
+            _FrameTask(
+                absolute,
+                voxel_size,
+                params,
+                model,
+                device,
+                threads,
+                None if v is None else os.path.abspath(v),
+                None if m is None else os.path.abspath(m),
+                attributes,
+                keep_surfaces,
+                f.describe(),
+                tuple(outs),
+            )
+        )
+    return _Plan(items, tuple(removed))
+
+
+def _run(plan: _Plan, executor: FrameExecutor, *, own: bool) -> Iterator[FrameResult]:
+    """Run the plan's tasks on ``executor``; results in frame order."""
+    window = 1 if type(executor) is FrameExecutor else 2 * executor.workers
+    pending: collections.deque[tuple[_FrameTask | FrameResult, _Future | None]] = collections.deque()
+    items = iter(plan.items)
+    finished = False
+
+    def fill() -> None:
+        while sum(f is not None for _, f in pending) < window:
+            item = next(items, None)
+            if item is None:
+                return
+            pending.append((item, executor.submit(_process_frame, item) if isinstance(item, _FrameTask) else None))
+
+    try:
+        fill()
+        while pending:
+            item, fut = pending.popleft()
+            if fut is None:
+                assert isinstance(item, FrameResult)
+                result = item
+            else:
+                assert isinstance(item, _FrameTask)
+                try:
+                    result = fut.result()
+                    result = dataclasses.replace(
+                        result,
+                        source=item.given_source or result.source,
+                        outputs=item.given_outputs if result.outputs else (),
+                    )
+                except Exception as exc:  # the worker died (BrokenProcessPool, KilledWorker, ...)
+                    f = item.frame
+                    result = FrameResult(
+                        f.index,
+                        f.number,
+                        f.label,
+                        item.given_source or f.describe(),
+                        "failed",
+                        error=_portable(exc),
+                        voxel_size=item.voxel_size,
+                    )
+            fill()
+            yield result
+        finished = True
+    finally:
+        if own:
+            executor.close(cancel=not finished)
+
+
+def reconstruct_sequence(
+    frames: Iterable[Any] | str | os.PathLike[str],
+    voxel_size: float | None = None,
+    *,
+    params: ReconstructionParams | None = None,
+    model: FluidSDFNet | str | os.PathLike[str] | None = None,
+    jobs: int = 1,
+    scheduler: Any = None,
+    dask_local: int | None = None,
+    threads: int | None = None,
+    device: Device = "auto",
+    vdb: str | os.PathLike[str] | None = None,
+    mesh: str | os.PathLike[str] | None = None,
+    attributes: Sequence[str] = (),
+    skip_existing: bool = False,
+    keep_surfaces: bool = True,
+) -> Iterator[FrameResult]:
+    """Reconstruct every frame of a sequence with one voxel size; results in frame order.
+
+    >>> for r in reconstruct_sequence("frames/fluid_{}.bgeo", vdb="out/surface_{}.vdb", jobs=2):
+    ...     print(r.label, r.status, r.seconds)
+
+    Parameters
+    ----------
+    frames : iterable of paths, (N, 3) arrays, Open3D point clouds or :class:`Frame`;
+        or a pattern string with ``{}`` (see :func:`expand_pattern`).
+    voxel_size : float or None, Δx for every frame. None: suggested from the first
+        readable frame, so all frames share one grid spacing.
+    params, model, device : as for :func:`o3d_fluidsurf.reconstruct`.
+    jobs : int, worker processes on this machine (spawned; the model is loaded once per
+        worker, torch uses ``max(1, cores // jobs)`` threads in each).
+    scheduler : str or distributed.Client, run the frames on a Dask cluster instead.
+    dask_local : int or None, run them on a Dask LocalCluster of this many workers.
+    threads : int or None, torch threads per frame (default: see ``jobs``).
+    vdb, mesh : output patterns with ``{}`` (the frame label; for unnamed frames the
+        index); written atomically by the worker via
+        :func:`o3d_fluidsurf.formats.frame.write_frame`.
+    attributes : per-particle attributes to pass to ``write_frame``.
+    skip_existing : frames whose outputs all exist and are complete are not redone
+        (they come back with ``status="skipped"``).
+    keep_surfaces : return each FluidSurface in its result (from worker processes it
+        is pickled back; pass False when only the files are wanted).
+
+    Returns
+    -------
+    results : iterator of FrameResult, one per frame, in frame order. A frame that
+        fails (unreadable file, ...) yields a result with ``status="failed"`` and the
+        ``error``; the others go on. Arguments are checked before this returns; the
+        workers start when iteration starts and stop when it ends (or is abandoned).
+    """
+    from o3d_fluidsurf.structures.particles import check_voxel_size
+
+    frame_list = _as_frames(frames)
+    params = ReconstructionParams() if params is None else params
+    if not isinstance(params, ReconstructionParams):
+        raise InputTypeError(f"params must be a ReconstructionParams, got {type(params).__name__}")
+    if voxel_size is not None:
+        voxel_size = check_voxel_size(voxel_size)
+    model_ref = _ModelRef.of(model)
+    attrs = _check_attributes(attributes)
+    vdb_s = None if vdb is None else os.fspath(vdb)
+    mesh_s = None if mesh is None else os.fspath(mesh)
+    for pat, what in ((vdb_s, "vdb"), (mesh_s, "mesh")):
+        if pat is not None:
+            _split_pattern(pat, f"{what} pattern")
+    # checked now, started lazily (an unused iterator must not leave processes behind)
+    make_executor_args = {"jobs": jobs, "scheduler": scheduler, "dask_local": dask_local, "threads": threads}
+    _check_executor_args(jobs, scheduler, dask_local, threads)
+
+    def generate() -> Iterator[FrameResult]:
+        plan = _plan(
+            frame_list,
+            voxel_size,
+            params=params,
+            model=model_ref,
+            device=device,
+            threads=threads,
+            vdb=vdb_s,
+            mesh=mesh_s,
+            attributes=attrs,
+            skip_existing=skip_existing,
+            keep_surfaces=keep_surfaces,
+        )
+        if plan.todo == 0:
+            yield from plan.items  # type: ignore[misc]
+            return
+        if voxel_size is None:
+            plan = plan.with_voxel_size(sequence_voxel_size(frame_list)[0])
+        yield from _run(plan, make_executor(**make_executor_args), own=True)
+
+    return generate()
+
+
+def _check_attributes(attributes: Sequence[str]) -> tuple[str, ...]:
+    if isinstance(attributes, str):
+        raise InputTypeError("attributes must be a sequence of names, not one string (use [name] or name.split(','))")
+    attrs = tuple(attributes)
+    for a in attrs:
+        if not isinstance(a, str) or not a:
+            raise InputError(f"attribute names must be non-empty strings, got {a!r}")
+    return attrs
