@@ -15,7 +15,8 @@ import json
 import sys
 from pathlib import Path
 
-from ._pkg import load_checkpoint
+from o3d_fluidsurf.model.checkpoints import load_checkpoint
+
 from .evaluate import sphere_table
 from .train import train
 

@@ -43,7 +43,8 @@ import numpy as np
 from scipy.spatial import cKDTree
 from scipy.spatial.transform import Rotation
 
-from ._pkg import KERNEL_RADIUS
+from o3d_fluidsurf.engine.features import KERNEL_RADIUS
+
 from .shapes import IsolatedParticles, Shape
 
 __all__ = [
