@@ -15,8 +15,7 @@ import json
 import sys
 from pathlib import Path
 
-from o3d_fluidsurf.model.checkpoints import load_checkpoint
-
+from ._pkg import load_checkpoint
 from .evaluate import sphere_table
 from .train import train
 

@@ -43,8 +43,7 @@ import numpy as np
 from scipy.spatial import cKDTree
 from scipy.spatial.transform import Rotation
 
-from o3d_fluidsurf.engine.features import KERNEL_RADIUS
-
+from ._pkg import KERNEL_RADIUS
 from .shapes import IsolatedParticles, Shape
 
 __all__ = [

@@ -4,8 +4,9 @@
 
 Adam, batch 256, the loss ``‖Φ − Φᵗ‖² + λ ΦᵀKΦ`` on the 27 outputs of the dense form
 over 10³ blocks. Per epoch it logs the training and validation loss (both terms
-separately) to ``history.json``, saves a resumable state (``state.pt``: weights,
-optimiser, epoch, RNG) and redraws ``loss.png``; the final model goes to
+separately) to ``history.json`` and redraws ``loss.png``; every ``--save-every`` steps
+and after each epoch it saves a resumable state (``state.pt``: weights, optimiser,
+step, RNG), so rerunning the same command after a kill continues where it stopped; the final model goes to
 ``model.pt`` with its widths, the spec's hash and the figures in its metadata.
 """
 
@@ -23,10 +24,7 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from o3d_fluidsurf.formats.atomic import atomic_output
-from o3d_fluidsurf.model.network import FluidSDFNet
-from o3d_fluidsurf.model.checkpoints import save_checkpoint
-
+from ._pkg import FluidSDFNet, atomic_output, save_checkpoint
 from .dataset import generate, load_spec, load_split
 from .loss import SDFLoss
 
@@ -103,8 +101,17 @@ def train(
     train_limit: int | None = None,
     generate_missing: bool = True,
     progress: bool = True,
-) -> Path:
-    """Train (or resume) a model; returns the path of the final ``model.pt``."""
+    save_every: int = 200,
+    stop_after: int | None = None,
+) -> Path | None:
+    """Train (or resume) a model; returns the path of the final ``model.pt``.
+
+    The state (weights, optimiser, step, the shuffling RNG, the epoch's partial loss
+    sums) is saved atomically to ``state.pt`` every ``save_every`` steps and after each
+    epoch; a run killed at any moment resumes from the last save and ends with the same
+    weights as an uninterrupted one (CPU, fixed ``threads``). ``stop_after``: save and
+    return ``None`` once that many steps are done in all (a time-boxed stop).
+    """
     from tqdm.auto import tqdm
 
     spec = load_spec(spec_path)
@@ -128,24 +135,44 @@ def train(
     state_path = out_dir / "state.pt"
     history: list[dict] = []
     start_epoch, step, wall = 0, 0, 0.0
+    start_i, sums = 0, (0.0, 0.0, 0)
     rng = np.random.default_rng(seed)
+    epoch_rng: str | None = None
     if state_path.exists():
         state = torch.load(state_path, map_location=dev, weights_only=True)
         net.load_state_dict(state["model"])
         opt.load_state_dict(state["optim"])
         start_epoch, step, wall = int(state["epoch"]), int(state["step"]), float(state["wall_s"])
-        history = json.loads((out_dir / "history.json").read_text())
+        history = json.loads((out_dir / "history.json").read_text()) if (out_dir / "history.json").exists() else []
         if "rng" in state:  # the shuffling stream continues exactly where it stopped
             rng.bit_generator.state = json.loads(state["rng"])
+        if int(state.get("in_epoch", 0)) > 0:  # stopped inside an epoch: replay its permutation
+            start_i = int(state["in_epoch"])
+            epoch_rng = str(state["epoch_rng"])
+            sums = (float(state["sum_d"]), float(state["sum_r"]), int(state["n"]))
+        if "torch_rng" in state:
+            torch.set_rng_state(state["torch_rng"].cpu())
         print(f"resuming {out_dir} at epoch {start_epoch}, step {step}", file=sys.stderr)
+
+    def save_state(epoch_done: int, in_epoch: int, ep_rng: str | None, sd: float, sr: float, nn: int, wall_s: float) -> None:
+        with atomic_output(state_path) as tmp:
+            torch.save({"model": net.state_dict(), "optim": opt.state_dict(), "epoch": epoch_done, "step": step,
+                        "wall_s": wall_s, "rng": json.dumps(rng.bit_generator.state), "in_epoch": in_epoch,
+                        "epoch_rng": ep_rng or "", "sum_d": sd, "sum_r": sr, "n": nn,
+                        "torch_rng": torch.get_rng_state()}, tmp)
+
     for epoch in range(start_epoch, epochs):
-        if step >= total:
+        if step >= total and epoch_rng is None:  # (a run stopped inside its last epoch still logs it)
             break
         t0 = time.perf_counter()
+        if epoch_rng is not None:  # resumed mid-epoch: the same permutation as before the stop
+            rng.bit_generator.state = json.loads(epoch_rng)
+        ep_rng = json.dumps(rng.bit_generator.state)
         perm = rng.permutation(len(train_x))
-        sum_d = sum_r = 0.0
-        n = 0
-        bar = tqdm(range(steps_per_epoch), desc=f"epoch {epoch + 1}/{epochs}", disable=not progress, leave=False)
+        sum_d, sum_r, n = sums
+        first = start_i
+        epoch_rng, start_i, sums = None, 0, (0.0, 0.0, 0)
+        bar = tqdm(range(first, steps_per_epoch), desc=f"epoch {epoch + 1}/{epochs}", disable=not progress, leave=False)
         for i in bar:
             if step >= total:
                 break
@@ -166,16 +193,22 @@ def train(
             step += 1
             if i % 50 == 0:
                 bar.set_postfix(data=f"{sum_d / n:.4f}", reg=f"{sum_r / n:.4f}")
+            if save_every and step % save_every == 0 and i + 1 < steps_per_epoch and step < total:
+                save_state(epoch, i + 1, ep_rng, sum_d, sum_r, n, wall + time.perf_counter() - t0)
+            if stop_after is not None and step >= stop_after:
+                # a deliberate stop (tests, time-boxed sessions): as if killed right after a save
+                save_state(epoch, i + 1, ep_rng, sum_d, sum_r, n, wall + time.perf_counter() - t0)
+                bar.close()
+                return None
         wall += time.perf_counter() - t0
         vd, vr = _evaluate(net, loss_fn, val_x, val_y, dev)
         rec = {"epoch": epoch + 1, "step": step, "train_data": sum_d / max(n, 1), "train_reg": sum_r / max(n, 1),
                "val_data": vd, "val_reg": vr, "lr": opt.param_groups[0]["lr"], "wall_s": wall}
         history.append(rec)
         print(json.dumps(rec), file=sys.stderr)
-        (out_dir / "history.json").write_text(json.dumps(history, indent=1))
-        with atomic_output(state_path) as tmp:
-            torch.save({"model": net.state_dict(), "optim": opt.state_dict(), "epoch": epoch + 1, "step": step,
-                        "wall_s": wall, "rng": json.dumps(rng.bit_generator.state)}, tmp)
+        with atomic_output(out_dir / "history.json") as tmp:
+            Path(tmp).write_text(json.dumps(history, indent=1))
+        save_state(epoch + 1, 0, None, 0.0, 0.0, 0, wall)
         _plot(history, out_dir / "loss.png")
     final = history[-1] if history else {}
     meta = {
@@ -222,10 +255,13 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--max-steps", type=int, default=None)
     ap.add_argument("--train-limit", type=int, default=None, help="use only the first N training samples")
     ap.add_argument("--no-progress", action="store_true")
+    ap.add_argument("--save-every", type=int, default=200, help="save a resumable state every N steps (and each epoch)")
+    ap.add_argument("--no-generate", action="store_true", help="fail if shards are missing instead of generating them")
     a = ap.parse_args(argv)
     path = train(a.spec, data_root=a.data, out=a.out, epochs=a.epochs, batch=a.batch, lr=a.lr, schedule=a.schedule,
                  warmup=a.warmup, lam=a.lam, channels=a.channels, hidden=a.hidden, seed=a.seed, device=a.device,
-                 threads=a.threads, max_steps=a.max_steps, train_limit=a.train_limit, progress=not a.no_progress)
+                 threads=a.threads, max_steps=a.max_steps, train_limit=a.train_limit, progress=not a.no_progress,
+                 save_every=a.save_every, generate_missing=not a.no_generate)
     print(path)
     return 0
 
