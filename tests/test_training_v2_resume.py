@@ -49,6 +49,13 @@ def test_stop_inside_an_epoch_and_resume_equals_uninterrupted(data, tmp_path):
     assert meta["steps"] == 32 and meta["spec_sha256"] == load_spec(TINY_V2).digest
 
 
+def test_resume_refuses_a_different_recipe(data, tmp_path):
+    assert train(str(TINY_V2), data_root=str(data), out=str(tmp_path / "r"), epochs=2, stop_after=3, **KW) is None
+    other = dict(KW, channels=(4, 8, 8, 8))
+    with pytest.raises(ValueError, match="different run"):
+        train(str(TINY_V2), data_root=str(data), out=str(tmp_path / "r"), epochs=2, **other)
+
+
 def test_sigkill_then_resume_equals_uninterrupted(data, tmp_path):
     args = ["--spec", str(TINY_V2), "--data", str(data), "--epochs", "3", "--batch", "32", "--lr", "3e-3",
             "--schedule", "cosine", "--warmup", "3", "--channels", "16,32,32,64", "--hidden", "64,32", "--threads", "1",

@@ -138,8 +138,16 @@ def train(
     start_i, sums = 0, (0.0, 0.0, 0)
     rng = np.random.default_rng(seed)
     epoch_rng: str | None = None
+    # what a resumed run must share with the run that saved the state (more epochs or
+    # another learning rate are allowed: that is continuing a run deliberately)
+    recipe = json.dumps({"spec_sha256": spec.digest, "channels": list(channels), "hidden": list(hidden), "batch": batch,
+                         "seed": seed, "train_samples": int(len(train_x))}, sort_keys=True)
     if state_path.exists():
         state = torch.load(state_path, map_location=dev, weights_only=True)
+        saved = state.get("recipe")
+        if saved is not None and saved != recipe:
+            raise ValueError(f"{state_path} was saved by a different run ({saved}); this run is {recipe}. "
+                             f"Use another --out directory, or delete {state_path} to start afresh.")
         net.load_state_dict(state["model"])
         opt.load_state_dict(state["optim"])
         start_epoch, step, wall = int(state["epoch"]), int(state["step"]), float(state["wall_s"])
@@ -159,7 +167,7 @@ def train(
             torch.save({"model": net.state_dict(), "optim": opt.state_dict(), "epoch": epoch_done, "step": step,
                         "wall_s": wall_s, "rng": json.dumps(rng.bit_generator.state), "in_epoch": in_epoch,
                         "epoch_rng": ep_rng or "", "sum_d": sd, "sum_r": sr, "n": nn,
-                        "torch_rng": torch.get_rng_state()}, tmp)
+                        "torch_rng": torch.get_rng_state(), "recipe": recipe}, tmp)
 
     for epoch in range(start_epoch, epochs):
         if step >= total and epoch_rng is None:  # (a run stopped inside its last epoch still logs it)
