@@ -12,7 +12,7 @@ $(STAMP): pyproject.toml scripts/setup_env.sh
 env: $(STAMP)
 
 demo: $(STAMP)
-	$(PY) pipelines/demo.py --out out
+	$(PY) -m pipelines.examples.demo --out out
 
 test: $(STAMP)
 	$(PY) -m pytest -q
@@ -32,19 +32,19 @@ test-slow: $(STAMP)
 	$(PY) -m pytest -q -m slow
 
 bench: $(STAMP)
-	$(PY) pipelines/bench_stages.py
+	$(PY) -m pipelines.benchmarks.bench_stages
 
 # ours against splashsurf at 100 K … 3 M particles, then docs/performance.md (about 30 min)
 bench-compare: $(STAMP)
-	$(PY) pipelines/benchmark.py --particles 100000 300000 1000000 3000000 --repeat 2 --threads 2 --json docs/performance/benchmark.json
-	$(PY) pipelines/benchmark.py --write-doc docs/performance/benchmark.json
+	$(PY) -m pipelines.benchmarks.benchmark --particles 100000 300000 1000000 3000000 --repeat 2 --threads 2 --json docs/performance/benchmark.json
+	$(PY) -m pipelines.benchmarks.benchmark --write-doc docs/performance/benchmark.json
 
 # the evaluation against the baselines → docs/results.md (full: paper resolution)
 report: $(STAMP)
-	$(PY) pipelines/report.py --size full
+	$(PY) -m pipelines.evaluation.report --size full
 
 report-quick: $(STAMP)
-	$(PY) pipelines/report.py --size quick
+	$(PY) -m pipelines.evaluation.report --size quick
 
 clean:
 	rm -rf out .pytest_cache

@@ -1,11 +1,10 @@
-"""pipelines/benchmark.py: the network FLOP count, the scene, the splashsurf set-up, a small run, the doc."""
+"""pipelines/benchmarks/benchmark.py: the network FLOP count, the scene, the splashsurf set-up, a small run, the doc."""
 
 from __future__ import annotations
 
 import copy
 import importlib.util
 import json
-import sys
 from pathlib import Path
 
 import numpy as np
@@ -13,13 +12,12 @@ import pytest
 import torch
 from torch.utils.flop_counter import FlopCounterMode
 
-ROOT = Path(__file__).resolve().parents[1]
-sys.path.insert(0, str(ROOT / "pipelines"))
-import benchmark as B  # noqa: E402
-from scenes import SPACING, dam_break_scene  # noqa: E402
+from o3d_fluidsurf import FluidSDFNet, ReconstructionParams
+from o3d_fluidsurf.errors import InputError, InputTypeError
+from pipelines.benchmarks import benchmark as B
+from pipelines.benchmarks.scenes import SPACING, dam_break_scene
 
-from o3d_fluidsurf import FluidSDFNet, ReconstructionParams  # noqa: E402
-from o3d_fluidsurf.errors import InputError, InputTypeError  # noqa: E402
+ROOT = Path(__file__).resolve().parents[1]
 
 HAVE_SPLASHSURF = importlib.util.find_spec("pysplashsurf") is not None
 
@@ -265,7 +263,9 @@ def test_small_run_ours_fields(small_run):
     # emulated bfloat16 is not measured (minutes per product)
     bf16 = r["matmul_flop_rate"]["bfloat16"]
     assert bf16 > 0 if cpu_has_native_bf16() else bf16 is None
-    assert r["machine"]["cores"] >= 1 and r["command"].startswith("python pipelines/benchmark.py --particles 5000")
+    assert r["machine"]["cores"] >= 1 and r["command"].startswith(
+        "python -m pipelines.benchmarks.benchmark --particles 5000"
+    )
     (scene,) = r["scenes"]
     pts, dx = dam_break_scene(5000)
     assert scene["particles"] == len(pts) and scene["voxel_size"] == dx and scene["h"] == dx / 2
@@ -340,7 +340,7 @@ def _fake_results(path: Path, sizes, seconds_per_particle, splash_per_particle, 
         entry["summary"] = B.summarise(entry, {"float32": 1e11, "bfloat16": 4e11})
         scenes.append(entry)
     data = {
-        "command": f"python pipelines/benchmark.py --particles {' '.join(map(str, sizes))}",
+        "command": f"python -m pipelines.benchmarks.benchmark --particles {' '.join(map(str, sizes))}",
         "machine": {"cpu": "Test CPU", "cores": 2, "threads": 2},
         "matmul_flop_rate": {"float32": 1e11, "bfloat16": 4e11},
         "matmul_n": 2048,
@@ -359,7 +359,7 @@ def test_write_doc_figures_plot_and_kept_sections(tmp_path):
     doc.parent.mkdir()
     doc.write_text("# Performance\n\n## bfloat16 accuracy (hand-written)\n\nkeep me\n")
     plot = tmp_path / "docs" / "images" / "scaling.png"
-    B.write_doc([a, b], doc, plot, command="python pipelines/benchmark.py --write-doc a.json b.json")
+    B.write_doc([a, b], doc, plot, command="python -m pipelines.benchmarks.benchmark --write-doc a.json b.json")
     text = doc.read_text()
     assert "keep me" in text and text.count(B.DOC_BEGIN) == 1
     assert "Test CPU, 2 cores" in text and "--write-doc a.json b.json" in text and "--particles 100000 300000" in text
@@ -456,7 +456,7 @@ def test_network_rates_cover_every_variant():
 
 
 def test_bench_regions_prints_the_relative_costs(capsys):
-    import bench_regions
+    from pipelines.investigations import bench_regions
 
     assert bench_regions.main(["--repeat", "1", "--precision", "float32"]) == 0
     out = capsys.readouterr().out.splitlines()
@@ -466,7 +466,7 @@ def test_bench_regions_prints_the_relative_costs(capsys):
 
 
 def test_ab_versions_summary():
-    import ab_versions
+    from pipelines.tools import ab_versions
 
     s = ab_versions.summarise([2.0, 4.0, 3.0], [1.0, 4.0, 3.3])
     assert s["before_median_s"] == 3.0 and s["after_median_s"] == 3.3
@@ -478,28 +478,8 @@ def test_ab_versions_summary():
         ab_versions.summarise([0.0], [1.0])
 
 
-def test_profile_network_times_each_piece_and_restores_the_package():
-    import profile_network
-
-    import o3d_fluidsurf.model.head as head_mod
-    from o3d_fluidsurf.engine import pruning
-
-    before = (head_mod.CompiledHead.__call__, pruning.feature_inside, torch.nn.functional.conv3d)
-    r = profile_network.profile(3000, threads=1, warmup=0)
-    assert (head_mod.CompiledHead.__call__, pruning.feature_inside, torch.nn.functional.conv3d) == before
-    sec = r["thread_seconds"]
-    call = sec["network call (all below but gathers, rule, labels)"]
-    assert {"conv1", "conv2", "conv3", "box gathers", "label and value store"} <= set(sec)
-    assert r["calls"]["box gathers"] >= r["calls"]["network call (all below but gathers, rule, labels)"] > 0
-    # the layers run inside the network calls, on the same threads
-    layers = sum(v for k, v in sec.items() if k.startswith(("conv", "pool", "head")))
-    assert 0 < layers <= call * 1.05 + 1e-3
-    text = profile_network.format_profile(r)
-    assert "ns/node" in text and "conv3" in text and f"{r['nodes_computed']:,} nodes computed" in text
-
-
 def test_bench_int8_times_each_conv_in_both_arithmetics():
-    import bench_int8
+    from pipelines.investigations import bench_int8
 
     model = FluidSDFNet()
     shapes = bench_int8.layer_shapes(model, 8)
@@ -516,19 +496,13 @@ def test_bench_int8_times_each_conv_in_both_arithmetics():
         assert r["onednn"] is None or r["onednn"] > 0
 
 
-@pytest.mark.skipif(importlib.util.find_spec("pyopenvdb") is None, reason="OpenVDB bindings not installed")
-def test_bench_vdb_times_both_copy_settings_and_restores_the_writer(tmp_path):
-    import bench_vdb
+@pytest.mark.skipif(importlib.util.find_spec("pymeshlab") is None, reason="pymeshlab not installed")
+def test_bench_mesh_times_both_methods_through_the_public_api():
+    from pipelines.benchmarks import bench_mesh
 
-    import o3d_fluidsurf.formats.vdb as vdb_mod
-    from o3d_fluidsurf import reconstruct
-
-    before = (vdb_mod._copy_blocks, vdb_mod._COPY_GROUP)
-    points, dx = dam_break_scene(3000)
-    res = bench_vdb.measure(reconstruct(points, voxel_size=dx), 1, tmp_path / "b.vdb")
-    assert (vdb_mod._copy_blocks, vdb_mod._COPY_GROUP) == before
-    assert set(res) == {1, 4}
-    for phases in res.values():
-        assert set(phases) == {"copies", "rest of build", "file"}
-        assert all(len(v) == 1 and v[0] > 0 for v in phases.values())
-    assert (tmp_path / "b.vdb").stat().st_size > 0
+    surface = bench_mesh.analytic_surface(3000)
+    fast, vf, ff = bench_mesh.run(surface, "fast")
+    ref, vr, fr = bench_mesh.run(surface, "reference")
+    assert set(fast) == set(ref) == {"marching cubes + weld", "clean-up + Open3D", "total"}
+    assert len(ff) > 0 and bench_mesh.same_mesh(vr, fr, vf, ff, atol=1e-9 * surface.voxel_size)
+    assert not bench_mesh.same_mesh(vr, fr[::-1, ::-1], vf, ff, atol=1e-9 * surface.voxel_size)  # orientation counts

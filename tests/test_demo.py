@@ -2,15 +2,14 @@
 
 from __future__ import annotations
 
-import sys
 from pathlib import Path
 
+from pipelines.examples import demo
+
 ROOT = Path(__file__).resolve().parents[1]
-sys.path.insert(0, str(ROOT / "pipelines"))
 
 
 def test_demo_writes_vdb_mesh_and_picture(tmp_path, capsys, shipped_model_path):
-    import demo
 
     assert demo.main(["--input", str(ROOT / "tests" / "data" / "fluid_250_particles.vtu"), "--out", str(tmp_path)]) == 0
     printed = capsys.readouterr().out.splitlines()

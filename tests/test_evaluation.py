@@ -1,4 +1,4 @@
-"""The evaluation suite (pipelines/evaluation, pipelines/report.py): metrics against
+"""The evaluation suite (pipelines/evaluation, pipelines/evaluation/report.py): metrics against
 slow obviously-correct references, one experiment end to end at the tiny size, and the
 whole quick report (slow)."""
 
@@ -7,15 +7,9 @@ from __future__ import annotations
 import csv
 import json
 import math
-import sys
-from pathlib import Path
 
 import numpy as np
 import pytest
-
-ROOT = Path(__file__).resolve().parents[1]
-if str(ROOT) not in sys.path:  # `training` and `pipelines` are top-level packages of the checkout
-    sys.path.insert(0, str(ROOT))
 
 from o3d_fluidsurf.errors import InputError
 from o3d_fluidsurf.surface import FluidSurface
@@ -261,7 +255,7 @@ def test_merging_tiny_components_are_an_int_sequence(tmp_path):
 @pytest.mark.slow
 def test_quick_report_runs_every_experiment_for_every_method(tmp_path):
     from o3d_fluidsurf.baselines import METHODS
-    from pipelines import report
+    from pipelines.evaluation import report
 
     md = tmp_path / "results.md"
     assert report.main(["--size", "quick", "--out", str(tmp_path), "--md", str(md)]) == 0

@@ -466,15 +466,9 @@ def test_write_frame_fails_early_and_leaves_nothing(ball, ball_particles, tmp_pa
 
 # --------------------------------------------------------------------------- example pipelines
 def _example(name: str):
-    import importlib.util
+    import importlib
 
-    spec = importlib.util.spec_from_file_location(
-        name, Path(__file__).resolve().parents[1] / "pipelines" / f"{name}.py"
-    )
-    module = importlib.util.module_from_spec(spec)
-    assert spec.loader is not None
-    spec.loader.exec_module(module)
-    return module
+    return importlib.import_module(f"pipelines.examples.{name}")
 
 
 def test_example_crop_decimate_glb(tmp_path, capsys, shipped_model_path):

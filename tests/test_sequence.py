@@ -34,7 +34,7 @@ DX = 0.1  # coarse: a frame of the 2,431-particle dam break takes about half a s
 @pytest.fixture(scope="module")
 def seq_dir() -> Path:
     if not SEQ_DIRS:
-        pytest.skip("no sequence fixture (python pipelines/make_sequence.py makes it)")
+        pytest.skip("no sequence fixture (python -m pipelines.tools.make_sequence makes it)")
     return SEQ_DIRS[0]
 
 

@@ -1,6 +1,6 @@
 """Shared scenes, metrics, method runner and output helpers of the evaluation suite.
 
-Conventions used by every experiment (paper §4, SPEC §10):
+Conventions used by every experiment (paper §4, docs/method.md §10):
 
 * ``h`` is the output spacing of φ, the same for every method; our CNN works on feature
   cells ``Δx = 2h`` (resolution doubling), the baselines directly at ``h``.
@@ -249,7 +249,7 @@ def set_single_thread() -> None:
 
     Only the runtime calls: numba refuses a changed ``NUMBA_NUM_THREADS`` once its
     pool has started, and BLAS reads ``OMP_NUM_THREADS`` only at import, so entry
-    scripts (``pipelines/report.py``) set those variables before importing anything.
+    scripts (``pipelines/evaluation/report.py``) set those variables before importing anything.
     """
     import numba
     import torch
@@ -363,7 +363,7 @@ def enright_error(surface: FluidSurface, markers: np.ndarray, offset: float = 0.
 
 
 def calibrate_offset(surface: FluidSurface, markers: np.ndarray) -> float:
-    """The iso offset ``c`` minimising ``Σ |φ(x_i) − c| / ‖∇φ(x_i)‖`` (SPEC §10 calibration).
+    """The iso offset ``c`` minimising ``Σ |φ(x_i) − c| / ‖∇φ(x_i)‖`` (docs/method.md §10 calibration).
 
     The sum is ``Σ w_i |φ_i − c|`` with ``w_i = 1/‖∇φ_i‖`` (the gradient does not depend
     on ``c``), minimised by the weighted median of the ``φ_i``. Markers with a vanishing

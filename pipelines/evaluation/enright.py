@@ -1,4 +1,4 @@
-"""Enright test (SPEC §10, paper Figs. 4 and 6): particles through a reversing 3-D vortex.
+"""Enright test (docs/method.md §10, paper Figs. 4 and 6): particles through a reversing 3-D vortex.
 
 Volume particles (2 per cell Δx = 2h) and surface markers of a sphere (r = 0.15 at
 (0.35, 0.35, 0.35)) and of a bumpy sphere are advected through Enright's velocity

@@ -1,6 +1,6 @@
 """Open3D pipeline: compare the reconstructed SDF with the mesh through a RaycastingScene.
 
-    python pipelines/example_raycast_sdf.py [--input FRAME] [--points 20000] [--seed 0]
+    python -m pipelines.examples.example_raycast_sdf [--input FRAME] [--points 20000] [--seed 0]
 
 1. reconstruct a particle frame (``o3d_fluidsurf.reconstruct``) and mesh it;
 2. put the mesh into ``open3d.t.geometry.RaycastingScene`` and compute, at random query
@@ -26,7 +26,7 @@ import open3d as o3d
 import o3d_fluidsurf as fs
 from o3d_fluidsurf.formats.particle_files import read_particles
 
-ROOT = Path(__file__).resolve().parents[1]
+ROOT = Path(__file__).resolve().parents[2]
 DEFAULT = ROOT / "tests" / "data" / "dam_break_frame_9_6859_particles.bgeo"
 
 

@@ -1,6 +1,6 @@
 """A short real particle sequence for the tests: a small SPlisHSPlasH dam break, 26 frames.
 
-    python pipelines/make_sequence.py [--out tests/data] [--frames 26] [--fps 25]
+    python -m pipelines.tools.make_sequence [--out tests/data] [--frames 26] [--fps 25]
 
 Runs SPlisHSPlasH (``pip install pysplishsplash``; DFSPH, particle radius 0.025 m,
 a 0.7 × 0.9 × 0.6 m water column at one end of a 2 × 1.5 × 0.7 m tank) without GUI
@@ -36,7 +36,7 @@ from pathlib import Path
 
 import numpy as np
 
-ROOT = Path(__file__).resolve().parents[1]
+ROOT = Path(__file__).resolve().parents[2]
 GL_DISPATCH_CANDIDATES = (
     "/usr/lib/x86_64-linux-gnu/libGLdispatch.so.0",
     "/usr/lib/aarch64-linux-gnu/libGLdispatch.so.0",
@@ -154,7 +154,6 @@ def check_frame(bgeo: Path, vtk: Path) -> int:
     """Compare SPlisHSPlasH's BGEO of one frame with its VTK export; returns the particle count."""
     import meshio
 
-    from o3d_fluidsurf.formats.bgeo import _read_bgeo
     from o3d_fluidsurf.formats.particle_files import read_particles
 
     raw = gzip.decompress(bgeo.read_bytes())
@@ -164,7 +163,6 @@ def check_frame(bgeo: Path, vtk: Path) -> int:
     table = np.frombuffer(raw, dtype=">f4", count=n * words, offset=offset).reshape(n, words)
     mesh = meshio.vtk.read(os.fspath(vtk))
     checks = {
-        "positions (package reader)": (_read_bgeo(bgeo), np.asarray(mesh.points, np.float64)),
         "positions (read_particles)": (read_particles(bgeo), np.asarray(mesh.points, np.float64)),
         "P.w = 1": (table[:, 3], np.ones(n, np.float32)),
         "id": (table[:, 4:5].view(">u4").reshape(-1), np.asarray(mesh.point_data["id"]).reshape(-1)),
@@ -205,7 +203,7 @@ def main(argv: list[str] | None = None) -> int:
             total += len(data)
         (folder / "README.md").write_text(
             f"# SPlisHSPlasH dam break, {a.frames} frames, {n_particles} particles\n\n"
-            f"Made by `python pipelines/make_sequence.py` (pysplishsplash, DFSPH, particle radius "
+            f"Made by `python -m pipelines.tools.make_sequence` (pysplishsplash, DFSPH, particle radius "
             f"{PARTICLE_RADIUS} m, {a.fps:g} frames per second, frame 1 at t = 0): SPlisHSPlasH's own Partio "
             "export, unchanged (gzipped classic BGEO V5; point attributes id, velocity, density), checked against "
             "its VTK export of the same frames. Units: metres, m/s, kg/m³; y is up. Licence: as the repository.\n"

@@ -1,6 +1,6 @@
 """Time mesh extraction (``FluidSurface.to_mesh``) per sub-stage, reference against fast.
 
-    python pipelines/bench_mesh.py [--scene dam|analytic] [--particles 1000000] [--repeat 1]
+    python -m pipelines.benchmarks.bench_mesh [--scene dam|analytic] [--particles 1000000] [--repeat 1]
 
 ``dam`` (default) reconstructs the synthetic dam-break scene of ``bench_stages.py`` once
 (the shipped model; minutes at 1 M particles) and caches the narrow band as an ``.npz``
@@ -8,10 +8,13 @@ under the temporary directory, so later runs time the mesh stage alone on the ve
 surface (``--refresh`` reconstructs it again). ``analytic`` needs no network: the exact SDF of the same scene's shapes (a 2:1:1
 block, a sphere above it and small droplets), sampled at the same ``h`` and clamped.
 
-Sub-stages: marching cubes + welding (``marching_cubes_band``), clean-up (pymeshlab for
-the reference; the exact checks of ``mesh._clean_fast`` for the fast path), conversion to
-Open3D (vertices, triangles, vertex normals). Both methods run on the same surface in the
-same process, and the script checks that they give the same mesh.
+Sub-stages, through the public API only: marching cubes + welding
+(``marching_cubes_band(surface, method=...)``) and the whole ``extract_mesh(surface,
+method=...)`` (marching cubes, clean-up — pymeshlab for the reference, its exact
+pre-checks for the fast path — conversion to Open3D and vertex normals); their
+difference is reported as clean-up + Open3D. Both methods run on the same surface in the
+same process, and the script checks that they give the same mesh (up to vertex
+relabelling, triangle order and 1e-9·h in positions).
 """
 
 from __future__ import annotations
@@ -27,9 +30,8 @@ from pathlib import Path
 
 import numpy as np
 
-sys.path.insert(0, str(Path(__file__).resolve().parent))
-from o3d_fluidsurf.formats import meshing as mesh_mod
 from o3d_fluidsurf.formats.atomic import write_atomic
+from o3d_fluidsurf.formats.meshing import extract_mesh, marching_cubes_band
 from o3d_fluidsurf.structures.blocks import BlockGrid
 from o3d_fluidsurf.surface import FluidSurface
 
@@ -45,9 +47,8 @@ def dam_surface(n_particles: int, refresh: bool = False) -> FluidSurface:
         z = np.load(path)
         grid = BlockGrid(z["keys"], z["data"], float(z["fill"]))
         return FluidSurface(grid, float(z["voxel_size"]), z["origin_index"], float(z["band"]))
-    from scenes import dam_break_scene
-
     import o3d_fluidsurf as fs
+    from pipelines.benchmarks.scenes import dam_break_scene
 
     points, dx = dam_break_scene(n_particles)
     t0 = time.perf_counter()
@@ -107,34 +108,40 @@ def _timed(fn: Callable[[], object]) -> tuple[object, tuple[float, float]]:
     return out, (time.perf_counter() - t0, time.process_time() - c0)
 
 
+def same_mesh(va: np.ndarray, fa: np.ndarray, vb: np.ndarray, fb: np.ndarray, atol: float) -> bool:
+    """Are two meshes the same up to vertex relabelling, triangle order and ``atol`` in positions?
+
+    Vertices are matched by sorting their positions (well defined when no two vertices of
+    a mesh lie within ``atol``, true for marching cubes); a triangle is compared as the
+    cyclic sequence of its vertices, so orientation counts.
+    """
+    if va.shape != vb.shape or fa.shape != fb.shape:
+        return False
+    oa, ob = np.lexsort(va.T[::-1]), np.lexsort(vb.T[::-1])
+    if not np.allclose(va[oa], vb[ob], rtol=0.0, atol=atol):
+        return False
+    rank_a = np.empty(len(va), np.int64)
+    rank_a[oa] = np.arange(len(va))
+    rank_b = np.empty(len(vb), np.int64)
+    rank_b[ob] = np.arange(len(vb))
+
+    def canonical(f: np.ndarray) -> np.ndarray:
+        r = np.argmin(f, axis=1)  # rotate each triangle to start at its smallest index
+        c = np.take_along_axis(f, (r[:, None] + np.arange(3)[None]) % 3, axis=1)
+        return c[np.lexsort(c.T[::-1])]
+
+    return bool(np.array_equal(canonical(rank_a[fa]), canonical(rank_b[fb])))
+
+
 def run(surface: FluidSurface, method: str) -> tuple[dict[str, tuple[float, float]], np.ndarray, np.ndarray]:
-    """Sub-stage (wall, CPU) timings of one ``extract_mesh`` equivalent, and its mesh."""
-    import open3d as o3d
-
+    """Sub-stage (wall, CPU) timings of ``extract_mesh(surface, method=method)``, and its mesh."""
     t: dict[str, tuple[float, float]] = {}
-    if method == "reference":
-        (v, f), t["marching cubes + weld"] = _timed(lambda: mesh_mod._marching_cubes_band_reference(surface, 0.0))
-        (v2, f2), t["clean-up"] = _timed(lambda: mesh_mod._clean(v, f))
-    else:
-        passes: dict[str, float] = {}
-        (v, f, flags), t["marching cubes + weld"] = _timed(
-            lambda: mesh_mod._marching_cubes_band_fast(surface, 0.0, timings=passes)
-        )
-        for k, x in passes.items():
-            t[f"  {k}"] = (x, math.nan)
-        (v2, f2), t["clean-up"] = _timed(lambda: mesh_mod._clean_fast(v, f, flags))
-
-    def to_o3d() -> o3d.geometry.TriangleMesh:
-        m = o3d.geometry.TriangleMesh()
-        m.vertices = o3d.utility.Vector3dVector(np.ascontiguousarray(v2, dtype=np.float64))
-        m.triangles = o3d.utility.Vector3iVector(np.ascontiguousarray(f2, dtype=np.int32))
-        m.compute_vertex_normals()
-        return m
-
-    _m, t["to Open3D + normals"] = _timed(to_o3d)
-    top = [x for k, x in t.items() if not k.startswith(" ")]
-    t["total"] = (sum(x[0] for x in top), sum(x[1] for x in top))
-    return t, v2, f2
+    _vf, t["marching cubes + weld"] = _timed(lambda: marching_cubes_band(surface, 0.0, method=method))
+    mesh, whole = _timed(lambda: extract_mesh(surface, 0.0, method=method))
+    mc = t["marching cubes + weld"]
+    t["clean-up + Open3D"] = (max(whole[0] - mc[0], 0.0), max(whole[1] - mc[1], 0.0))  # a difference: noisy
+    t["total"] = whole
+    return t, np.asarray(mesh.vertices), np.asarray(mesh.triangles)
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -155,7 +162,7 @@ def main(argv: list[str] | None = None) -> int:
     )
     # Compile the kernels outside the timings (numba caches them on disk after the first run).
     tiny = FluidSurface.from_dense(np.linspace(-1, 1, 27).reshape(3, 3, 3), origin=(0, 0, 0), voxel_size=1.0, band=1.0)
-    mesh_mod.extract_mesh(tiny)
+    extract_mesh(tiny)
     rows: dict[str, dict[str, tuple[float, float]]] = {}
     fast_t: dict[str, tuple[float, float]] = {}
     for _ in range(a.repeat):
@@ -166,7 +173,7 @@ def main(argv: list[str] | None = None) -> int:
     print(f"fast mesh: {len(vf):,} vertices, {len(ff):,} triangles")
     if not a.no_reference:
         rows["reference"], vr, fr = run(surface, "reference")
-        same = mesh_mod._same_mesh(vr, fr, vf, ff, atol=1e-9 * surface.voxel_size)
+        same = same_mesh(vr, fr, vf, ff, atol=1e-9 * surface.voxel_size)
         print(f"reference mesh: {len(vr):,} vertices, {len(fr):,} triangles; same as fast: {same}")
     import numba
 
@@ -182,7 +189,8 @@ def main(argv: list[str] | None = None) -> int:
             cells.append(" " * 22 if math.isnan(w) else f"{w:>12.3f}" + (" " * 9 if math.isnan(c) else f" ({c:6.3f})"))
         line = f"{k:<24}" + "".join(f"{x:>22}" for x in cells)
         if len(rows) == 2 and k in rows["reference"]:
-            line += f"{rows['reference'][k][0] / max(rows['fast'][k][0], 1e-9):>10.1f}×"
+            fast_wall = rows["fast"][k][0]
+            line += f"{rows['reference'][k][0] / fast_wall:>10.1f}×" if fast_wall >= 1e-3 else f"{'–':>11}"
         print(line)
     return 0
 

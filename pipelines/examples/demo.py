@@ -1,6 +1,6 @@
 """``make demo``: a real SPlisHSPlasH dam-break frame → OpenVDB level set, mesh and picture.
 
-python pipelines/demo.py [--input tests/data/dam_break_frame_23_24389_particles.bgeo] [--out out]
+python -m pipelines.examples.demo [--input tests/data/dam_break_frame_23_24389_particles.bgeo] [--out out]
 """
 
 from __future__ import annotations
@@ -15,7 +15,7 @@ from o3d_fluidsurf.formats.mesh_files import write_mesh
 from o3d_fluidsurf.formats.particle_files import read_particles
 from o3d_fluidsurf.formats.render import render_mesh_png
 
-ROOT = Path(__file__).resolve().parents[1]
+ROOT = Path(__file__).resolve().parents[2]
 DEFAULT = ROOT / "tests" / "data" / "dam_break_frame_23_24389_particles.bgeo"
 
 

@@ -1,11 +1,12 @@
 """Wall time of two versions of o3d_fluidsurf on the same scene, alternating fresh processes.
 
-    python pipelines/ab_versions.py --before eb83e1f [--particles 1000000] [--pairs 6] [--threads 2]
+    python -m pipelines.tools.ab_versions --before eb83e1f [--particles 1000000] [--pairs 6] [--threads 2]
 
 On this project's noisy machines one run of each version says little: this runs the
 package at git revision ``--before`` (checked out into a temporary worktree) and the
 working tree alternately (before, after, before, after, …), each in a fresh process
-that reconstructs a small warm-up scene and then the synthetic dam break of
+(``PYTHONPATH`` set to that tree's root; the scenes are made once, here, and handed over
+as ``.npy`` files) that reconstructs a small warm-up scene and then the synthetic dam break of
 ``--particles`` once (reconstruct + mesh, the benchmark's total), and prints every run,
 the medians, and the median of the pairwise ratios after / before.
 """
@@ -23,18 +24,16 @@ from collections.abc import Sequence
 from pathlib import Path
 from typing import Any
 
-ROOT = Path(__file__).resolve().parents[1]
+import numpy as np
+
+ROOT = Path(__file__).resolve().parents[2]
 
 _WORKER = r"""
 import sys, json, time
-sys.path.insert(0, sys.argv[1])
-sys.path.insert(0, sys.argv[2] + "/pipelines")
+import numpy as np
 import o3d_fluidsurf as fs
-from scenes import dam_break_scene
-n, threads = int(sys.argv[3]), int(sys.argv[4])
-pts, dx = dam_break_scene(n)
-warm, _ = dam_break_scene(20000)
-fs.reconstruct(warm, dx, threads=threads).to_mesh()
+pts, dx, warm, warm_dx, threads = np.load(sys.argv[1]), float(sys.argv[2]), np.load(sys.argv[3]), float(sys.argv[4]), int(sys.argv[5])
+fs.reconstruct(warm, warm_dx, threads=threads).to_mesh()
 t0 = time.perf_counter()
 s = fs.reconstruct(pts, dx, threads=threads)
 t1 = time.perf_counter()
@@ -45,10 +44,23 @@ print(json.dumps({"total_s": t2 - t0, "reconstruct_s": t1 - t0, "mesh_s": t2 - t
 """
 
 
-def _run(package_root: Path, particles: int, threads: int) -> dict[str, Any]:
+def write_scenes(folder: Path, particles: int) -> list[str]:
+    """The dam break of ``particles`` and the 20,000-particle warm-up as ``.npy``: the worker's arguments."""
+    from pipelines.benchmarks.scenes import dam_break_scene
+
+    args: list[str] = []
+    for name, n in (("scene", particles), ("warmup", 20_000)):
+        pts, dx = dam_break_scene(n)
+        path = folder / f"{name}.npy"
+        np.save(path, np.ascontiguousarray(pts, dtype=np.float64))
+        args += [str(path), repr(float(dx))]
+    return args
+
+
+def _run(package_root: Path, scene_args: list[str], threads: int) -> dict[str, Any]:
     env = dict(os.environ, PYTHONPATH=str(package_root))
     out = subprocess.run(
-        [sys.executable, "-c", _WORKER, str(package_root), str(ROOT), str(particles), str(threads)],
+        [sys.executable, "-c", _WORKER, *scene_args, str(threads)],
         check=True,
         env=env,
         cwd=str(package_root),
@@ -95,9 +107,10 @@ def main(argv: list[str] | None = None) -> int:
         wt = Path(tmp) / "before"
         subprocess.run(["git", "-C", str(ROOT), "worktree", "add", "--detach", "-q", str(wt), a.before], check=True)
         try:
+            scene_args = write_scenes(Path(tmp), a.particles)
             for i in range(a.pairs):
                 for name, root in (("before", wt), ("after", ROOT)):
-                    r = _run(root, a.particles, a.threads)
+                    r = _run(root, scene_args, a.threads)
                     runs[name].append(r)
                     stages = ", ".join(f"{k} {v:.2f}" for k, v in r["stages_s"].items())
                     print(

@@ -1,6 +1,6 @@
 """Open3D pipeline: crop a particle frame, reconstruct, decimate, colour by speed, write GLB.
 
-    python pipelines/example_crop_decimate_glb.py [--input FRAME] [--out out] [--keep 0.5] [--reduction 4]
+    python -m pipelines.examples.example_crop_decimate_glb [--input FRAME] [--out out] [--keep 0.5] [--reduction 4]
 
 1. read a frame with its per-particle velocity (``read_particle_data``) and view it as an
    ``open3d.geometry.PointCloud``;
@@ -28,7 +28,7 @@ from o3d_fluidsurf.formats.attributes import default_radius, interpolate
 from o3d_fluidsurf.formats.mesh_files import write_mesh
 from o3d_fluidsurf.formats.particle_files import read_particle_data
 
-ROOT = Path(__file__).resolve().parents[1]
+ROOT = Path(__file__).resolve().parents[2]
 DEFAULT = ROOT / "tests" / "data" / "dam_break_frame_9_6859_particles.bgeo"
 
 # A perceptually ordered ramp (dark blue → teal → yellow), enough for a speed map.

@@ -1,6 +1,6 @@
 """Particle densities ρ_p by every neighbour-search back end, on the same particles.
 
-python pipelines/bench_neighbors.py [--particles 200000] [--ppc 2]
+python -m pipelines.benchmarks.bench_neighbors [--particles 200000] [--ppc 2]
 """
 
 from __future__ import annotations

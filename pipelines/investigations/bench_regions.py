@@ -1,6 +1,6 @@
 """Cost per node of the network's inference form against the size of the region it runs on.
 
-    python pipelines/bench_regions.py [--repeat 9] [--precision auto]
+    python -m pipelines.investigations.bench_regions [--repeat 9] [--precision auto]
 
 The dense form shares its 7-cell margin over a region: the bigger the region, the less
 of its work is margin. This times :func:`o3d_fluidsurf.model.inference.run_dense` (the path

@@ -1,10 +1,12 @@
 """φ of two versions of o3d_fluidsurf on the same scenes, node by node (float32).
 
-    python pipelines/compare_versions.py [--before 0cf2a37] [--after WORKTREE] [--precision float32]
+    python -m pipelines.tools.compare_versions [--before 0cf2a37] [--precision float32] [--json OUT]
 
 The performance work must not change results: this reconstructs the test scenes with
 the package at git revision ``--before`` (checked out into a temporary worktree) and
-with the working tree, each in its own subprocess, and prints for every scene the
+with the working tree, each in its own subprocess (``PYTHONPATH`` set to that tree's root;
+the particles are read and the synthetic scene is made once, here, and handed to both as
+``.npy`` files), and prints for every scene the
 largest and mean difference of φ over all stored nodes, in units of Δx. 0cf2a37 is
 the last commit before the performance issue's changes.
 """
@@ -21,7 +23,7 @@ from pathlib import Path
 
 import numpy as np
 
-ROOT = Path(__file__).resolve().parents[1]
+ROOT = Path(__file__).resolve().parents[2]
 
 # Real frames shipped with the tests, and a synthetic dam break (the benchmark's scene).
 SCENES = {
@@ -34,21 +36,12 @@ SCENES = {
 
 _WORKER = r"""
 import sys, json, numpy as np
-sys.path.insert(0, sys.argv[1])
-sys.path.insert(0, sys.argv[2] + "/pipelines")
 import o3d_fluidsurf as fs
-try:
-    from o3d_fluidsurf.formats.particle_files import read_particles
-except ImportError:  # a version before the subpackages
-    from o3d_fluidsurf.io import read_particles
-from scenes import dam_break_scene
-scenes = json.loads(sys.argv[3]); out = sys.argv[4]; precision = sys.argv[5]
+scenes = json.loads(sys.argv[1]); out = sys.argv[2]; precision = sys.argv[3]
 params = fs.ReconstructionParams(precision=precision) if precision != "default" else fs.ReconstructionParams()
-for name, src in scenes.items():
-    if src.startswith("synthetic:"):
-        pts, dx = dam_break_scene(int(src.split(":")[1]))
-    else:
-        pts = read_particles(sys.argv[2] + "/" + src); dx = fs.suggest_voxel_size(pts)
+for name, (path, dx) in scenes.items():
+    pts = np.load(path)
+    dx = fs.suggest_voxel_size(pts) if dx is None else dx
     s = fs.reconstruct(pts, dx, params=params, threads=2)
     g = s.grid
     k, i, j, l = np.nonzero(np.ones(g.data.shape, bool))
@@ -58,11 +51,30 @@ for name, src in scenes.items():
 """
 
 
-def _snapshot(package_root: Path, out: Path, precision: str) -> None:
+def write_scenes(folder: Path) -> dict[str, tuple[str, float | None]]:
+    """Each scene's particles as ``.npy`` under ``folder``: name → (path, Δx or None for suggested)."""
+    from o3d_fluidsurf.formats.particle_files import read_particles
+    from pipelines.benchmarks.scenes import dam_break_scene
+
+    folder.mkdir(parents=True, exist_ok=True)
+    out: dict[str, tuple[str, float | None]] = {}
+    for name, src in SCENES.items():
+        dx: float | None = None
+        if src.startswith("synthetic:"):
+            pts, dx = dam_break_scene(int(src.split(":")[1]))
+        else:
+            pts = read_particles(ROOT / src)
+        path = folder / f"{name}.npy"
+        np.save(path, np.ascontiguousarray(pts, dtype=np.float64))
+        out[name] = (str(path), None if dx is None else float(dx))
+    return out
+
+
+def _snapshot(package_root: Path, scenes: dict[str, tuple[str, float | None]], out: Path, precision: str) -> None:
     out.mkdir(parents=True, exist_ok=True)
     env = dict(os.environ, PYTHONPATH=str(package_root))
     subprocess.run(
-        [sys.executable, "-c", _WORKER, str(package_root), str(ROOT), json.dumps(SCENES), str(out), precision],
+        [sys.executable, "-c", _WORKER, json.dumps(scenes), str(out), precision],
         check=True,
         env=env,
         cwd=str(package_root),
@@ -103,8 +115,9 @@ def main(argv: list[str] | None = None) -> int:
         subprocess.run(["git", "-C", str(ROOT), "worktree", "add", "--detach", "-q", str(wt), a.before], check=True)
         try:
             prec_before = "default" if a.precision == "default" else "float32" if a.precision == "auto" else a.precision
-            _snapshot(wt, Path(tmp) / "a", prec_before)
-            _snapshot(ROOT, Path(tmp) / "b", a.precision)
+            scenes = write_scenes(Path(tmp) / "scenes")
+            _snapshot(wt, scenes, Path(tmp) / "a", prec_before)
+            _snapshot(ROOT, scenes, Path(tmp) / "b", a.precision)
             res = compare(Path(tmp) / "a", Path(tmp) / "b")
         finally:
             subprocess.run(["git", "-C", str(ROOT), "worktree", "remove", "--force", str(wt)], check=False)

@@ -1,10 +1,10 @@
 """What int8 arithmetic would buy the network on this CPU: each layer in float32 against int8.
 
-    python pipelines/bench_int8.py [--repeat 7] [--threads 1] [--nodes 16]
+    python -m pipelines.investigations.bench_int8 [--repeat 7] [--threads 1] [--nodes 16]
 
 The last lever on a CPU without bfloat16 units is 8-bit integer inference. Before any
 accuracy study this measures its ceiling: each of the network's products, shaped as
-``reconstruct`` runs them on regions of ``nodes³`` nodes, ~16 K nodes per call (the dense form of SPEC §4,
+``reconstruct`` runs them on regions of ``nodes³`` nodes, ~16 K nodes per call (the dense form of docs/method.md §4,
 channels-last float32 through oneDNN as :func:`o3d_fluidsurf.model.inference.prepare_model`
 sets it up), against the same layer as a quantized int8 → int8 operator (ReLU fused)
 in each of torch's quantized engines, on the shipped model's shapes. Medians of
@@ -96,7 +96,7 @@ def _measure_layer(
             q.scale, q.zero_point = float(out.relu().max()) / 255.0, 0
             qx = torch.quantize_per_tensor(x, float(x.max()) / 255.0, 0, torch.quint8)
             with torch.inference_mode():
-                row[engine] = _median_time(lambda: q(qx), repeat)
+                row[engine] = _median_time(lambda q=q, qx=qx: q(qx), repeat)
         except (RuntimeError, NotImplementedError) as exc:  # an engine this build lacks
             row[engine] = None
             row[engine + "_error"] = str(exc).splitlines()[0]

@@ -1,6 +1,6 @@
 """Time each stage of a reconstruction on a synthetic scene and print a table.
 
-    python pipelines/bench_stages.py [--particles 1000000] [--threads 2] [--repeat 1]
+    python -m pipelines.benchmarks.bench_stages [--particles 1000000] [--threads 2] [--repeat 1]
 
 Stages: neighbours (particle densities), features (8 staggers), pruning, inference,
 assemble, mesh, VDB. Also the per-node network against the dense form on the same
@@ -17,11 +17,9 @@ from pathlib import Path
 
 import torch
 
-sys.path.insert(0, str(Path(__file__).resolve().parent))
-from scenes import dam_break_scene  # noqa: E402
-
-import o3d_fluidsurf as fs  # noqa: E402
-from o3d_fluidsurf.model.checkpoints import default_model_path  # noqa: E402
+import o3d_fluidsurf as fs
+from o3d_fluidsurf.model.checkpoints import default_model_path
+from pipelines.benchmarks.scenes import dam_break_scene
 
 
 def network_forms(model: fs.FluidSDFNet, tiles: int = 8, tile: int = 8) -> tuple[float, float, int]:

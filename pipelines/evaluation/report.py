@@ -1,8 +1,8 @@
 """Run every evaluation experiment and write the results report (issue #4).
 
-    python pipelines/report.py --size full      # paper resolution → docs/results.md, docs/results/
-    python pipelines/report.py --size quick     # a few minutes → out/report_quick/results.md
-    python pipelines/report.py --size quick --methods ours,pahi --only enright,rigid --force
+    python -m pipelines.evaluation.report --size full      # paper resolution → docs/results.md, docs/results/
+    python -m pipelines.evaluation.report --size quick     # a few minutes → out/report_quick/results.md
+    python -m pipelines.evaluation.report --size quick --methods ours,pahi --only enright,rigid --force
 
 Each experiment (``pipelines/evaluation/``) writes its raw numbers (CSV/JSON), plots and
 pictures under ``<out>/<experiment>/`` and reuses the per-method results already there
@@ -12,25 +12,22 @@ run resumes where it stopped. The report is regenerated from those files every t
 
 from __future__ import annotations
 
-import os
-
-# Before numpy/torch/numba are imported: their thread pools read these once.
-for _var in ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS", "NUMBA_NUM_THREADS"):
-    os.environ.setdefault(_var, "1")
-
 import argparse
 import importlib
 import inspect
 import math
+import os
 import sys
 import time
 from collections.abc import Callable, Sequence
 from pathlib import Path
 from typing import Any
 
-ROOT = Path(__file__).resolve().parents[1]
-if str(ROOT) not in sys.path:
-    sys.path.insert(0, str(ROOT))
+# Before numpy/torch/numba are imported: their thread pools read these once.
+os.environ.setdefault("OMP_NUM_THREADS", "1")
+os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
+os.environ.setdefault("MKL_NUM_THREADS", "1")
+os.environ.setdefault("NUMBA_NUM_THREADS", "1")
 
 import numpy as np
 
@@ -38,6 +35,8 @@ from pipelines.evaluation import EXPERIMENTS
 from pipelines.evaluation import common as C
 
 __all__ = ["main", "run_all", "write_report"]
+
+ROOT = C.ROOT
 
 DEFAULT_OUT = {
     "full": ROOT / "docs" / "results",
@@ -163,7 +162,9 @@ def write_report(
     machine = C.machine_info()
     params = _probe_parameters(methods)
     C.write_json(out / "report.json", {"machine": machine, "size": size, "parameters": params, "timings": timings})
-    cmd_all = f"python pipelines/report.py --size {size}" + (f" --methods {','.join(methods)}" if methods else "")
+    cmd_all = f"python -m pipelines.evaluation.report --size {size}" + (
+        f" --methods {','.join(methods)}" if methods else ""
+    )
     L: list[str] = []
     L.append("# Evaluation results\n")
     L.append(
@@ -190,7 +191,7 @@ def write_report(
     L.append("## Methods and parameters\n")
     L.append(
         "All methods produce φ (negative inside) on the same nodes `N·h`; `h` is the output spacing. "
-        "**ours** runs the CNN on feature cells `Δx = 2h` with resolution doubling (SPEC §5), the others "
+        "**ours** runs the CNN on feature cells `Δx = 2h` with resolution doubling (docs/method.md §5), the others "
         "work directly at `h` (paper §4: ours at Δx = 1/100 with doubling against the others at 1/200). "
         "Synthetic scenes are Poisson-disk volume samples (`training.sampling.sample_particles`, tiled, "
         "jittered, outermost particles 0.25Δx inside the analytic surface — the training data's "
@@ -270,7 +271,7 @@ def _section_enright(s: dict[str, Any], out: Path, md_dir: Path, size: str, meth
     L.append(
         "Volume particles (2 per cell Δx = 2h) and surface markers of a sphere (r = 0.15 at (0.35, 0.35, 0.35)) "
         "and of a bumpy sphere (same centre and mean radius, bumps of ±10 % of l = 3, 4 harmonics) are advected "
-        f"with SSP-RK3 (Δt = {E.FRAME_DT:g} s) through Enright's field with T = {E.PERIOD:g} s (SPEC §10); at "
+        f"with SSP-RK3 (Δt = {E.FRAME_DT:g} s) through Enright's field with T = {E.PERIOD:g} s (docs/method.md §10); at "
         "each evaluated frame every method reconstructs from the volume particles only. **Metric:** "
         "`E = (1/N) Σ |φ(x_i) − c| / ‖∇φ(x_i)‖` over the N markers, in units of h, where `c` is the "
         "method's iso offset that minimises E at t = 0 (the weighted median of φ at the markers, weights "

@@ -1,0 +1,1 @@
+"""Benchmarks of the stages against references: ours against splashsurf, per stage, mesh, neighbours."""

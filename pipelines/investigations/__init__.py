@@ -1,0 +1,1 @@
+"""One-off measurements kept because docs/performance.md cites them (see README.md here)."""
