@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass, fields
+from typing import Any
 
 from o3d_fluidsurf._types import NeighborMethod, Precision, PruneMode
 from o3d_fluidsurf.errors import InputError, InputTypeError
@@ -62,6 +63,13 @@ class ReconstructionParams:
     memory_budget_bytes : int, bytes
         Reconstructions whose estimated peak grid memory exceeds this are refused up
         front with the estimate in the message.
+    particle_aabb : ((x, y, z), (x, y, z)) or None, world units
+        The particle domain ``(lower corner, upper corner)``: particles outside it
+        (and non-finite ones) are dropped before anything else, their number in
+        ``stats["particles_dropped"]`` (splashsurf's ``--particle-aabb-min/max``; the
+        CLI's ``--particle-aabb-min/-max``). A particle on the box's boundary is kept.
+        The box must have a positive extent on every axis. None: keep every particle
+        (a non-finite one is then an error).
     """
 
     band: float = 4.0
@@ -75,8 +83,18 @@ class ReconstructionParams:
     neighbor_method: NeighborMethod = "cells"
     precision: Precision = "auto"
     memory_budget_bytes: int = DEFAULT_MEMORY_BUDGET_BYTES
+    particle_aabb: tuple[tuple[float, float, float], tuple[float, float, float]] | None = None
 
     def __post_init__(self) -> None:
+        if self.particle_aabb is not None:
+            if isinstance(self.particle_aabb, (str, bytes)) or len(self.particle_aabb) != 2:
+                raise InputError(
+                    "ReconstructionParams.particle_aabb must be (lower (x, y, z), upper (x, y, z)) or None, "
+                    f"got {self.particle_aabb!r}"
+                )
+            lo, hi = self.particle_aabb
+            box = check_aabb(lo, hi, name="ReconstructionParams.particle_aabb")
+            object.__setattr__(self, "particle_aabb", box)
         for name in ("band", "prune_inside_fraction"):
             value = getattr(self, name)
             if isinstance(value, bool) or not isinstance(value, (int, float)):
@@ -119,4 +137,42 @@ class ReconstructionParams:
             raise InputTypeError(f"ReconstructionParams.doubling must be a bool, got {self.doubling!r}")
 
     def as_dict(self) -> dict[str, object]:
-        return {f.name: getattr(self, f.name) for f in fields(self)}
+        """The fields as a dict (``particle_aabb`` as nested lists, JSON-ready)."""
+        out = {f.name: getattr(self, f.name) for f in fields(self)}
+        if self.particle_aabb is not None:
+            out["particle_aabb"] = [list(self.particle_aabb[0]), list(self.particle_aabb[1])]
+        return out
+
+
+def check_aabb(
+    lower: object, upper: object, *, name: str = "aabb"
+) -> tuple[tuple[float, float, float], tuple[float, float, float]]:
+    """An axis-aligned box ``(lower, upper)`` as two float triples, or raise InputError.
+
+    Both corners must be three finite real numbers with ``lower < upper`` on every axis
+    (an inverted or degenerate box is refused). ``name`` prefixes the message.
+    """
+    corners = []
+    corner: Any
+    for what, corner in (("lower", lower), ("upper", upper)):
+        try:
+            values = tuple(corner)
+        except TypeError:
+            raise InputTypeError(f"{name}: the {what} corner must be three numbers, got {corner!r}") from None
+        if len(values) != 3 or any(isinstance(v, (bool, str, bytes)) for v in values):
+            raise InputError(f"{name}: the {what} corner must be three numbers x y z, got {corner!r}")
+        try:
+            floats = tuple(float(v) for v in values)
+        except (TypeError, ValueError):
+            raise InputError(f"{name}: the {what} corner must be three numbers x y z, got {corner!r}") from None
+        if not all(math.isfinite(v) for v in floats):
+            raise InputError(f"{name}: the {what} corner must be finite, got {floats}")
+        corners.append(floats)
+    lo, hi = corners
+    bad = [axis for axis, a, b in zip("xyz", lo, hi) if not a < b]
+    if bad:
+        raise InputError(
+            f"{name}: the box {lo} – {hi} is inverted or empty along {', '.join(bad)}; "
+            "the lower corner must be below the upper one on every axis"
+        )
+    return (lo[0], lo[1], lo[2]), (hi[0], hi[1], hi[2])

@@ -127,6 +127,112 @@ ERROR_CASES = {
     "bad device": (lambda d: ["reconstruct", str(VTK_125), "--device", "tpu"], "invalid choice"),
     "no command": (lambda d: [], "required"),
     "unknown option": (lambda d: ["reconstruct", str(VTK_125), "--smooth"], "unrecognized arguments"),
+    # particle domain and mesh options (issue 18)
+    "inverted particle box": (
+        lambda d: [
+            "reconstruct",
+            str(VTK_125),
+            "--particle-aabb-min",
+            "1",
+            "0",
+            "0",
+            "--particle-aabb-max",
+            "0",
+            "1",
+            "1",
+        ],
+        "inverted or empty along x",
+    ),
+    "degenerate particle box": (
+        lambda d: [
+            "reconstruct",
+            str(VTK_125),
+            "--particle-aabb-min",
+            "0",
+            "0",
+            "0",
+            "--particle-aabb-max",
+            "1",
+            "0",
+            "1",
+        ],
+        "inverted or empty along y",
+    ),
+    "nan particle box": (
+        lambda d: [
+            "reconstruct",
+            str(VTK_125),
+            "--particle-aabb-min",
+            "nan",
+            "0",
+            "0",
+            "--particle-aabb-max",
+            "1",
+            "1",
+            "1",
+        ],
+        "--particle-aabb-min: must be a finite number, got 'nan'",
+    ),
+    "half a particle box": (
+        lambda d: ["reconstruct", str(VTK_125), "--particle-aabb-min", "0", "0", "0"],
+        "--particle-aabb-max is missing",
+    ),
+    "two numbers for a corner": (
+        lambda d: ["reconstruct", str(VTK_125), "--particle-aabb-min", "0", "0", "--particle-aabb-max", "1", "1", "1"],
+        "expected 3 arguments",
+    ),
+    "inverted mesh box": (
+        lambda d: [
+            "reconstruct",
+            str(VTK_125),
+            "--mesh",
+            "m.ply",
+            "--mesh-aabb-min",
+            "0",
+            "0",
+            "5",
+            "--mesh-aabb-max",
+            "1",
+            "1",
+            "1",
+        ],
+        "inverted or empty along z",
+    ),
+    "negative smoothing": (
+        lambda d: ["reconstruct", str(VTK_125), "--mesh", "m.ply", "--smooth-iters", "-1"],
+        "--smooth-iters: must be an integer >= 0, got '-1'",
+    ),
+    "zero decimation": (
+        lambda d: ["reconstruct", str(VTK_125), "--mesh", "m.ply", "--decimate", "0"],
+        "--decimate: must be a positive integer",
+    ),
+    "nan iso": (lambda d: ["reconstruct", str(VTK_125), "--mesh", "m.ply", "--iso", "nan"], "--iso: must be a finite"),
+    "mesh option without mesh": (lambda d: ["reconstruct", str(VTK_125), "--normals"], "--normals apply to the mesh"),
+    "normals in stl": (
+        lambda d: ["reconstruct", str(VTK_125), "--mesh", "m.stl", "--normals"],
+        "keeps no vertex normals",
+    ),
+    "sequence inverted box": (
+        lambda d: [
+            "sequence",
+            "f_{}.vtk",
+            "-o",
+            "o_{}.vdb",
+            "--particle-aabb-min",
+            "0",
+            "0",
+            "0",
+            "--particle-aabb-max",
+            "0",
+            "0",
+            "0",
+        ],
+        "inverted or empty along x, y, z",
+    ),
+    "sequence negative smoothing": (
+        lambda d: ["sequence", "f_{}.vtk", "-o", "o_{}.vdb", "--mesh", "m_{}.ply", "--smooth-iters=-2"],
+        "must be an integer >= 0",
+    ),
 }
 
 
@@ -188,6 +294,9 @@ def test_plumbing_with_a_stand_in_pipeline(in_tmp, fake_reconstruct, capsys):
     ((args, kwargs),) = fake_reconstruct.calls
     positions, voxel_size = args
     assert positions.shape == (125, 3) and voxel_size == 0.5
+    from o3d_fluidsurf.params import ReconstructionParams
+
+    assert kwargs.pop("params") == ReconstructionParams()  # no particle domain given
     assert kwargs == {"model": model, "device": "cpu", "threads": 2, "progress": False}
     # Default VDB name: the input's stem, in the current directory.
     assert sorted(os.listdir(in_tmp)) == ["free_particles_125_particles.vdb", "m.pt", "surface.obj"]
@@ -262,3 +371,132 @@ def test_missing_model_file_is_exit_2(in_tmp, capsys):
     assert main(["reconstruct", str(VTK_125), "--model", "missing.pt", "--no-progress"]) == 2
     assert "missing.pt" in _one_error_line(capsys.readouterr().err)
     assert os.listdir(in_tmp) == []
+
+
+# ------------------------------------------------------------- issue 18: real runs
+def _vtk_with(path: Path, points) -> Path:
+    import meshio
+    import numpy as np
+
+    meshio.write(str(path), meshio.Mesh(np.asarray(points, float), [("vertex", np.arange(len(points))[:, None])]))
+    return path
+
+
+@pytest.fixture(scope="module")
+def ball_1m():
+    from conftest import ball_particles
+
+    return ball_particles(1000, 0.5, seed=3)  # a 1 m ball, ≈ 2 particles per cell at Δx = 0.1
+
+
+def test_particle_aabb_drops_a_stray_particle_bit_identically(in_tmp, random_checkpoint, ball_1m, capsys):
+    import numpy as np
+
+    from o3d_fluidsurf.surface import FluidSurface
+
+    clean = _vtk_with(in_tmp / "clean.vtk", ball_1m)
+    stray = _vtk_with(in_tmp / "stray.vtk", np.vstack([ball_1m, [[1e6, 1e6, 1e6]]]))
+    common = ["--voxel-size", "0.1", "--model", str(random_checkpoint), "--threads", "1", "--no-progress"]
+    # without the box, the far particle makes the grid too large, and the error names the fix
+    assert main(["reconstruct", str(stray), "-o", "bad.vdb", *common]) == 2
+    assert "--particle-aabb-min" in _one_error_line(capsys.readouterr().err)
+    assert not (in_tmp / "bad.vdb").exists()
+    box = ["--particle-aabb-min", "-1", "-1", "-1", "--particle-aabb-max", "1", "1", "1"]
+    assert main(["reconstruct", str(stray), "-o", "cut.vdb", *box, *common]) == 0
+    out = capsys.readouterr().out
+    assert f"{len(ball_1m):,} particles (1 outside --particle-aabb dropped)" in out
+    assert main(["reconstruct", str(clean), "-o", "ref.vdb", *common]) == 0
+    a, b = FluidSurface.from_vdb(in_tmp / "cut.vdb"), FluidSurface.from_vdb(in_tmp / "ref.vdb")
+    np.testing.assert_array_equal(a.grid.keys, b.grid.keys)
+    assert a.grid.data.tobytes() == b.grid.data.tobytes()
+    # a box with no particle in it: one error line, nothing written
+    empty = ["--particle-aabb-min", "5", "5", "5", "--particle-aabb-max", "6", "6", "6"]
+    assert main(["reconstruct", str(stray), "-o", "none.vdb", *empty, *common]) == 2
+    assert "leaves no particle" in _one_error_line(capsys.readouterr().err)
+    assert not (in_tmp / "none.vdb").exists()
+
+
+def test_mesh_options_end_to_end(in_tmp, random_checkpoint, ball_1m, capsys):
+    import numpy as np
+
+    src = _vtk_with(in_tmp / "ball.vtk", ball_1m)
+    common = [str(src), "--voxel-size", "0.1", "--model", str(random_checkpoint), "--threads", "1", "--no-progress"]
+    argv = ["reconstruct", *common, "-o", "a.vdb", "--mesh", "a.ply", "--normals", "--smooth-iters", "5"]
+    argv += ["--decimate", "500", "--check-mesh"]
+    code = main(argv)
+    out = capsys.readouterr().out
+    assert code in (0, 3), out
+    assert "mesh check: " in out and ("OK" in out) == (code == 0)
+    assert "smoothed: volume" in out and "decimated from" in out
+    mesh = o3d.io.read_triangle_mesh(str(in_tmp / "a.ply"))
+    assert 0 < len(mesh.triangles) <= 500 and mesh.has_vertex_normals()
+    n = np.asarray(mesh.vertex_normals)
+    np.testing.assert_allclose(np.linalg.norm(n, axis=1), 1.0, atol=1e-6)
+    # a mesh box cut: open at the cut, so --check-mesh fails with exit status 3 (files written)
+    cut = ["--mesh-aabb-min", "-1", "-1", "0", "--mesh-aabb-max", "1", "1", "1", "--check-mesh"]
+    assert main(["reconstruct", *common, "-o", "b.vdb", "--mesh", "b.vtu", *cut]) == 3
+    out = capsys.readouterr().out
+    assert "mesh check: FAILED (NOT closed" in out
+    assert (in_tmp / "b.vdb").is_file() and (in_tmp / "b.vtu").is_file()
+    v = np.asarray(__import__("meshio").read(str(in_tmp / "b.vtu")).points)
+    assert v[:, 2].min() >= 0.0
+    # a mesh box that removes everything: exit 2, no file
+    away = ["--mesh-aabb-min", "5", "5", "5", "--mesh-aabb-max", "6", "6", "6"]
+    assert main(["reconstruct", *common, "-o", "c.vdb", "--mesh", "c.ply", *away]) == 2
+    assert "removes every triangle" in _one_error_line(capsys.readouterr().err)
+    assert not (in_tmp / "c.vdb").exists() and not (in_tmp / "c.ply").exists()
+    # an iso level outside the band: exit 2, no file
+    assert main(["reconstruct", *common, "-o", "d.vdb", "--mesh", "d.ply", "--iso", "10"]) == 2
+    assert "outside the narrow band" in _one_error_line(capsys.readouterr().err)
+    assert not (in_tmp / "d.vdb").exists() and not (in_tmp / "d.ply").exists()
+
+
+def test_help_documents_the_new_options_and_exit_status(capsys):
+    assert main(["reconstruct", "--help"]) == 0
+    text = " ".join(capsys.readouterr().out.split())
+    for flag in ("--particle-aabb-min", "--mesh-aabb-max", "--normals", "--smooth-iters", "--decimate", "--iso"):
+        assert flag in text
+    assert "--check-mesh" in text and "3 --check-mesh found a mesh" in text
+    assert main(["sequence", "--help"]) == 0
+    text = " ".join(capsys.readouterr().out.split())
+    assert "--particle-aabb-max" in text and "3 --check-mesh found" in text
+
+
+# --------------------------------------------------------------- issue 18: fast start
+def _run_timed(args: list[str]) -> tuple[float, subprocess.CompletedProcess]:
+    import time
+
+    t0 = time.perf_counter()
+    proc = subprocess.run(args, capture_output=True, text=True, timeout=60)
+    return time.perf_counter() - t0, proc
+
+
+def test_help_and_bad_argument_start_fast():
+    """``--help`` and a usage error: median of 5 runs ≤ 0.6 s here (0.3 s goal; ~0.11 s measured)."""
+    import statistics
+
+    exe = [sys.executable, "-c", "import sys; from o3d_fluidsurf.cli import main; sys.exit(main())"]
+    for extra, status in ((["--help"], 0), (["reconstruct", "x.ply", "--voxel-size", "-1"], 2)):
+        times = []
+        for _ in range(5):
+            dt, proc = _run_timed([*exe, *extra])
+            assert proc.returncode == status, proc.stderr
+            times.append(dt)
+        assert statistics.median(times) < 0.6, times
+
+
+def test_import_does_not_load_torch_or_open3d():
+    code = (
+        "import sys, o3d_fluidsurf as fs, o3d_fluidsurf.cli as c; c.build_parser(); "
+        "heavy = [m for m in ('torch', 'open3d', 'pyopenvdb', 'numpy', 'numba', 'pymeshlab') if m in sys.modules]; "
+        "print(heavy); assert not heavy; "
+        "fs.ReconstructionParams; assert 'torch' not in sys.modules; "
+        "fs.FluidSurface; assert fs.FluidSurface.__name__ == 'FluidSurface'; "
+        "assert fs.FluidSurfError is fs.errors.FluidSurfError"
+    )
+    proc = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120)
+    assert proc.returncode == 0, proc.stdout + proc.stderr
+    proc = subprocess.run(
+        [sys.executable, "-c", "import o3d_fluidsurf as fs; fs.no_such_name"], capture_output=True, text=True
+    )
+    assert "has no attribute 'no_such_name'" in proc.stderr

@@ -24,7 +24,13 @@ from o3d_fluidsurf.model.inference import prepare_model, resolve_device, resolve
 from o3d_fluidsurf.model.network import SHRINK, FluidSDFNet, dense_macs, head_rows
 from o3d_fluidsurf.params import ReconstructionParams
 from o3d_fluidsurf.structures.blocks import BLOCK, KEY_LIMIT, BlockGrid, column_max, column_min, pack_keys, unpack_keys
-from o3d_fluidsurf.structures.particles import as_positions, check_voxel_size, grid_origin, suggest_voxel_size
+from o3d_fluidsurf.structures.particles import (
+    as_positions,
+    check_voxel_size,
+    crop_to_aabb,
+    grid_origin,
+    suggest_voxel_size,
+)
 from o3d_fluidsurf.surface import FluidSurface
 
 __all__ = ["reconstruct", "estimate_memory"]
@@ -99,10 +105,13 @@ def reconstruct(
         holding timings (s) per stage and node counts.
     """
     t_start = time.perf_counter()
-    positions = as_positions(points)
     params = ReconstructionParams() if params is None else params
     if not isinstance(params, ReconstructionParams):
         raise InputTypeError(f"params must be a ReconstructionParams, got {type(params).__name__}")
+    dropped = 0  # particles outside params.particle_aabb, dropped before anything else
+    if params.particle_aabb is not None:
+        points, dropped = crop_to_aabb(points, *params.particle_aabb)
+    positions = as_positions(points)
     dx = suggest_voxel_size(positions) if voxel_size is None else check_voxel_size(voxel_size)
     torch_device = resolve_device(device)
     precision = resolve_precision(params.precision, torch_device)
@@ -114,7 +123,9 @@ def reconstruct(
         net = prepare_model(load_model(model), precision, torch_device)
         rec = _Reconstruction(positions, dx, params, net, torch_device, precision, progress, t_start)
         if workers <= 1:
-            return rec.run()
+            surface = rec.run()
+            surface.stats["particles_dropped"] = dropped
+            return surface
         # numba's thread count is per thread: the workers inherit the caller's limit here
         limit = thread_count()
         with (
@@ -124,7 +135,9 @@ def reconstruct(
             ) as pool,
         ):
             rec.pool = pool
-            return rec.run()
+            surface = rec.run()
+            surface.stats["particles_dropped"] = dropped
+            return surface
 
 
 def _touch_mask(u: np.ndarray, keys: np.ndarray) -> np.ndarray:
@@ -313,7 +326,8 @@ class _Reconstruction:
         if int(extent.max()) >= (KEY_LIMIT - 4) * BLOCK:
             raise MemoryBudgetError(
                 f"the particles span {int(extent.max()):,} fine cells along one axis at voxel_size={self.dx:g}, "
-                f"more than the grid's limit of {(KEY_LIMIT - 4) * BLOCK:,}: raise voxel_size"
+                f"more than the grid's limit of {(KEY_LIMIT - 4) * BLOCK:,}: drop stray particles with a particle domain "
+                "(--particle-aabb-min/--particle-aabb-max, or ReconstructionParams(particle_aabb=...)) or raise voxel_size"
             )
 
     def _labels(self, occ: BlockGrid, tiles: np.ndarray, tile2: int) -> np.ndarray:

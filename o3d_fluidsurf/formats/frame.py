@@ -19,6 +19,7 @@ import numpy as np
 from o3d_fluidsurf.errors import InputError, InputTypeError
 from o3d_fluidsurf.formats.atomic import atomic_output
 from o3d_fluidsurf.formats.mesh_files import ATTRIBUTE_MESH_EXTENSIONS, write_mesh
+from o3d_fluidsurf.formats.mesh_options import MeshOptions
 from o3d_fluidsurf.structures.level_set import LevelSet
 from o3d_fluidsurf.structures.particles import ParticleData
 
@@ -48,6 +49,7 @@ def write_frame(
     particles: ParticleData | None = None,
     attributes: Sequence[str] = (),
     radius: float | None = None,
+    mesh_options: MeshOptions | None = None,
 ) -> list[Path]:
     """Write the VDB and/or mesh of one reconstruction; all files appear or none.
 
@@ -65,6 +67,9 @@ def write_frame(
         grids (float scalars → FloatGrid, float 3-vectors → Vec3SGrid).
     radius : float or None, the interpolation kernel's support in world units;
         default :func:`o3d_fluidsurf.formats.attributes.default_radius` (``3 Δx``).
+    mesh_options : MeshOptions or None, passed to ``surface.to_mesh(options=...)``
+        (level, decimation, smoothing, box cut, ∇φ normals, check); what they did is
+        in ``surface.stats["mesh"]`` afterwards.
 
     Returns
     -------
@@ -87,7 +92,14 @@ def write_frame(
     names = check_attributes(particles, attributes, vdb_path=vdb_path, mesh_path=mesh_path)
     vertex_values: dict[str, np.ndarray] = {}
     extra_grids: dict[str, np.ndarray] = {}
-    mesh = surface.to_mesh() if mesh_path is not None else None
+    if mesh_options is not None and not isinstance(mesh_options, MeshOptions):
+        raise InputTypeError(f"mesh_options must be a MeshOptions, got {type(mesh_options).__name__}")
+    if mesh_path is None:
+        mesh = None
+    elif mesh_options is None:
+        mesh = surface.to_mesh()
+    else:
+        mesh = surface.to_mesh(options=mesh_options)
     if names:
         from o3d_fluidsurf.formats.attributes import default_radius, interpolate_attributes
 

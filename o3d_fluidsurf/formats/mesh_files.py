@@ -11,17 +11,18 @@ import numpy as np
 
 from o3d_fluidsurf.errors import InputError, InputTypeError, MeshError
 from o3d_fluidsurf.formats.atomic import write_atomic
+from o3d_fluidsurf.formats.extensions import ATTRIBUTE_MESH_EXTENSIONS, MESH_EXTENSIONS
 
-#: Extensions :func:`write_mesh` writes: Open3D's triangle-mesh writers, and meshio's
-#: legacy-VTK and VTU writers.
-MESH_EXTENSIONS = (".ply", ".obj", ".stl", ".off", ".gltf", ".glb", ".vtk", ".vtu")
+__all__ = ["ATTRIBUTE_MESH_EXTENSIONS", "MESH_EXTENSIONS", "write_mesh"]
+
+# MESH_EXTENSIONS: the extensions write_mesh writes (Open3D's triangle-mesh writers, and
+# meshio's legacy-VTK and VTU writers), kept in .extensions so the CLI starts fast.
 
 
-#: The mesh formats that keep per-vertex attributes (:func:`write_mesh`'s ``attributes``).
-#: Open3D 0.20's writers drop every vertex attribute but normals and colours, also from
-#: a tensor mesh (it is converted to a legacy mesh first), so PLY with attributes is
-#: written by our own PLY writer, and VTK/VTU by meshio.
-ATTRIBUTE_MESH_EXTENSIONS = (".ply", ".vtk", ".vtu")
+# ATTRIBUTE_MESH_EXTENSIONS: the mesh formats that keep per-vertex attributes
+# (write_mesh's ``attributes``). Open3D 0.20's writers drop every vertex attribute but
+# normals and colours, also from a tensor mesh (it is converted to a legacy mesh
+# first), so PLY with attributes is written by our own PLY writer, and VTK/VTU by meshio.
 
 
 def write_mesh(

@@ -1,4 +1,4 @@
-"""Particle files in: PLY, XYZ, NPY/NPZ, VTK/VTU, BGEO, by extension."""
+"""Particle files in: PLY, XYZ, NPY/NPZ, VTK/VTU, JSON, BGEO, by extension."""
 
 from __future__ import annotations
 
@@ -20,29 +20,30 @@ import numpy as np
 
 from o3d_fluidsurf.errors import FluidSurfError, InputError, InputTypeError, ParticleFileError, first_line
 from o3d_fluidsurf.formats.bgeo import _read_bgeo, _read_bgeo_data
+from o3d_fluidsurf.formats.extensions import PARTICLE_EXTENSIONS  # what read_particles understands
 from o3d_fluidsurf.structures.particles import ParticleData, _normalise_attribute, as_positions
-
-#: Extensions :func:`read_particles` understands (lower case, with the dot).
-PARTICLE_EXTENSIONS = (".ply", ".xyz", ".npy", ".npz", ".vtk", ".vtu", ".bgeo", ".bgeo.gz")
-
 
 # How much of an .xyz file is inspected to tell text from binary.
 _XYZ_SNIFF_BYTES = 4096
 
 
 # --------------------------------------------------------------------------- reading
-def read_particles(path: str | os.PathLike[str]) -> np.ndarray:
+def read_particles(path: str | os.PathLike[str], *, finite: bool = True) -> np.ndarray:
     """Read particle positions from a file, choosing the reader by extension.
 
     Parameters
     ----------
     path : str or os.PathLike
         A ``.ply``, ``.xyz`` (text or binary float32), ``.npy``, ``.npz``, ``.vtk``,
-        ``.vtu``, ``.bgeo`` or ``.bgeo.gz`` file.
+        ``.vtu``, ``.json`` (``[[x, y, z], …]``, splashsurf's JSON), ``.bgeo`` or
+        ``.bgeo.gz`` file.
+    finite : bool, refuse non-finite positions (default). False keeps them, for a
+        reconstruction with a particle domain (``ReconstructionParams.particle_aabb``),
+        which drops them.
 
     Returns
     -------
-    positions : (N, 3) float64, C-contiguous, finite, N ≥ 1.
+    positions : (N, 3) float64, C-contiguous, finite (unless ``finite=False``), N ≥ 1.
 
     Raises
     ------
@@ -57,7 +58,21 @@ def read_particles(path: str | os.PathLike[str]) -> np.ndarray:
         raw = _READERS[ext](p)
     except OSError as exc:  # permissions, I/O errors, a file removed meanwhile
         raise ParticleFileError(f"{p}: cannot read file ({exc.strerror or exc})") from None
+    if not finite:
+        return _checked_array(p, raw)
     return _checked_positions(p, raw)
+
+
+def _checked_array(p: Path, raw: Any) -> np.ndarray:
+    """``raw`` as ``(N ≥ 1, 3) float64`` (non-finite values kept)."""
+    arr = np.asarray(raw)
+    if arr.dtype == object or not (np.issubdtype(arr.dtype, np.floating) or np.issubdtype(arr.dtype, np.integer)):
+        raise ParticleFileError(f"{p} must hold real numbers, got dtype {arr.dtype}")
+    if arr.ndim != 2 or arr.shape[1] != 3:
+        raise ParticleFileError(f"{p} must have shape (N, 3), got {arr.shape}")
+    if arr.shape[0] == 0:
+        raise ParticleFileError(f"{p} is empty: at least one particle is needed")
+    return np.array(arr, dtype=np.float64, order="C")
 
 
 def _check_particle_path(path: Any) -> tuple[Path, str]:
@@ -91,7 +106,9 @@ def _checked_positions(p: Path, raw: Any) -> np.ndarray:
         raise ParticleFileError(str(exc)) from None
 
 
-def read_particle_data(path: str | os.PathLike[str], attributes: Sequence[str] | None = None) -> ParticleData:
+def read_particle_data(
+    path: str | os.PathLike[str], attributes: Sequence[str] | None = None, *, aabb: Any = None
+) -> ParticleData:
     """Read particle positions and per-particle attributes from a file.
 
     Parameters
@@ -109,7 +126,12 @@ def read_particle_data(path: str | os.PathLike[str], attributes: Sequence[str] |
           ``name_0 … name_{k-1}`` — how Open3D and :func:`write_mesh` store a
           k-vector — regrouped into one ``(N, k)`` attribute ``name``).
         - NPZ: every further array whose first dimension is N (1-D or 2-D).
-        - NPY, XYZ: none (the format has no named attributes).
+        - NPY, XYZ, JSON: none (the format has no named attributes).
+
+    aabb : ``(lower (x, y, z), upper (x, y, z))`` or None, world units
+        Keep only the particles inside this box (and finite), with their attributes;
+        how many were dropped is the result's ``dropped``. Used with a particle domain
+        (``ReconstructionParams.particle_aabb``).
 
     Returns
     -------
@@ -133,6 +155,23 @@ def read_particle_data(path: str | os.PathLike[str], attributes: Sequence[str] |
         raw, raw_attrs = _DATA_READERS[ext](p)
     except OSError as exc:
         raise ParticleFileError(f"{p}: cannot read file ({exc.strerror or exc})") from None
+    dropped = 0
+    if aabb is not None:
+        from o3d_fluidsurf.params import check_aabb
+
+        lo, hi = check_aabb(*aabb, name="particle_aabb")
+        arr = _checked_array(p, raw)
+        with np.errstate(invalid="ignore"):
+            inside = ((arr >= np.asarray(lo)) & (arr <= np.asarray(hi))).all(axis=1)
+        if not inside.any():
+            raise ParticleFileError(f"{p}: particle_aabb {lo} – {hi} leaves no particle of {arr.shape[0]:,}")
+        dropped = int((~inside).sum())
+        if dropped:
+            raw = arr[inside]
+            raw_attrs = {
+                k: (np.asarray(v)[inside] if np.ndim(v) >= 1 and np.shape(v)[0] == arr.shape[0] else v)
+                for k, v in raw_attrs.items()
+            }
     positions = _checked_positions(p, raw)
     n = positions.shape[0]
     if attributes is not None:
@@ -150,6 +189,7 @@ def read_particle_data(path: str | os.PathLike[str], attributes: Sequence[str] |
     object.__setattr__(data, "positions", positions)
     object.__setattr__(data, "attributes", MappingProxyType(attrs))
     object.__setattr__(data, "source", p)
+    object.__setattr__(data, "dropped", dropped)
     return data
 
 
@@ -450,6 +490,42 @@ def _read_meshio_data(path: Path, kind: str) -> tuple[np.ndarray, dict[str, np.n
     return pts, {str(k): np.asarray(v) for k, v in mesh.point_data.items()}
 
 
+def _read_json(path: Path) -> np.ndarray:
+    """A JSON array of ``[x, y, z]`` number triples (splashsurf's JSON particle format)."""
+    import json
+
+    data = path.read_bytes()
+    try:
+        obj = json.loads(data)
+    except UnicodeDecodeError as exc:
+        raise ParticleFileError(f"{path}: not a JSON text (not UTF-8 at byte {exc.start})") from None
+    except json.JSONDecodeError as exc:
+        raise ParticleFileError(f"{path}: not valid JSON ({exc.msg} at line {exc.lineno} column {exc.colno})") from None
+    except RecursionError:
+        raise ParticleFileError(f"{path}: JSON nested too deeply to be a list of [x, y, z] triples") from None
+    except ValueError as exc:  # e.g. an integer literal beyond Python's digit limit
+        raise ParticleFileError(f"{path}: not a readable JSON particle list ({first_line(exc)})") from None
+    if not isinstance(obj, list):
+        raise ParticleFileError(
+            f"{path}: the JSON must be a list of [x, y, z] triples, got a {type(obj).__name__} at the top"
+        )
+    if not obj:
+        raise ParticleFileError(f"{path}: the JSON list holds no particles")
+    for i, item in enumerate(obj):
+        if (
+            not isinstance(item, list)
+            or len(item) != 3
+            or not all(isinstance(c, (int, float)) and not isinstance(c, bool) for c in item)
+        ):
+            shown = json.dumps(item)
+            shown = shown if len(shown) <= 40 else shown[:37] + "..."
+            raise ParticleFileError(f"{path}: particle {i} is not an [x, y, z] triple of numbers: {shown}")
+    try:
+        return np.array(obj, dtype=np.float64)
+    except OverflowError:  # an integer beyond float64's range
+        raise ParticleFileError(f"{path}: a coordinate is too large for a 64-bit float") from None
+
+
 # Houdini attribute types of the classic format → words per element of the stored data.
 
 
@@ -460,6 +536,7 @@ _READERS: dict[str, Callable[[Path], Any]] = {
     ".npz": _read_npz,
     ".vtk": lambda p: _read_meshio(p, "vtk"),
     ".vtu": lambda p: _read_meshio(p, "vtu"),
+    ".json": _read_json,
     ".bgeo": _read_bgeo,
     ".bgeo.gz": _read_bgeo,
 }
@@ -473,6 +550,7 @@ _DATA_READERS: dict[str, Callable[[Path], tuple[Any, dict[str, np.ndarray]]]] = 
     ".npz": _read_npz_data,
     ".vtk": lambda p: _read_meshio_data(p, "vtk"),
     ".vtu": lambda p: _read_meshio_data(p, "vtu"),
+    ".json": lambda p: (_read_json(p), {}),
     ".bgeo": _read_bgeo_data,
     ".bgeo.gz": _read_bgeo_data,
 }

@@ -17,6 +17,7 @@ import numpy as np
 
 from o3d_fluidsurf._types import Device
 from o3d_fluidsurf.errors import InputError, InputTypeError
+from o3d_fluidsurf.formats.mesh_options import MeshOptions
 from o3d_fluidsurf.formats.particle_files import read_particle_data, read_particles
 from o3d_fluidsurf.params import ReconstructionParams
 from o3d_fluidsurf.sequence.frames import Frame, FrameResult
@@ -85,6 +86,7 @@ class _FrameTask:
     # since a Dask worker runs in another directory (or on another machine).
     given_source: str = ""
     given_outputs: tuple[Path, ...] = ()
+    mesh_options: MeshOptions | None = None
 
 
 # Per worker process: the loaded models (so each is read once per worker) and the torch
@@ -131,12 +133,15 @@ def _default_threads() -> int | None:
     return max(1, (os.cpu_count() or 1) // max(1, int(worker.state.nthreads)))
 
 
-def read_frame(source: Any, attributes: Sequence[str] = ()) -> tuple[np.ndarray, Any]:
+def read_frame(source: Any, attributes: Sequence[str] = (), aabb: Any = None) -> tuple[np.ndarray, Any]:
     """Positions and particle data of one frame.
 
     The one adapter between sequences and the particle readers: with attributes asked
     for, ``o3d_fluidsurf.formats.particle_files.read_particle_data`` (positions plus per-particle
     attributes) is used; otherwise :func:`o3d_fluidsurf.formats.particle_files.read_particles`.
+    With a particle domain ``aabb``, non-finite positions are read as they are (the
+    reconstruction drops them); with attributes too, the reader drops the particles
+    outside the box (their count is the data's ``dropped``).
 
     Returns
     -------
@@ -147,9 +152,9 @@ def read_frame(source: Any, attributes: Sequence[str] = ()) -> tuple[np.ndarray,
     if not isinstance(source, Path):
         return source, source
     if attributes:
-        data = read_particle_data(source)
+        data = read_particle_data(source, aabb=aabb)
         return np.asarray(data.positions, dtype=np.float64), data
-    positions = read_particles(source)
+    positions = read_particles(source, finite=aabb is None)
     return positions, positions
 
 
@@ -175,7 +180,7 @@ def _process_frame(task: _FrameTask) -> FrameResult:
     }
     n: int | None = None
     try:
-        positions, particles = read_frame(frame.source, task.attributes)
+        positions, particles = read_frame(frame.source, task.attributes, task.params.particle_aabb)
         n = int(positions.shape[0])
         from o3d_fluidsurf.engine.reconstruct import reconstruct
         from o3d_fluidsurf.formats.frame import check_attributes, write_frame
@@ -194,7 +199,12 @@ def _process_frame(task: _FrameTask) -> FrameResult:
         written: list[Path] = []
         if task.vdb is not None or task.mesh is not None:
             written = write_frame(
-                surface, vdb_path=task.vdb, mesh_path=task.mesh, particles=particles, attributes=task.attributes
+                surface,
+                vdb_path=task.vdb,
+                mesh_path=task.mesh,
+                particles=particles,
+                attributes=task.attributes,
+                mesh_options=task.mesh_options,
             )
     except Exception as exc:
         return FrameResult(**base, status="failed", error=_portable(exc), particles=n, seconds=time.perf_counter() - t0)
@@ -202,9 +212,11 @@ def _process_frame(task: _FrameTask) -> FrameResult:
         **base,
         status="done",
         surface=surface if task.keep_surface else None,
-        particles=n,
+        particles=n - int(surface.stats.get("particles_dropped", 0)),  # those reconstructed
         seconds=time.perf_counter() - t0,
         outputs=tuple(written),
+        particles_dropped=int(surface.stats.get("particles_dropped", 0)) + int(getattr(particles, "dropped", 0)),
+        mesh=surface.stats.get("mesh") if task.mesh is not None and task.mesh_options is not None else None,
     )
 
 

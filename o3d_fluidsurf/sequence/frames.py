@@ -168,10 +168,15 @@ class FrameResult:
         ``"failed"`` (see ``error``).
     surface : FluidSurface or None, kept only when asked for (``keep_surfaces``).
     error : Exception or None, why the frame failed.
-    particles : int or None, particle count (None when skipped or unreadable).
+    particles : int or None, particles reconstructed (after the particle domain's
+        cut; None when skipped or unreadable).
     voxel_size : float or None, the Δx used.
     seconds : float, wall time of the frame in its worker (read, reconstruct, write).
     outputs : tuple of Path, files written (or found complete, when skipped).
+    particles_dropped : int, particles outside the particle domain
+        (``ReconstructionParams.particle_aabb``), not reconstructed.
+    mesh : dict or None, what the mesh options did (``FluidSurface.stats["mesh"]``:
+        triangle counts, the smoothing's volume change, the ``check``), when given.
     """
 
     index: int
@@ -185,6 +190,8 @@ class FrameResult:
     voxel_size: float | None = None
     seconds: float = 0.0
     outputs: tuple[Path, ...] = ()
+    particles_dropped: int = 0
+    mesh: dict[str, Any] | None = None
 
     @property
     def ok(self) -> bool:

@@ -12,6 +12,7 @@ from typing import TYPE_CHECKING, Any
 from o3d_fluidsurf._types import Device
 from o3d_fluidsurf.errors import FluidSurfError, InputError, InputTypeError
 from o3d_fluidsurf.formats.checks import outputs_complete, stale_temp_files
+from o3d_fluidsurf.formats.mesh_options import MeshOptions
 from o3d_fluidsurf.params import ReconstructionParams
 from o3d_fluidsurf.sequence.executors import (
     FrameExecutor,
@@ -77,19 +78,26 @@ class _Plan:
         return _Plan(items, self.removed_temps)
 
 
-def sequence_voxel_size(frames: Sequence[Frame]) -> tuple[float, Frame]:
+def sequence_voxel_size(frames: Sequence[Frame], params: ReconstructionParams | None = None) -> tuple[float, Frame]:
     """One Δx for a whole sequence: :func:`suggest_voxel_size` of its first readable frame.
+
+    With a particle domain (``params.particle_aabb``), of the particles inside it, as
+    every frame is reconstructed from those only.
 
     Returns
     -------
     voxel_size : float, and the frame it was suggested from.
     """
-    from o3d_fluidsurf.structures.particles import suggest_voxel_size
+    from o3d_fluidsurf.structures.particles import crop_to_aabb, suggest_voxel_size
+
+    box = None if params is None else params.particle_aabb
 
     first_error: BaseException | None = None
     for frame in frames:
         try:
-            positions, _ = read_frame(frame.source)
+            positions, _ = read_frame(frame.source, aabb=box)
+            if box is not None:
+                positions, _dropped = crop_to_aabb(positions, *box)
             return suggest_voxel_size(positions), frame
         except (FluidSurfError, OSError) as exc:
             first_error = first_error or exc
@@ -109,6 +117,7 @@ def _plan(
     attributes: tuple[str, ...],
     skip_existing: bool,
     keep_surfaces: bool,
+    mesh_options: MeshOptions | None = None,
 ) -> _Plan:
     """Decide per frame what to do; create output directories, remove stale temporaries.
 
@@ -155,6 +164,7 @@ def _plan(
                 keep_surfaces,
                 f.describe(),
                 tuple(outs),
+                mesh_options,
             )
         )
     return _Plan(items, tuple(removed))
@@ -225,6 +235,7 @@ def reconstruct_sequence(
     attributes: Sequence[str] = (),
     skip_existing: bool = False,
     keep_surfaces: bool = True,
+    mesh_options: MeshOptions | None = None,
 ) -> Iterator[FrameResult]:
     """Reconstruct every frame of a sequence with one voxel size; results in frame order.
 
@@ -249,6 +260,10 @@ def reconstruct_sequence(
     attributes : per-particle attributes to pass to ``write_frame``.
     skip_existing : frames whose outputs all exist and are complete are not redone
         (they come back with ``status="skipped"``).
+    mesh_options : MeshOptions or None, for every frame's mesh (see
+        :meth:`o3d_fluidsurf.FluidSurface.to_mesh`); each result's ``mesh`` says what
+        they did. A particle domain goes in ``params.particle_aabb`` and applies to
+        every frame alike (also to the frame the voxel size is suggested from).
     keep_surfaces : return each FluidSurface in its result (from worker processes it
         is pickled back; pass False when only the files are wanted).
 
@@ -269,6 +284,8 @@ def reconstruct_sequence(
         voxel_size = check_voxel_size(voxel_size)
     model_ref = _ModelRef.of(model)
     attrs = _check_attributes(attributes)
+    if mesh_options is not None and not isinstance(mesh_options, MeshOptions):
+        raise InputTypeError(f"mesh_options must be a MeshOptions, got {type(mesh_options).__name__}")
     vdb_s = None if vdb is None else os.fspath(vdb)
     mesh_s = None if mesh is None else os.fspath(mesh)
     for pat, what in ((vdb_s, "vdb"), (mesh_s, "mesh")):
@@ -291,12 +308,13 @@ def reconstruct_sequence(
             attributes=attrs,
             skip_existing=skip_existing,
             keep_surfaces=keep_surfaces,
+            mesh_options=mesh_options,
         )
         if plan.todo == 0:
             yield from plan.items  # type: ignore[misc]
             return
         if voxel_size is None:
-            plan = plan.with_voxel_size(sequence_voxel_size(frame_list)[0])
+            plan = plan.with_voxel_size(sequence_voxel_size(frame_list, params)[0])
         yield from _run(plan, make_executor(**make_executor_args), own=True)
 
     return generate()

@@ -89,6 +89,70 @@ class LevelSet:
             out += w * self.grid.values_at(base + c).astype(np.float64)
         return out
 
+    def gradient(self, points: Any, *, method: str = "central") -> np.ndarray:
+        """∇φ at world positions, from the grid values.
+
+        Two estimates (``method``):
+
+        * ``"central"`` (default): the central-difference gradient at each of the
+          eight nodes of the point's cell, ``(φ[N + e] − φ[N − e]) / 2h``, trilinearly
+          interpolated like :meth:`sample`. Continuous across cells and second-order
+          accurate: on a sphere of radius 10 h its direction is within ~0.1° of the
+          true normal (``tests/test_mesh_options.py`` measures it).
+        * ``"trilinear"``: the exact gradient of the trilinear interpolant of
+          :meth:`sample` (within a cell ``∂φ/∂x`` is the bilinear interpolation in y, z
+          of the cell's x-differences). Only first-order: it is constant along x
+          within a cell, ~3° off on a sphere of radius 10 h, ~0.8° at 40 h.
+
+        Parameters
+        ----------
+        points : (M, 3) array_like, world positions.
+        method : "central" or "trilinear".
+
+        Returns
+        -------
+        grad : (M, 3) float64, world units per world unit (≈ unit length near the
+            surface of a distance field; 0 where φ is clamped to ±band).
+        """
+        if method not in ("central", "trilinear"):
+            raise InputError(f"method must be 'central' or 'trilinear', got {method!r}")
+        p = as_positions(points, name="points")
+        g = p / self.voxel_size - self.origin_index
+        base = np.floor(g).astype(np.int64)
+        t = g - base
+        grad = np.zeros((p.shape[0], 3), dtype=np.float64)
+        eye = np.eye(3, dtype=np.int64)
+        for corner in np.ndindex(2, 2, 2):
+            c = np.asarray(corner)
+            w = np.where(c == 1, t, 1.0 - t)  # (M, 3) per-axis weights
+            node = base + c
+            if method == "central":
+                weight = np.prod(w, axis=1)
+                for a in range(3):
+                    up = self.grid.values_at(node + eye[a]).astype(np.float64)
+                    down = self.grid.values_at(node - eye[a]).astype(np.float64)
+                    grad[:, a] += weight * 0.5 * (up - down)
+            else:
+                v = self.grid.values_at(node).astype(np.float64)
+                sign = np.where(c == 1, 1.0, -1.0)
+                grad[:, 0] += sign[0] * w[:, 1] * w[:, 2] * v
+                grad[:, 1] += sign[1] * w[:, 0] * w[:, 2] * v
+                grad[:, 2] += sign[2] * w[:, 0] * w[:, 1] * v
+        return grad / self.voxel_size
+
+    def normals(self, points: Any, *, method: str = "central") -> np.ndarray:
+        """Unit outward normals ``∇φ / |∇φ|`` at world positions (see :meth:`gradient`).
+
+        Returns
+        -------
+        normals : (M, 3) float64, unit length, pointing towards increasing φ (out of
+            the fluid); ``(0, 0, 0)`` where the gradient vanishes (φ clamped, far from
+            the surface).
+        """
+        grad = self.gradient(points, method=method)
+        norm = np.linalg.norm(grad, axis=1, keepdims=True)
+        return np.divide(grad, norm, out=np.zeros_like(grad), where=norm > 0)
+
     def to_dense(self, *, max_points: int = DENSE_LIMIT) -> tuple[np.ndarray, float, np.ndarray]:
         """The stored region as one dense array (for small domains).
 

@@ -12,6 +12,7 @@ from typing import Any
 import numpy as np
 
 from o3d_fluidsurf.errors import FluidSurfError, InputError, InputTypeError
+from o3d_fluidsurf.params import check_aabb
 from o3d_fluidsurf.structures.blocks import column_min
 
 
@@ -39,7 +40,9 @@ def as_positions(points: Any, *, name: str = "points") -> np.ndarray:
     if not finite.all():
         bad = int(np.flatnonzero(~finite)[0])
         raise InputError(
-            f"{name} holds {int((~finite).sum())} non-finite position(s) (NaN or inf), the first at index {bad}"
+            f"{name} holds {int((~finite).sum())} non-finite position(s) (NaN or inf), the first at index {bad}; "
+            "to drop such particles give a particle domain (--particle-aabb-min/--particle-aabb-max, or "
+            "ReconstructionParams(particle_aabb=(lower, upper)))"
         )
     return arr.copy() if arr is points else arr
 
@@ -200,6 +203,7 @@ class ParticleData:
         :data:`o3d_fluidsurf.structures.particles.ATTRIBUTE_ALIASES` (``"vel"`` finds
         ``"velocity"``).
     source : Path or None, the file read (None for data built in memory).
+    dropped : int, particles the reader left out (outside its ``aabb``); 0 otherwise.
 
     Raises
     ------
@@ -211,6 +215,7 @@ class ParticleData:
     positions: np.ndarray
     attributes: Mapping[str, np.ndarray]
     source: Path | None = None
+    dropped: int = 0
 
     def __post_init__(self) -> None:
         original = self.positions
@@ -301,3 +306,47 @@ def _normalise_attribute(value: Any, n: int, what: str, error: type[FluidSurfErr
         out = out.copy()  # never freeze the caller's array
     out.setflags(write=False)
     return out
+
+
+def crop_to_aabb(points: Any, lower: Any, upper: Any, *, name: str = "points") -> tuple[np.ndarray, int]:
+    """The particles inside the box ``[lower, upper]`` (boundary included), and how many were dropped.
+
+    Non-finite particles (NaN or inf in any coordinate) lie outside every box and are
+    dropped too, so a frame with a few blown-up particles still reconstructs.
+
+    Parameters
+    ----------
+    points : what :func:`as_positions` takes, ``(N, 3)``.
+    lower, upper : three finite numbers each, world units, ``lower < upper`` on every
+        axis (see :func:`o3d_fluidsurf.params.check_aabb`).
+
+    Returns
+    -------
+    kept : (M, 3) float64, the particles inside, in their original order (a copy).
+    dropped : int, ``N - M``.
+
+    Raises
+    ------
+    InputError
+        An inverted, degenerate or non-finite box; points not ``(N, 3)``; no particle
+        inside the box.
+    InputTypeError
+        Points or corners that are not numbers.
+    """
+    lo, hi = check_aabb(lower, upper, name="particle_aabb")
+    arr = _to_array(points, name)
+    if arr.dtype == object or not (np.issubdtype(arr.dtype, np.floating) or np.issubdtype(arr.dtype, np.integer)):
+        raise InputTypeError(f"{name} must hold real numbers, got dtype {arr.dtype}")
+    if arr.ndim != 2 or arr.shape[1] != 3:
+        raise InputError(f"{name} must have shape (N, 3), got {arr.shape}")
+    arr = np.asarray(arr, dtype=np.float64)
+    with np.errstate(invalid="ignore"):  # NaN compares False: dropped
+        inside = ((arr >= np.asarray(lo)) & (arr <= np.asarray(hi))).all(axis=1)
+    kept = int(inside.sum())
+    if kept == 0:
+        raise InputError(
+            f"particle_aabb {lo} – {hi} leaves no particle: all {arr.shape[0]:,} particles lie outside it "
+            "(or are not finite); check the box's corners and units"
+        )
+    out = np.ascontiguousarray(arr[inside], dtype=np.float64)
+    return out, int(arr.shape[0] - kept)

@@ -1,0 +1,379 @@
+"""What to do to a mesh after marching cubes: level, decimation, smoothing, a box cut, normals, checks.
+
+:class:`MeshOptions` gathers the options splashsurf users look for (``--mesh-aabb-min/max``,
+``--normals``, smoothing, decimation, ``--check-mesh``); :func:`apply_mesh_options` runs
+them on a mesh of a level set, in this order:
+
+1. marching cubes of the ``iso`` level (:func:`o3d_fluidsurf.formats.meshing.extract_mesh`);
+2. quadric decimation to ``decimate`` triangles (Open3D's ``simplify_quadric_decimation``);
+3. ``smooth_iters`` iterations of Taubin smoothing (λ = 0.5, μ = −0.53, Open3D's
+   ``filter_smooth_taubin``: a low-pass filter that, unlike plain Laplacian smoothing,
+   does not shrink the mesh; the volume change is reported);
+4. the cut to ``aabb``: triangles outside the box go, triangles crossing its planes are
+   clipped against them (new vertices on the planes, shared by neighbouring triangles),
+   as splashsurf does. **The mesh is then open at the cut** (its boundary lies on the
+   box's faces);
+5. vertex normals: ``∇φ/|∇φ|`` of the level set at the final vertices with
+   ``normals=True`` (:meth:`o3d_fluidsurf.structures.level_set.LevelSet.normals`),
+   else Open3D's area-weighted face averages;
+6. with ``check=True``, :func:`check_mesh`.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+from typing import TYPE_CHECKING, Any
+
+import numpy as np
+
+from o3d_fluidsurf.errors import InputError, InputTypeError, MeshError
+from o3d_fluidsurf.params import check_aabb
+from o3d_fluidsurf.structures.level_set import LevelSet
+
+if TYPE_CHECKING:  # pragma: no cover
+    import open3d as o3d
+
+__all__ = [
+    "MeshOptions",
+    "MeshCheck",
+    "apply_mesh_options",
+    "check_mesh",
+    "clip_to_aabb",
+    "describe_report",
+    "mesh_volume",
+]
+
+Box = tuple[tuple[float, float, float], tuple[float, float, float]]
+
+
+@dataclass(frozen=True)
+class MeshOptions:
+    """Options of :meth:`o3d_fluidsurf.FluidSurface.to_mesh` (and the CLI's mesh options).
+
+    Attributes
+    ----------
+    iso : float, world units (default 0)
+        The level of φ to mesh: positive values inflate the surface, negative ones
+        deflate it. Must lie strictly inside the band ``(-band, band)``. CLI ``--iso``.
+    aabb : ((x, y, z), (x, y, z)) or None, world units
+        Keep only the part of the mesh inside this box (lower, upper corner); crossing
+        triangles are clipped at the box's planes, so the mesh is open there. CLI
+        ``--mesh-aabb-min/--mesh-aabb-max``.
+    normals : bool
+        Vertex normals from the SDF's gradient ``∇φ/|∇φ|`` (central differences,
+        trilinearly interpolated) instead of Open3D's face averages. Written into
+        PLY, OBJ, VTK and VTU files. CLI ``--normals``.
+    smooth_iters : int, count (default 0)
+        Iterations of volume-preserving Taubin smoothing (λ = 0.5, μ = −0.53).
+        CLI ``--smooth-iters``.
+    decimate : int or None, count of triangles
+        Quadric-error decimation to at most this many triangles (none if the mesh
+        has fewer already). CLI ``--decimate``.
+    check : bool
+        Run :func:`check_mesh` on the result (closed, manifold, oriented, self-
+        intersections). CLI ``--check-mesh``.
+    """
+
+    iso: float = 0.0
+    aabb: Box | None = None
+    normals: bool = False
+    smooth_iters: int = 0
+    decimate: int | None = None
+    check: bool = False
+
+    def __post_init__(self) -> None:
+        if isinstance(self.iso, bool) or not isinstance(self.iso, (int, float, np.integer, np.floating)):
+            raise InputTypeError(f"MeshOptions.iso must be a real number (world units), got {self.iso!r}")
+        if not math.isfinite(float(self.iso)):
+            raise InputError(f"MeshOptions.iso must be finite, got {self.iso!r}")
+        object.__setattr__(self, "iso", float(self.iso))
+        if self.aabb is not None:
+            if isinstance(self.aabb, (str, bytes)) or len(self.aabb) != 2:
+                raise InputError(
+                    f"MeshOptions.aabb must be (lower (x, y, z), upper (x, y, z)) or None, got {self.aabb!r}"
+                )
+            object.__setattr__(self, "aabb", check_aabb(*self.aabb, name="MeshOptions.aabb"))
+        for name in ("normals", "check"):
+            if not isinstance(getattr(self, name), bool):
+                raise InputTypeError(f"MeshOptions.{name} must be a bool, got {getattr(self, name)!r}")
+        it = self.smooth_iters
+        if isinstance(it, bool) or not isinstance(it, (int, np.integer)) or it < 0:
+            raise InputError(f"MeshOptions.smooth_iters must be an integer >= 0, got {it!r}")
+        object.__setattr__(self, "smooth_iters", int(it))
+        d = self.decimate
+        if d is not None:
+            if isinstance(d, bool) or not isinstance(d, (int, np.integer)) or d < 1:
+                raise InputError(f"MeshOptions.decimate must be a positive number of triangles or None, got {d!r}")
+            object.__setattr__(self, "decimate", int(d))
+
+    @property
+    def is_default(self) -> bool:
+        """Whether these options give the plain marching-cubes mesh."""
+        return self == MeshOptions()
+
+
+@dataclass(frozen=True)
+class MeshCheck:
+    """What :func:`check_mesh` found.
+
+    Attributes
+    ----------
+    closed : bool, no boundary edge (every edge has two triangles: watertight).
+    edge_manifold : bool, no edge with more than two triangles.
+    vertex_manifold : bool, the triangles around every vertex form one fan.
+    oriented : bool, every interior edge is used once in each direction (consistent
+        winding).
+    self_intersecting_faces : int, triangles that intersect a non-adjacent one
+        (MeshLab's per-face test).
+    boundary_edges, nonmanifold_edges : int, counts behind ``closed`` / ``edge_manifold``.
+    """
+
+    closed: bool
+    edge_manifold: bool
+    vertex_manifold: bool
+    oriented: bool
+    self_intersecting_faces: int
+    boundary_edges: int = 0
+    nonmanifold_edges: int = 0
+    triangles: int = 0
+
+    @property
+    def ok(self) -> bool:
+        """Closed, manifold, consistently oriented and free of self-intersections."""
+        return (
+            self.closed
+            and self.edge_manifold
+            and self.vertex_manifold
+            and self.oriented
+            and self.self_intersecting_faces == 0
+        )
+
+    def line(self) -> str:
+        """One line of results, e.g. ``mesh check: OK (closed, edge-manifold, ...)``."""
+
+        def yes(flag: bool, word: str, extra: str = "") -> str:
+            return word if flag else f"NOT {word}{extra}"
+
+        parts = [
+            yes(self.closed, "closed", f" ({self.boundary_edges:,} boundary edges)"),
+            yes(self.edge_manifold, "edge-manifold", f" ({self.nonmanifold_edges:,} edges with > 2 triangles)"),
+            yes(self.vertex_manifold, "vertex-manifold"),
+            yes(self.oriented, "consistently oriented"),
+            "no self-intersections"
+            if self.self_intersecting_faces == 0
+            else f"{self.self_intersecting_faces:,} self-intersecting triangles",
+        ]
+        return f"mesh check: {'OK' if self.ok else 'FAILED'} ({', '.join(parts)}; {self.triangles:,} triangles)"
+
+
+def mesh_volume(vertices: np.ndarray, faces: np.ndarray) -> float:
+    """Signed volume enclosed by a triangle mesh (divergence theorem; exact for closed meshes)."""
+    v = np.asarray(vertices, dtype=np.float64)
+    f = np.asarray(faces, dtype=np.int64)
+    if f.shape[0] == 0:
+        return 0.0
+    c = v.mean(axis=0)  # about the centroid: less cancellation far from the origin
+    a, b, d = v[f[:, 0]] - c, v[f[:, 1]] - c, v[f[:, 2]] - c
+    return float(np.einsum("ij,ij->i", a, np.cross(b, d)).sum() / 6.0)
+
+
+def _edges(faces: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Directed edges ``(3F, 2)`` of the triangles and their undirected keys ``(3F,)``."""
+    e = np.concatenate([faces[:, [0, 1]], faces[:, [1, 2]], faces[:, [2, 0]]]).astype(np.int64)
+    lo, hi = e.min(axis=1), e.max(axis=1)
+    return e, (lo << 32) | hi
+
+
+def check_mesh(mesh: "o3d.geometry.TriangleMesh") -> MeshCheck:
+    """Check a mesh: closed, edge- and vertex-manifold, consistently oriented, self-intersections.
+
+    The edge checks are exact counts over the triangles; the vertex check is Open3D's
+    ``is_vertex_manifold``; self-intersections are MeshLab's
+    ``compute_selection_by_self_intersections_per_face`` (a spatial grid, so fast on
+    large meshes; Open3D's ``is_self_intersecting`` compares every pair).
+    """
+    import open3d as o3d
+
+    if not isinstance(mesh, o3d.geometry.TriangleMesh):
+        raise InputTypeError(f"mesh must be an open3d TriangleMesh, got {type(mesh).__name__}")
+    v = np.asarray(mesh.vertices, dtype=np.float64)
+    f = np.asarray(mesh.triangles, dtype=np.int64)
+    if f.shape[0] == 0:
+        return MeshCheck(False, True, True, True, 0, 0, 0, 0)
+    directed, key = _edges(f)
+    _u, inverse, counts = np.unique(key, return_inverse=True, return_counts=True)
+    boundary = int((counts == 1).sum())
+    nonmanifold = int((counts > 2).sum())
+    # consistent winding: an edge shared by two triangles appears once as (a, b), once as (b, a)
+    forward = (directed[:, 0] < directed[:, 1]).astype(np.int64)
+    n_forward = np.bincount(inverse.reshape(-1), weights=forward, minlength=len(counts))
+    pair = counts == 2
+    oriented = bool(np.all(n_forward[pair] == 1))
+    vertex_manifold = bool(mesh.is_vertex_manifold())
+    import pymeshlab
+
+    ms = pymeshlab.MeshSet()
+    ms.add_mesh(pymeshlab.Mesh(vertex_matrix=v, face_matrix=f.astype(np.int32)))
+    ms.compute_selection_by_self_intersections_per_face()
+    crossing = int(ms.current_mesh().selected_face_number())
+    return MeshCheck(
+        closed=boundary == 0,
+        edge_manifold=nonmanifold == 0,
+        vertex_manifold=vertex_manifold,
+        oriented=oriented,
+        self_intersecting_faces=crossing,
+        boundary_edges=boundary,
+        nonmanifold_edges=nonmanifold,
+        triangles=int(f.shape[0]),
+    )
+
+
+def clip_to_aabb(vertices: np.ndarray, faces: np.ndarray, lower: Any, upper: Any) -> tuple[np.ndarray, np.ndarray]:
+    """Cut a triangle mesh to a box: triangles outside go, crossing ones are clipped at its planes.
+
+    Each of the six planes in turn: a triangle with all three vertices inside (on the
+    plane counts as inside) is kept, one with none inside goes, and one that crosses is
+    replaced by its inside part (one triangle, or two for a quadrilateral), winding
+    kept. The new vertex on an edge is computed once per edge, so triangles that shared
+    the edge share it: the clipped mesh stays connected, and open only along the cut.
+
+    Parameters
+    ----------
+    vertices : (V, 3) float64, world units; faces : (F, 3) int.
+    lower, upper : the box's corners (see :func:`o3d_fluidsurf.params.check_aabb`).
+
+    Returns
+    -------
+    vertices : (V', 3) float64, only those used; faces : (F', 3) int64 (possibly empty).
+    """
+    lo, hi = check_aabb(lower, upper, name="mesh_aabb")
+    v = np.asarray(vertices, dtype=np.float64)
+    f = np.asarray(faces, dtype=np.int64).reshape(-1, 3)
+    for axis in range(3):
+        for bound, sign in ((lo[axis], 1.0), (hi[axis], -1.0)):
+            if f.shape[0] == 0:
+                break
+            v, f = _clip_plane(v, f, axis, bound, sign)
+    if f.shape[0] == 0:
+        return np.zeros((0, 3), np.float64), np.zeros((0, 3), np.int64)
+    used = np.zeros(v.shape[0], bool)
+    used[f.ravel()] = True
+    remap = np.cumsum(used) - 1
+    return v[used], remap[f]
+
+
+def _clip_plane(v: np.ndarray, f: np.ndarray, axis: int, bound: float, sign: float) -> tuple[np.ndarray, np.ndarray]:
+    """Keep the part of the mesh with ``sign · (x[axis] − bound) ≥ 0``."""
+    dist = sign * (v[:, axis] - bound)
+    inside = dist >= 0.0
+    n_in = inside[f].sum(axis=1)
+    keep = f[n_in == 3]
+    cross = f[(n_in == 1) | (n_in == 2)]
+    if cross.shape[0] == 0:
+        return v, keep
+    ins = inside[cross]
+    ones = ins.sum(axis=1) == 1
+    # rotate each crossing triangle so that its lone vertex (the one inside for one
+    # inside, the one outside for two inside) comes first; rotation keeps the winding
+    lone = np.where(ones, np.argmax(ins, axis=1), np.argmin(ins, axis=1))
+    idx = (lone[:, None] + np.arange(3)[None]) % 3
+    tri = np.take_along_axis(cross, idx, axis=1)
+    a, b, c = tri[:, 0], tri[:, 1], tri[:, 2]
+    # new vertices on edges a-b and a-c (one of their ends is inside, the other not)
+    edges = np.concatenate([np.stack([a, b], 1), np.stack([a, c], 1)])
+    ekey = np.sort(edges, axis=1)
+    uniq, inv = np.unique(ekey, axis=0, return_inverse=True)
+    inv = inv.reshape(-1)
+    d0, d1 = dist[uniq[:, 0]], dist[uniq[:, 1]]
+    t = d0 / (d0 - d1)  # d0, d1 have opposite signs (one ≥ 0, one < 0)
+    new = v[uniq[:, 0]] + t[:, None] * (v[uniq[:, 1]] - v[uniq[:, 0]])
+    new[:, axis] = bound  # exactly on the plane
+    base = v.shape[0]
+    ab = base + inv[: len(tri)]
+    ac = base + inv[len(tri) :]
+    one = ones
+    tris = [keep, np.stack([a[one], ab[one], ac[one]], 1)]
+    two = ~one  # b, c inside, a outside: quad b, c, ac, ab
+    tris += [np.stack([ab[two], b[two], c[two]], 1), np.stack([ab[two], c[two], ac[two]], 1)]
+    out = np.concatenate(tris)
+    v2 = np.concatenate([v, new])
+    # drop triangles collapsed onto the plane (a vertex exactly on it gives a zero-area sliver)
+    ok = (out[:, 0] != out[:, 1]) & (out[:, 1] != out[:, 2]) & (out[:, 0] != out[:, 2])
+    out = out[ok]
+    area2 = np.linalg.norm(np.cross(v2[out[:, 1]] - v2[out[:, 0]], v2[out[:, 2]] - v2[out[:, 0]]), axis=1)
+    return v2, out[area2 > 0.0]
+
+
+def apply_mesh_options(
+    mesh: "o3d.geometry.TriangleMesh", surface: LevelSet, options: MeshOptions, report: dict[str, Any] | None = None
+) -> "o3d.geometry.TriangleMesh":
+    """Steps 2–6 of the module docstring on a marching-cubes ``mesh`` of ``surface``.
+
+    Parameters
+    ----------
+    mesh : open3d.geometry.TriangleMesh, the (clean) marching-cubes mesh; not modified.
+    surface : the level set it came from (for ∇φ normals).
+    options : MeshOptions.
+    report : dict or None; if given, gets ``triangles_marching_cubes``,
+        ``triangles`` (final), and where they ran ``decimated_to``,
+        ``smooth_volume_change`` (relative: (after − before) / before),
+        ``aabb_triangles_removed`` and ``check`` (a :class:`MeshCheck`).
+
+    Raises
+    ------
+    MeshError
+        The box removes every triangle, or decimation/smoothing left none.
+    """
+    import open3d as o3d
+
+    if not isinstance(options, MeshOptions):
+        raise InputTypeError(f"options must be a MeshOptions, got {type(options).__name__}")
+    rep: dict[str, Any] = {} if report is None else report
+    out = o3d.geometry.TriangleMesh(mesh)
+    rep["triangles_marching_cubes"] = len(out.triangles)
+    if len(out.triangles) == 0:
+        if options.aabb is not None:
+            raise MeshError("the mesh is empty (no surface crossing the iso level), so --mesh-aabb keeps nothing")
+        rep["triangles"] = 0
+        if options.check:
+            rep["check"] = check_mesh(out)
+        return out
+    if options.decimate is not None and len(out.triangles) > options.decimate:
+        out = out.simplify_quadric_decimation(target_number_of_triangles=options.decimate)
+        out.remove_unreferenced_vertices()
+        rep["decimated_to"] = len(out.triangles)
+    if options.smooth_iters > 0:
+        before = mesh_volume(np.asarray(out.vertices), np.asarray(out.triangles))
+        out = out.filter_smooth_taubin(number_of_iterations=options.smooth_iters, lambda_filter=0.5, mu=-0.53)
+        after = mesh_volume(np.asarray(out.vertices), np.asarray(out.triangles))
+        rep["smooth_volume_change"] = (after - before) / before if before else 0.0
+    if options.aabb is not None:
+        n0 = len(out.triangles)
+        v, fc = clip_to_aabb(np.asarray(out.vertices), np.asarray(out.triangles), *options.aabb)
+        if fc.shape[0] == 0:
+            lo, hi = options.aabb
+            raise MeshError(f"mesh_aabb {lo} – {hi} removes every triangle of the mesh (no surface inside the box)")
+        out = o3d.geometry.TriangleMesh(o3d.utility.Vector3dVector(v), o3d.utility.Vector3iVector(fc.astype(np.int32)))
+        rep["aabb_triangles_removed"] = max(0, n0 - int(fc.shape[0]))
+    if options.normals:
+        out.vertex_normals = o3d.utility.Vector3dVector(surface.normals(np.asarray(out.vertices)))
+    else:
+        out.compute_vertex_normals()
+    rep["triangles"] = len(out.triangles)
+    if options.check:
+        rep["check"] = check_mesh(out)
+    return out
+
+
+def describe_report(report: dict[str, Any]) -> str:
+    """The mesh part of a log line, e.g. ``mesh 12,345 triangles (decimated, smoothed: volume -0.02 %)``."""
+    parts = []
+    if "decimated_to" in report:
+        parts.append(f"decimated from {report['triangles_marching_cubes']:,}")
+    if "smooth_volume_change" in report:
+        parts.append(f"smoothed: volume {100.0 * report['smooth_volume_change']:+.3f} %")
+    if "aabb_triangles_removed" in report:
+        parts.append("cut to the mesh AABB (open at the cut)")
+    extra = f" ({'; '.join(parts)})" if parts else ""
+    return f"mesh {report.get('triangles', 0):,} triangles{extra}"
