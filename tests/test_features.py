@@ -6,18 +6,19 @@ import numpy as np
 import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
+from references import cell_features_reference
 
 import o3d_fluidsurf as fs
 from o3d_fluidsurf.engine.features import (
     KERNEL_RADIUS,
     cell_features,
-    cell_features_reference,
-    fine_features,
     particle_density,
     poly6,
     stagger_features,
 )
 from o3d_fluidsurf.engine.neighbors import radius_pairs
+from o3d_fluidsurf.kernels.runtime import reference_kernels
+from o3d_fluidsurf.structures.blocks import BlockGrid
 
 
 def test_poly6_integrates_to_one():
@@ -90,23 +91,24 @@ def test_compiled_splat_matches_numpy_splat():
     rng = np.random.default_rng(7)
     u = rng.normal(scale=6.0, size=(3000, 3))  # negative coordinates too
     inv_rho = 1.0 / particle_density(u)
-    a = cell_features(u, inv_rho, compiled=True)
-    b = cell_features(u, inv_rho, compiled=False)
+    a = cell_features(u, inv_rho)
+    with reference_kernels():
+        b = cell_features(u, inv_rho)
     np.testing.assert_array_equal(a.keys, b.keys)
     np.testing.assert_allclose(a.data, b.data, atol=1e-7)
 
 
 @pytest.mark.parametrize("restricted", [False, True])
 def test_stagger_features_hold_each_staggers_cell_features(restricted):
-    # the compiled splat's stagger-major blocks against eight numpy splats, and the
-    # interleaved fine grid against the same values
+    # the compiled splat's stagger-major blocks against eight numpy splats
     rng = np.random.default_rng(9)
     u = rng.normal(scale=4.0, size=(1500, 3))
     inv_rho = 1.0 / particle_density(u)
     inv_rho[::5] = 0.0
     blocks = np.array([[0, 0, 0], [-1, 0, 0], [0, -1, 1], [6, 6, 6]]) if restricted else None
     sf = stagger_features(u, inv_rho, blocks=blocks)
-    ref = stagger_features(u, inv_rho, blocks=sf.coords, compiled=False)
+    with reference_kernels():
+        ref = stagger_features(u, inv_rho, blocks=sf.coords)
     assert sf.data.shape == (2, 2, 2, len(sf), 8, 8, 8) and sf.data.dtype == np.float32
     np.testing.assert_array_equal(sf.keys, ref.keys)
     np.testing.assert_allclose(sf.data, ref.data, atol=1e-7)
@@ -114,12 +116,9 @@ def test_stagger_features_hold_each_staggers_cell_features(restricted):
         assert len(sf) == 4 and not sf.data[:, :, :, -1].any()
     else:  # only blocks that are non-zero on some stagger
         assert sf.data.reshape(8, len(sf), -1).any(axis=(0, 2)).all()
-    fine = fine_features(u, inv_rho, blocks=blocks)
-    np.testing.assert_array_equal(fine.data, sf.interleaved().data)
     lows = rng.integers(-10, 6, (4, 3))
     for abc in [(0, 0, 0), (0, 1, 1), (1, 1, 0)]:
         got = sf.stagger(abc).gather_boxes(lows, 11)
-        np.testing.assert_array_equal(got, fine.gather_boxes(2 * lows + np.asarray(abc), 11, stride=2))
         if not restricted:
             want = cell_features(u - 0.5 * np.asarray(abc), inv_rho).gather_boxes(lows, 11)
             np.testing.assert_allclose(got, want, atol=1e-7)
@@ -127,53 +126,19 @@ def test_stagger_features_hold_each_staggers_cell_features(restricted):
         sf.stagger((2, 0, 0))
 
 
-@pytest.mark.parametrize("restricted", [False, True])
-def test_fine_features_interleave_the_eight_staggers(restricted):
-    # the one-pass compiled splat on the fine lattice against eight numpy splats
-    rng = np.random.default_rng(8)
-    u = rng.normal(scale=5.0, size=(2500, 3))  # negative coordinates too
-    inv_rho = 1.0 / particle_density(u)
-    inv_rho[::7] = 0.0  # particles that need not be summed
-    blocks = None
-    if restricted:
-        blocks = np.array([[0, 0, 0], [-1, 0, 0], [0, -1, 1], [5, 5, 5]])  # the last one is empty
-    a = fine_features(u, inv_rho, blocks=blocks)
-    b = fine_features(u, inv_rho, blocks=a.coords, compiled=False)
-    assert a.block == 16 and a.data.dtype == np.float32
-    np.testing.assert_array_equal(a.keys, b.keys)
-    np.testing.assert_allclose(a.data, b.data, atol=1e-7)
-    if restricted:
-        assert len(a) == 4 and not a.data[-1].any()
-    else:
-        assert a.data.reshape(len(a), -1).any(axis=1).all()
-    # stagger (a, b, c) read back with stride 2 is that stagger's cell features
-    lows = rng.integers(-12, 6, (5, 3))
-    for abc in [(0, 0, 0), (1, 0, 1), (1, 1, 1)]:
-        shifted = cell_features(u - 0.5 * np.asarray(abc), inv_rho)
-        got = a.gather_boxes(2 * lows + np.asarray(abc), 9, stride=2)
-        want = shifted.gather_boxes(lows, 9)
-        if restricted:  # only cells of the stored blocks
-            fill = a.gather_boxes(2 * lows + np.asarray(abc), 9, stride=2, compiled=False)
-            np.testing.assert_array_equal(got, fill)
-        else:
-            np.testing.assert_allclose(got, want, atol=1e-7)
-
-
-@pytest.mark.parametrize("stride", [1, 2, 3])
-def test_strided_gather_matches_numpy(stride):
+@pytest.mark.parametrize("block", [8, 16])
+def test_box_gather_matches_numpy(block):
+    # compiled for 8³ blocks, numpy for any block size; both against point lookups
     rng = np.random.default_rng(9)
     idx = np.unique(rng.integers(-40, 40, (5000, 3)), axis=0)
-    from o3d_fluidsurf.structures.blocks import BlockGrid
-
-    grid = BlockGrid.from_points(idx, rng.normal(size=len(idx)), fill=-3.0, block=16)
+    grid = BlockGrid.from_points(idx, rng.normal(size=len(idx)).astype(np.float32), fill=-3.0, block=block)
     lows = rng.integers(-60, 40, (25, 3))
-    a = grid.gather_boxes(lows, 10, stride=stride, compiled=True)
-    b = grid.gather_boxes(lows, 10, stride=stride, compiled=False)
+    a = grid.gather_boxes(lows, 10)
+    with reference_kernels():
+        b = grid.gather_boxes(lows, 10)
     np.testing.assert_array_equal(a, b)
     x, y, z = 3, 1, 7
-    np.testing.assert_array_equal(a[:, x, y, z], grid.values_at(lows + stride * np.array([x, y, z])))
-    with pytest.raises(ValueError, match="stride"):
-        grid.gather_boxes(lows, 10, stride=0)
+    np.testing.assert_array_equal(a[:, x, y, z], grid.values_at(lows + np.array([x, y, z])))
 
 
 def test_splatted_features_match_reference():

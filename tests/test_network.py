@@ -10,6 +10,7 @@ import pytest
 import torch
 
 from o3d_fluidsurf.errors import ModelError
+from o3d_fluidsurf.kernels.runtime import reference_kernels
 from o3d_fluidsurf.model.checkpoints import load_checkpoint, load_model, save_checkpoint
 from o3d_fluidsurf.model.inference import run_dense, torch_threads
 from o3d_fluidsurf.model.network import FluidSDFNet
@@ -59,9 +60,11 @@ def test_inference_form_equals_dense_form(dtype):
     x[1] = 0.0  # an empty box
     with torch.inference_mode():
         ref = net.dense(x)[:, 0].float()
-        full = net.dense_values(x.clone(), compiled=False)
+        with reference_kernels():
+            full = net.dense_values(x.clone())
         mask = torch.rand(4, 8, 8, 8) < 0.3
-        part = net.dense_values(x.clone(), mask, compiled=False)
+        with reference_kernels():
+            part = net.dense_values(x.clone(), mask)
     torch.testing.assert_close(full, ref, atol=0, rtol=0)
     # Fewer rows can change how oneDNN blocks linear0's sums; in bfloat16 (emulated where
     # the CPU has no bfloat16 units) that may move its output by one bfloat16 step (2⁻⁸).
@@ -85,11 +88,12 @@ def test_compiled_bf16_path_matches_torch_path(shape):
     x = cells[:, None].to(torch.bfloat16).contiguous(memory_format=torch.channels_last_3d)
     with torch.inference_mode():
         ref32 = base.dense(cells[:, None])[:, 0]
-        torch_bf16 = net.dense_values(x, compiled=False)
-        fast = net.dense_values(x, compiled=True)
+        with reference_kernels():
+            torch_bf16 = net.dense_values(x)
+        fast = net.dense_values(x)
         assert fast.shape == torch_bf16.shape and fast.dtype == torch.float32
         mask = torch.rand(fast.shape) < 0.6
-        fast_part = net.dense_values(x, mask, compiled=True)
+        fast_part = net.dense_values(x, mask)
     torch.testing.assert_close(fast_part, fast[mask], atol=0, rtol=0)  # same rows, same values
     d = (fast - torch_bf16).abs()
     assert float(d.max()) < 0.03 and float(d.mean()) < 2e-3
@@ -117,7 +121,8 @@ def test_compiled_float32_path_matches_torch_path(shape):
     x = cells[:, None].contiguous(memory_format=torch.channels_last_3d)
     with torch.inference_mode():
         ref = base.dense(cells[:, None])[:, 0]
-        slow = net.dense_values(x, compiled=False)
+        with reference_kernels():
+            slow = net.dense_values(x)
         fast = net.dense_values(x)  # compiled: the trunk's dtype
         mask = torch.rand(fast.shape) < 0.6
         fast_part = net.dense_values(x, mask)

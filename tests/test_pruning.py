@@ -4,8 +4,10 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
+from references import window_counts_reference
 
 from o3d_fluidsurf.engine import pruning
+from o3d_fluidsurf.kernels.runtime import reference_kernels
 from o3d_fluidsurf.structures.blocks import BlockGrid, pack_keys, unpack_keys
 
 
@@ -27,7 +29,8 @@ def test_gather_boxes_matches_dense(compiled, dtype):
     dense = np.full((80, 80, 80), 7, dtype)
     dense[tuple((idx + 30).T)] = vals
     lows = rng.integers(-35, 35, (20, 3))
-    boxes = grid.gather_boxes(lows, 11, compiled=compiled)
+    with reference_kernels(not compiled):
+        boxes = grid.gather_boxes(lows, 11)
     assert boxes.dtype == dtype
     for b, lo in zip(boxes, lows):
         ref = np.full((11, 11, 11), 7, dtype)
@@ -56,7 +59,7 @@ def test_window_counts_match_brute_force():
     counts = pruning.window_counts(occ, tiles[pick], tile)
     for c, t in zip(counts, tiles[pick]):
         local = rng.integers(0, tile, (40, 3))
-        ref = pruning.window_counts_reference(fine, t * tile + local)
+        ref = window_counts_reference(fine, t * tile + local)
         np.testing.assert_array_equal(c[tuple(local.T)], ref)
     padded = pruning.window_counts(occ, tiles[pick[:1]], tile, pad=3)
     np.testing.assert_array_equal(padded[0, 3:-3, 3:-3, 3:-3], counts[0])
@@ -70,7 +73,7 @@ def test_candidate_tiles_cover_every_node_that_sees_a_particle():
     lo, hi = fine.min(0) - 10, fine.max(0) + 10
     rng = np.random.default_rng(5)
     nodes = rng.integers(lo, hi, (3000, 3))
-    counts = pruning.window_counts_reference(fine, nodes)
+    counts = window_counts_reference(fine, nodes)
     for n, c in zip(nodes, counts):
         if c > 0:
             assert tuple(np.floor_divide(n, tile)) in tiles
@@ -112,9 +115,6 @@ def test_label_tiles_keeps_inside_nodes_away_from_the_band():
             assert (box > 2000).all()
 
 
-import pytest
-
-
 @pytest.mark.parametrize("ppc", [1, 2, 8, 64])
 @pytest.mark.parametrize("margin", [0, 1, 4])
 def test_compiled_labels_match_numpy_reference(ppc, margin):
@@ -127,8 +127,9 @@ def test_compiled_labels_match_numpy_reference(ppc, margin):
     fine = np.floor(2 * p).astype(np.int64) + 3  # cells of Δx/2, off the block grid
     occ = pruning.occupancy_grid(fine)
     tiles = pruning.candidate_tiles(occ, 16, 8 + margin)
-    ref = pruning.label_tiles(occ, tiles, 16, 2000 / 4096, margin, compiled=False)
-    fast = pruning.label_tiles(occ, tiles, 16, 2000 / 4096, margin, compiled=True)
+    with reference_kernels():
+        ref = pruning.label_tiles(occ, tiles, 16, 2000 / 4096, margin)
+    fast = pruning.label_tiles(occ, tiles, 16, 2000 / 4096, margin)
     np.testing.assert_array_equal(fast, ref)
     assert (ref == pruning.INFER).any() and (ref == pruning.OUTSIDE).any()
     if ppc >= 64:
@@ -141,8 +142,9 @@ def test_feature_inside_compiled_matches_numpy(k):
     tile = 8
     cells = rng.uniform(0.3, 1.0, (6, tile + 7 + 2 * k, tile + 7 + 2 * k, tile + 7 + 2 * k)).astype(np.float32)
     cells[2] = np.maximum(cells[2], 0.65)  # one box where every window passes
-    a = pruning.feature_inside(cells, tile, 0.6, compiled=True)
-    b = pruning.feature_inside(cells, tile, 0.6, compiled=False)
+    a = pruning.feature_inside(cells, tile, 0.6)
+    with reference_kernels():
+        b = pruning.feature_inside(cells, tile, 0.6)
     np.testing.assert_array_equal(a, b)
     assert a[2].all() and a.shape == (6, tile, tile, tile)
     # brute force at a few nodes: the min over the node's widened window
@@ -157,18 +159,16 @@ def test_serial_kernels_are_their_own_builds():
     import subprocess
     import sys
 
-    import o3d_fluidsurf.kernels.features as _features
     import o3d_fluidsurf.kernels.pruning as _pruning
     import o3d_fluidsurf.kernels.runtime as _runtime
 
     if not _runtime.HAVE_NUMBA:
         pytest.skip("needs numba")
     for serial, parallel in [
-        ("gather_strided_serial", "_gather_strided_py"),
         ("gather_boxes_serial", "_gather_boxes_py"),
         ("window_min_serial", "_window_min_py"),
     ]:
-        module = _features if "strided" in serial else _pruning
+        module = _pruning
         kernel = getattr(module, serial)
         kernel = getattr(kernel, "dispatcher", kernel)  # under the SLP wrapper
         assert kernel.py_func.__qualname__ != getattr(module, parallel).__qualname__
@@ -176,11 +176,11 @@ def test_serial_kernels_are_their_own_builds():
     code = """
 import threading, numpy as np
 from o3d_fluidsurf.structures.blocks import BlockGrid
-g = BlockGrid.from_points(np.arange(300).reshape(100, 3), np.ones(100), fill=0.0, block=16)
-g.gather_boxes(np.zeros((4, 3), np.int64), 9, stride=2)  # the parallel build first
+g = BlockGrid.from_points(np.arange(300).reshape(100, 3), np.ones(100, np.float32), fill=0.0)
+g.gather_boxes(np.zeros((4, 3), np.int64), 9)  # the parallel build first
 def work():
     for _ in range(200):
-        g.gather_boxes(np.zeros((4, 3), np.int64), 9, stride=2, parallel=False)
+        g.gather_boxes(np.zeros((4, 3), np.int64), 9, parallel=False)
 ts = [threading.Thread(target=work) for _ in range(2)]
 [t.start() for t in ts]; [t.join() for t in ts]
 print("ok")
@@ -248,11 +248,13 @@ def test_wide_margins_do_not_overflow_the_counts():
     occ = pruning.occupancy_grid(np.stack([X.ravel(), Y.ravel(), Z.ravel()], -1))
     tiles = np.array([[5, 5, 5], [4, 5, 5]])
     for margin in (63, 64):
-        a = pruning.label_tiles(occ, tiles, 16, 2000 / 4096, margin, compiled=True)
-        b = pruning.label_tiles(occ, tiles, 16, 2000 / 4096, margin, compiled=False)
+        a = pruning.label_tiles(occ, tiles, 16, 2000 / 4096, margin)
+        with reference_kernels():
+            b = pruning.label_tiles(occ, tiles, 16, 2000 / 4096, margin)
         np.testing.assert_array_equal(a, b)
         assert (a == pruning.INSIDE).any()
     cells = np.ones((1, 42, 42, 42), np.float32)
     cells.reshape(-1)[:65536] = 0.0  # exactly 2¹⁶ cells below the threshold in the one window
-    for compiled in (True, False):
-        assert not pruning.feature_inside(cells, 1, 0.6, compiled=compiled).any()
+    for reference in (False, True):
+        with reference_kernels(reference):
+            assert not pruning.feature_inside(cells, 1, 0.6).any()

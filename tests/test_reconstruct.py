@@ -6,15 +6,16 @@ weights); surface quality is measured with the shipped model in test_model.py.
 
 from __future__ import annotations
 
-import importlib
-
 import numpy as np
 import open3d as o3d
 import pytest
 from conftest import ball_particles
 
 import o3d_fluidsurf as fs
+import o3d_fluidsurf.engine.jobs as jobs_mod
+import o3d_fluidsurf.engine.reconstruct as rec_mod
 from o3d_fluidsurf.errors import InputError, InputTypeError, MemoryBudgetError
+from o3d_fluidsurf.kernels.runtime import reference_kernels
 
 DX = 0.05
 
@@ -190,30 +191,30 @@ def test_compiled_job_kernels_match_numpy(doubling, monkeypatch, shipped_model_p
     # a scene with isolated particles and a body, so that single tiles and blocks of
     # eight tiles both run and the feature rule prunes
 
-    rec_mod = importlib.import_module("o3d_fluidsurf.engine.reconstruct")
     rng = np.random.default_rng(12)
     pts = np.concatenate([ball_particles(24000, 0.45, seed=2), rng.uniform(-0.8, 0.8, (40, 3))])  # ~2 per cell
     params = fs.ReconstructionParams(doubling=doubling)
     model = fs.load_model(shipped_model_path)
     kinds = set()
     crops = set()
-    jobs = rec_mod._Reconstruction._jobs
+    plan = jobs_mod.plan_jobs
 
-    def spy(self, tiles, todo, stagger_labels):
-        out = jobs(self, tiles, todo, stagger_labels)
-        kinds.update(mem.shape[1] for _, mem, _, _ in out)
-        crops.update(crop for _, mem, _, crop in out if mem.shape[1] == 1)
+    def spy(*args):
+        out = plan(*args)
+        kinds.update(job.members.shape[1] for job in out)
+        crops.update(job.crop for job in out if job.members.shape[1] == 1)
         return out
 
-    monkeypatch.setattr(rec_mod._Reconstruction, "_jobs", spy)
+    monkeypatch.setattr(rec_mod, "plan_jobs", spy)
     a = fs.reconstruct(pts, 0.03, params=params, model=model, threads=1)
     assert kinds == {1, 2}  # single tiles and blocks of 2×2×2 tiles
     if doubling:
         assert (8, 8, 8) in crops and len(crops) > 1  # whole tiles and halves of tiles
-    monkeypatch.setattr(rec_mod, "HAVE_NUMBA", False)
-    b = fs.reconstruct(pts, 0.03, params=params, model=model, threads=1)
+    with reference_kernels():  # every stage on its numpy reference
+        b = fs.reconstruct(pts, 0.03, params=params, model=model, threads=1)
     np.testing.assert_array_equal(a.grid.keys, b.grid.keys)
-    np.testing.assert_allclose(a.grid.data, b.grid.data, rtol=0, atol=1e-6 * 0.03)
+    # the whole pipeline on its references: feature sums in another order, the torch head
+    np.testing.assert_allclose(a.grid.data, b.grid.data, rtol=0, atol=1e-5 * 0.03)
     for key in ("nodes_inferred", "nodes_computed", "nodes_pruned_inside", "nodes_pruned_outside"):
         assert a.stats[key] == b.stats[key]
     assert a.stats["nodes_pruned_inside"] > 0
@@ -227,7 +228,6 @@ def test_budget_checked_again_with_the_feature_blocks(random_model):
     from o3d_fluidsurf.engine import pruning
     from o3d_fluidsurf.structures.particles import grid_origin
 
-    rec_mod = importlib.import_module("o3d_fluidsurf.engine.reconstruct")
     pts = np.random.default_rng(13).uniform(0, 400, (3000, 3))
     dx = 0.5
     u = (pts - grid_origin(pts, dx) * dx) / dx
@@ -240,13 +240,12 @@ def test_budget_checked_again_with_the_feature_blocks(random_model):
 
 
 def test_crops():
-    rec_mod = importlib.import_module("o3d_fluidsurf.engine.reconstruct")
     infer = np.zeros((5, 8, 8, 8), bool)
     infer[0, 1, 2, 3] = True  # one node: 4 on every axis, from it
     infer[1, 5:, :, 6] = True  # x 5..7 (moved back to 4..7), whole y, z from 6 moved back to 4
     infer[2, 3:5, 0, 0] = True  # straddles the middle in x: still 4 wide
     infer[3, 0, 0, 0] = infer[3, 7, 0, 7] = True  # spans x and z
-    lo, shape = rec_mod._crops(infer)
+    lo, shape = jobs_mod.crops(infer)
     np.testing.assert_array_equal(shape, [[4, 4, 4], [4, 8, 4], [4, 4, 4], [8, 4, 8], [8, 8, 8]])
     np.testing.assert_array_equal(lo, [[1, 2, 3], [4, 0, 4], [3, 0, 0], [0, 0, 0], [0, 0, 0]])
     rng = np.random.default_rng(2)
@@ -256,7 +255,7 @@ def test_crops():
         e = np.maximum(e, a + 1)
         b[a[0] : e[0], a[1] : e[1], a[2] : e[2]] = rng.random((e - a).tolist()) < 0.3
     for cases in (infer, boxes):
-        lo, shape = rec_mod._crops(cases)
+        lo, shape = jobs_mod.crops(cases)
         assert (shape % 4 == 0).all() and (lo >= 0).all() and (lo + shape <= cases.shape[1]).all()
         for i in range(len(cases)):  # every node to infer lies in its crop
             sel = cases[
@@ -274,13 +273,12 @@ def test_crops():
 @pytest.mark.parametrize("precision", ["float32", "bfloat16"])
 def test_cropped_boxes_give_the_values_of_whole_boxes(monkeypatch, shipped_model_path, precision):
     # the network on cropped tiles and regions (smaller dense-form boxes) against whole ones
-    rec_mod = importlib.import_module("o3d_fluidsurf.engine.reconstruct")
     rng = np.random.default_rng(21)
     pts = np.concatenate([ball_particles(12000, 0.4, seed=5), rng.uniform(-0.7, 0.7, (30, 3))])
     params = fs.ReconstructionParams(precision=precision)
     model = fs.load_model(shipped_model_path)
     a = fs.reconstruct(pts, 0.03, params=params, model=model, threads=2)
-    whole = rec_mod._crops
+    whole = jobs_mod.crops
     shapes = set()
 
     def no_crop(infer):
@@ -288,7 +286,7 @@ def test_cropped_boxes_give_the_values_of_whole_boxes(monkeypatch, shipped_model
         shapes.update(map(tuple, shape.tolist()))
         return np.zeros_like(lo), np.full_like(shape, infer.shape[1])
 
-    monkeypatch.setattr(rec_mod, "_crops", no_crop)
+    monkeypatch.setattr(jobs_mod, "crops", no_crop)
     b = fs.reconstruct(pts, 0.03, params=params, model=model, threads=2)
     assert any(max(sh) == 16 and min(sh) < 16 for sh in shapes)  # cropped regions were there
     assert a.stats["nodes_computed"] < b.stats["nodes_computed"]
@@ -298,30 +296,27 @@ def test_cropped_boxes_give_the_values_of_whole_boxes(monkeypatch, shipped_model
     np.testing.assert_allclose(a.grid.data, b.grid.data, rtol=0, atol=(2e-6 if precision == "float32" else 2e-3) * 0.03)
 
 
-def test_stagger_flags_compiled_matches_numpy(monkeypatch):
-    rec_mod = importlib.import_module("o3d_fluidsurf.engine.reconstruct")
+def test_stagger_flags_compiled_matches_numpy():
     rng = np.random.default_rng(3)
     labels = rng.choice(np.array([-1, 0, 1], np.int8), size=(7, 16, 16, 16), p=[0.45, 0.002, 0.548])
     labels[2] = 1
-    fast = rec_mod._stagger_flags(labels, 0)
-    monkeypatch.setattr(rec_mod, "HAVE_NUMBA", False)
-    import o3d_fluidsurf.kernels.runtime as K
-
-    monkeypatch.setattr(K, "HAVE_NUMBA", False)
-    ref = rec_mod._stagger_flags(labels, 0)
+    fast = jobs_mod.stagger_flags(labels, 0)
+    with reference_kernels():
+        ref = jobs_mod.stagger_flags(labels, 0)
     np.testing.assert_array_equal(fast, ref)
     assert fast[0].any() and not fast[2].any()
 
 
 def test_numpy_huge_pages_restored_after_reconstruct():
-    rec_mod = importlib.import_module("o3d_fluidsurf.engine.reconstruct")
+    from o3d_fluidsurf.kernels.memory import small_pages
+
     setter = np.core.multiarray._set_madvise_hugepage
     before = setter(True)
     try:
         seen = []
-        with rec_mod._small_pages():
+        with small_pages():
             seen.append(setter(False))  # off inside
-            with rec_mod._small_pages():  # nested (another thread's reconstruction)
+            with small_pages():  # nested (another thread's reconstruction)
                 pass
             seen.append(setter(False))  # still off after the inner one ends
         assert seen == [False, False]
@@ -335,29 +330,24 @@ def test_numpy_huge_pages_restored_after_reconstruct():
 def test_compiled_conv0_path_matches_run_dense(monkeypatch, shipped_model_path):
     # bfloat16 on the CPU: conv0 and the crops in one compiled pass from the float32
     # boxes against numpy copies, torch's conversion and oneDNN's conv0 (run_dense)
-    rec_mod = importlib.import_module("o3d_fluidsurf.engine.reconstruct")
+    from o3d_fluidsurf.engine.network_stage import Network
+
     rng = np.random.default_rng(22)
     pts = np.concatenate([ball_particles(6000, 0.35, seed=6), rng.uniform(-0.6, 0.6, (25, 3))])
     params = fs.ReconstructionParams(precision="bfloat16")
     model = fs.load_model(shipped_model_path)
     used = []
-    init = rec_mod._Reconstruction.__init__
+    compiled = Network.compiled_conv0
 
-    def spy(self, *args, **kwargs):
-        init(self, *args, **kwargs)
-        used.append(self.compiled_conv0)
+    def spy(self):
+        used.append(compiled.fget(self))
+        return used[-1]
 
-    monkeypatch.setattr(rec_mod._Reconstruction, "__init__", spy)
+    monkeypatch.setattr(Network, "compiled_conv0", property(spy))
     a = fs.reconstruct(pts, 0.03, params=params, model=model, threads=2)
-
-    def reference(self, *args, **kwargs):
-        init(self, *args, **kwargs)
-        self.compiled_conv0 = False
-        used.append(False)
-
-    monkeypatch.setattr(rec_mod._Reconstruction, "__init__", reference)
+    assert used and all(used)
+    monkeypatch.setattr(Network, "compiled_conv0", property(lambda self: False))
     b = fs.reconstruct(pts, 0.03, params=params, model=model, threads=2)
-    assert used == [True, False]
     np.testing.assert_array_equal(a.grid.keys, b.grid.keys)
     # products in tap order as in the AMX tiles: the same bits here; allow a bfloat16
     # rounding flip of conv0's output (its sums rounded in another order)
@@ -367,15 +357,14 @@ def test_compiled_conv0_path_matches_run_dense(monkeypatch, shipped_model_path):
 
 def test_jobs_hold_at_most_batch_tiles_boxes():
     # small crops share jobs by nodes, but every box is gathered whole: the count is capped
-    rec_mod = importlib.import_module("o3d_fluidsurf.engine.reconstruct")
     n = 100
     origins = np.zeros((n, 3), np.int64)
     members = np.arange(n)[:, None, None, None]
     lo = np.zeros((n, 3), np.int64)
     shape = np.tile([4, 4, 4], (n, 1))
     shape[:10] = 8
-    jobs = rec_mod._Reconstruction._batched(origins, members, lo, shape, 32 * 512, 32)
-    sizes = sorted((len(org), crop) for org, _, _, crop in jobs)
+    jobs = jobs_mod._batched(origins, members, lo, shape, 32 * 512, 32)
+    sizes = sorted((len(job.origins), job.crop) for job in jobs)
     assert sum(s for s, _ in sizes) == n and max(s for s, _ in sizes) <= 32
     assert all(crop in {(4, 4, 4), (8, 8, 8)} for _, crop in sizes)
     assert [s for s, c in sizes if c == (8, 8, 8)] == [10]

@@ -22,17 +22,10 @@ from typing import Any
 import numpy as np
 
 from o3d_fluidsurf.errors import InputError
+from o3d_fluidsurf.kernels.runtime import HAVE_NUMBA, njit, prange
 from o3d_fluidsurf.structures.blocks import BLOCK, BlockGrid, pack_keys, unpack_keys
 from o3d_fluidsurf.structures.particles import as_positions, check_voxel_size
 from o3d_fluidsurf.surface import FluidSurface
-
-try:
-    import numba
-
-    HAVE_NUMBA = True
-except ImportError:  # pragma: no cover - numba is a dependency
-    numba = None
-    HAVE_NUMBA = False
 
 __all__ = [
     "BlockScatter",
@@ -120,7 +113,7 @@ def _neighbor_sums_py(x, sorted_keys, order, cell, radius, hs, out):  # pragma: 
     A cell list of cell size ``cell >= radius``: the 3×3 cells around, z-runs consecutive."""
     n = x.shape[0]
     r2 = radius * radius
-    for i in numba.prange(n):
+    for i in prange(n):
         gx = int(math.floor(x[i, 0] / cell))
         gy = int(math.floor(x[i, 1] / cell))
         gz = int(math.floor(x[i, 2] / cell))
@@ -291,12 +284,8 @@ def _expand_pairs_py(ranges, counts_offsets, out_blocks, out_particles):  # prag
                     s += 1
 
 
-if HAVE_NUMBA:
-    _block_ranges = numba.njit(cache=True, nogil=True)(_block_ranges_py)
-    _expand_pairs = numba.njit(cache=True, nogil=True)(_expand_pairs_py)
-else:  # pragma: no cover
-    _block_ranges = _block_ranges_py
-    _expand_pairs = _expand_pairs_py
+_block_ranges = njit(cache=True, nogil=True)(_block_ranges_py)
+_expand_pairs = njit(cache=True, nogil=True)(_expand_pairs_py)
 
 
 def make_scatter(positions: np.ndarray, h: float, reach: np.ndarray | float) -> BlockScatter:
@@ -371,7 +360,7 @@ def _scatter_zb_py(block_coords, offsets, particles, u, radius, acc):  # pragma:
     """
     nb = block_coords.shape[0]
     r2 = radius * radius
-    for b in numba.prange(nb):
+    for b in prange(nb):
         bx = block_coords[b, 0] * 8
         by = block_coords[b, 1] * 8
         bz = block_coords[b, 2] * 8
@@ -407,7 +396,7 @@ def _scatter_cubic_py(block_coords, offsets, particles, u, support, weight, acc)
     nb = block_coords.shape[0]
     r2 = support * support
     sigma = 8.0 / (math.pi * support**3)
-    for b in numba.prange(nb):
+    for b in prange(nb):
         bx = block_coords[b, 0] * 8
         by = block_coords[b, 1] * 8
         bz = block_coords[b, 2] * 8
@@ -444,7 +433,7 @@ def _scatter_aniso_py(block_coords, offsets, particles, u, g, reach, weight, acc
     ``g`` is ``(N, 3, 3)`` in inverse node units; ``reach (N, 3)`` bounds the support's box.
     """
     nb = block_coords.shape[0]
-    for b in numba.prange(nb):
+    for b in prange(nb):
         bx = block_coords[b, 0] * 8
         by = block_coords[b, 1] * 8
         bz = block_coords[b, 2] * 8
@@ -481,11 +470,8 @@ def _scatter_aniso_py(block_coords, offsets, particles, u, g, reach, weight, acc
                             acc[b, i, j, k] += wp * w
 
 
-if HAVE_NUMBA:
-    _jit = numba.njit(cache=True, nogil=True, parallel=True)
-    scatter_zb = _jit(_scatter_zb_py)
-    scatter_cubic = _jit(_scatter_cubic_py)
-    scatter_aniso = _jit(_scatter_aniso_py)
-    _neighbor_sums = _jit(_neighbor_sums_py)
-else:  # pragma: no cover - numba is a dependency; these would be far too slow in Python
-    scatter_zb = scatter_cubic = scatter_aniso = _neighbor_sums = None
+_jit = njit(cache=True, nogil=True, parallel=True)
+scatter_zb = _jit(_scatter_zb_py)
+scatter_cubic = _jit(_scatter_cubic_py)
+scatter_aniso = _jit(_scatter_aniso_py)
+_neighbor_sums = _jit(_neighbor_sums_py)

@@ -40,7 +40,6 @@ import numpy as np
 
 from o3d_fluidsurf.baselines._common import (
     DEFAULT_BAND_H,
-    HAVE_NUMBA,
     BlockScatter,
     check_inputs,
     flat_level_scale,
@@ -49,12 +48,10 @@ from o3d_fluidsurf.baselines._common import (
     scatter_cubic,
     surface_from_blocks,
 )
+from o3d_fluidsurf.kernels.runtime import njit
 from o3d_fluidsurf.structures.blocks import BLOCK
 from o3d_fluidsurf.structures.particles import check_voxel_size
 from o3d_fluidsurf.surface import FluidSurface
-
-if HAVE_NUMBA:
-    import numba
 
 __all__ = ["mesh_distance_reference", "splashsurf", "splashsurf_cubic", "splashsurf_smoothed"]
 
@@ -378,12 +375,9 @@ def _triangle_distances_py(v, tris, reach, block_coords, lo, index, dist):  # pr
                         dist[flat] = min(dist[flat], d)
 
 
-if HAVE_NUMBA:
-    _point_segment_d2 = numba.njit(cache=True, nogil=True, inline="always")(_point_segment_d2)
-    _point_triangle_d2 = numba.njit(cache=True, nogil=True, inline="always")(_point_triangle_d2)
-    _triangle_distances = numba.njit(cache=True, nogil=True)(_triangle_distances_py)
-else:  # pragma: no cover
-    _triangle_distances = _triangle_distances_py
+_point_segment_d2 = njit(cache=True, nogil=True, inline="always")(_point_segment_d2)
+_point_triangle_d2 = njit(cache=True, nogil=True, inline="always")(_point_triangle_d2)
+_triangle_distances = njit(cache=True, nogil=True)(_triangle_distances_py)
 
 
 def mesh_distance_reference(vertices: np.ndarray, triangles: np.ndarray, points: np.ndarray) -> np.ndarray:

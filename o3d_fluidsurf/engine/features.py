@@ -15,6 +15,8 @@ import numpy as np
 from o3d_fluidsurf._types import NeighborMethod
 from o3d_fluidsurf.engine.neighbors import radius_pairs
 from o3d_fluidsurf.errors import InputError, MemoryBudgetError
+from o3d_fluidsurf.kernels.features import density, splat_fine
+from o3d_fluidsurf.kernels.runtime import use_compiled
 from o3d_fluidsurf.structures.blocks import KEY_LIMIT, BlockGrid, bounding_box, linear_index, pack_keys, unpack_keys
 
 __all__ = [
@@ -22,14 +24,12 @@ __all__ = [
     "poly6",
     "particle_density",
     "cell_features",
-    "cell_features_reference",
-    "fine_features",
     "stagger_features",
     "StaggeredFeatures",
     "FINE_BLOCK",
 ]
 
-#: Edge of the blocks of :func:`fine_features` (one 8³ coarse block of every stagger).
+#: Fine-lattice points per axis of one 8³ coarse block of all eight staggers.
 FINE_BLOCK = 16
 
 #: Kernel support ``R`` in units of Δx (SPEC §3). The network is trained for this value.
@@ -89,10 +89,7 @@ def particle_density(u: np.ndarray, *, method: NeighborMethod = "cells", mask: n
         if mask.shape != (n,):
             raise InputError(f"mask must have shape ({n},) like the particles, got {mask.shape}")
     if method == "cells":
-        from o3d_fluidsurf.kernels.features import density
-        from o3d_fluidsurf.kernels.runtime import HAVE_NUMBA
-
-        if HAVE_NUMBA:
+        if use_compiled():
             cells = np.floor(u / _DENSITY_CELL).astype(np.int64)
             if n and int(np.abs(cells).max()) >= KEY_LIMIT - 2 * _DENSITY_SPLIT - 2:
                 # the cell keys pack 21 bits per axis (the kernel searches ±2 cells): further
@@ -153,9 +150,7 @@ def _cell_table(sorted_cells: np.ndarray, pad: int) -> tuple[np.ndarray, np.ndar
     return table, lo, dims
 
 
-def cell_features(
-    u: np.ndarray, inv_rho: np.ndarray, *, blocks: np.ndarray | None = None, compiled: bool | None = None
-) -> BlockGrid:
+def cell_features(u: np.ndarray, inv_rho: np.ndarray, *, blocks: np.ndarray | None = None) -> BlockGrid:
     """Splat particles into the sparse feature grid ``m_c = Σ_p W(|x_c − u_p|) / ρ_p``.
 
     Cell ``c`` has its centre at ``c + ½`` (cell units, relative to the origin that
@@ -169,8 +164,6 @@ def cell_features(
     blocks : (K, 3) int64 block coordinates or None. Only these 8³ blocks are
         computed (exactly: every particle that reaches them is summed); None: every
         block within R of a particle.
-    compiled : bool or None, use the numba kernel (None: when numba is installed);
-        False runs the vectorised numpy splat (same values up to summation order).
 
     Returns
     -------
@@ -178,12 +171,13 @@ def cell_features(
         every cell within R of a particle (and only blocks touching one), else the
         blocks asked for (all of them, zeros included).
     """
-    import o3d_fluidsurf.kernels.runtime as _runtime
-
-    if compiled is None:
-        compiled = _runtime.HAVE_NUMBA
-    if compiled:
+    if use_compiled():
         return _cell_features_compiled(u, inv_rho, blocks)
+    return _cell_features_numpy(u, inv_rho, blocks)
+
+
+def _cell_features_numpy(u: np.ndarray, inv_rho: np.ndarray, blocks: np.ndarray | None) -> BlockGrid:
+    """The reference of :func:`cell_features`: a vectorised numpy splat (the same values up to summation order)."""
     keys_parts: list[np.ndarray] = []
     sums_parts: list[np.ndarray] = []
     base_all = np.floor(u - (KERNEL_RADIUS + 0.5)).astype(np.int64) + 1
@@ -282,19 +276,8 @@ class StaggeredFeatures:
             raise InputError(f"abc must be a stagger in {{0, 1}}³, got {abc!r}")
         return BlockGrid(self.keys, self.data[a, b, c], self.fill)
 
-    def interleaved(self) -> BlockGrid:
-        """All staggers on the fine lattice: 16³ blocks where fine point ``G = 2c + a``
-        (per axis) holds cell ``c`` of stagger ``a`` (what :func:`fine_features` returns)."""
-        k = len(self)
-        fine = self.data.transpose(3, 4, 0, 5, 1, 6, 2)  # [k, i, a, j, b, l, c]
-        return BlockGrid(
-            self.keys, np.ascontiguousarray(fine).reshape(k, FINE_BLOCK, FINE_BLOCK, FINE_BLOCK), self.fill
-        )
 
-
-def stagger_features(
-    u: np.ndarray, inv_rho: np.ndarray, *, blocks: np.ndarray | None = None, compiled: bool | None = None
-) -> StaggeredFeatures:
+def stagger_features(u: np.ndarray, inv_rho: np.ndarray, *, blocks: np.ndarray | None = None) -> StaggeredFeatures:
     """The features of all eight staggers (SPEC §5) in one pass over the particles.
 
     Stagger ``(a, b, c)`` holds :func:`cell_features` of the particles shifted by
@@ -306,22 +289,14 @@ def stagger_features(
     inv_rho : (N,) float64, ``1 / ρ_p`` (0 for particles that need not be summed).
     blocks : (K, 3) int64 or None, coordinates of the 8³ coarse blocks to compute (on
         every stagger). None: every block within reach of a particle.
-    compiled : bool or None, the numba kernel (one splat on the fine lattice of all
-        staggers; None: when numba is installed); False runs eight numpy
-        :func:`cell_features` splats (the reference).
 
     Returns
     -------
     StaggeredFeatures with the blocks asked for (all of them, zeros included) or, with
     ``blocks=None``, the blocks non-zero on some stagger.
     """
-    import o3d_fluidsurf.kernels.features as _features
-    import o3d_fluidsurf.kernels.runtime as _runtime
-
     u = np.asarray(u, np.float64)
     inv_rho = np.asarray(inv_rho, np.float64)
-    if compiled is None:
-        compiled = _runtime.HAVE_NUMBA
     live = inv_rho > 0.0
     g = 2.0 * u[live] - 1.0  # the fine frame: point G at G + 1 half-cells
     if blocks is None:
@@ -332,69 +307,32 @@ def stagger_features(
         keys = np.unique(pack_keys((starts[:, None, :] + around[None]).reshape(-1, 3)))
     else:
         keys = np.unique(pack_keys(np.asarray(blocks, np.int64).reshape(-1, 3)))
-    if not compiled:
+    if use_compiled():
+        data = _stagger_splat_compiled(g, inv_rho[live], keys)
+    else:  # the reference: eight numpy splats, one per stagger
         data = np.zeros((2, 2, 2, keys.shape[0], 8, 8, 8), np.float32)
         for abc in np.ndindex(2, 2, 2):
-            shifted = cell_features(
-                u - 0.5 * np.asarray(abc, np.float64), inv_rho, blocks=unpack_keys(keys), compiled=False
-            )
+            shifted = _cell_features_numpy(u - 0.5 * np.asarray(abc, np.float64), inv_rho, unpack_keys(keys))
             data[abc] = shifted.data
-    else:
-        pkeys_all = pack_keys(np.floor_divide(np.floor(g).astype(np.int64), FINE_BLOCK))
-        order = np.argsort(pkeys_all, kind="stable")
-        pk = pkeys_all[order]
-        pstarts = _run_starts(pk)
-        radius = 2.0 * KERNEL_RADIUS  # in half-cells
-        # W in cell units: (R² − r²)³ = ((2R)² − (2r)²)³ / 64
-        w = inv_rho[live][order] * (315.0 / (64.0 * math.pi * KERNEL_RADIUS**9) / 64.0)
-        data = _features.splat_fine(
-            np.ascontiguousarray(g[order]), np.ascontiguousarray(w), pk[pstarts[:-1]], pstarts, keys, radius
-        )
     if blocks is None:
         nonzero = data.reshape(8, len(keys), -1).any(axis=(0, 2))
         return StaggeredFeatures(keys[nonzero], np.ascontiguousarray(data[:, :, :, nonzero]))
     return StaggeredFeatures(keys, data)
 
 
-def fine_features(
-    u: np.ndarray, inv_rho: np.ndarray, *, blocks: np.ndarray | None = None, compiled: bool | None = None
-) -> BlockGrid:
-    """The features of all eight staggers (SPEC §5) at once, interleaved on the fine lattice.
+def _stagger_splat_compiled(g: np.ndarray, inv_rho: np.ndarray, keys: np.ndarray) -> np.ndarray:
+    """All eight staggers' blocks ``keys`` in one compiled splat on the fine lattice.
 
-    Fine point ``G`` (per axis) is cell ``c = (G − a) / 2`` of stagger ``a = G mod 2``;
-    its centre lies at ``(G + 1) / 2`` cell units, and its value is the one
-    :func:`cell_features` gives that cell for the particles shifted by ``−a/2``. So
-    ``grid.gather_boxes(2·lows + (a, b, c), size, stride=2)`` reads the cells
-    ``[lows, lows + size)`` of stagger ``(a, b, c)``. :func:`stagger_features` computes
-    the same values with each stagger's blocks apart (what the reconstruction reads).
-
-    Parameters
-    ----------
-    u, inv_rho, blocks, compiled : as in :func:`stagger_features`.
-
-    Returns
-    -------
-    features : BlockGrid of float32 16³ blocks, fill 0, with the blocks asked for
-        (all of them, zeros included) or, with ``blocks=None``, the non-zero ones.
+    g : (N, 3) float64, particles in half-cells (fine frame); inv_rho : (N,) float64 > 0.
+    Returns (2, 2, 2, K, 8, 8, 8) float32.
     """
-    return stagger_features(u, inv_rho, blocks=blocks, compiled=compiled).interleaved()
-
-
-def cell_features_reference(u: np.ndarray, inv_rho: np.ndarray, cells: np.ndarray) -> np.ndarray:
-    """Brute-force ``m_c`` at the given cells — the obviously correct reference.
-
-    Parameters
-    ----------
-    u : (N, 3) float64, particles in cell units; inv_rho : (N,) float64.
-    cells : (M, 3) int64, cell indices.
-
-    Returns
-    -------
-    m : (M,) float64.
-    """
-    centres = np.asarray(cells, dtype=np.float64) + 0.5
-    out = np.zeros(centres.shape[0])
-    for i in range(0, centres.shape[0], 2048):
-        d2 = ((centres[i : i + 2048, None, :] - u[None, :, :]) ** 2).sum(axis=-1)
-        out[i : i + 2048] = poly6(d2) @ inv_rho
-    return out
+    pkeys_all = pack_keys(np.floor_divide(np.floor(g).astype(np.int64), FINE_BLOCK))
+    order = np.argsort(pkeys_all, kind="stable")
+    pk = pkeys_all[order]
+    pstarts = _run_starts(pk)
+    radius = 2.0 * KERNEL_RADIUS  # in half-cells
+    # W in cell units: (R² − r²)³ = ((2R)² − (2r)²)³ / 64
+    w = inv_rho[order] * (315.0 / (64.0 * math.pi * KERNEL_RADIUS**9) / 64.0)
+    return splat_fine(  # type: ignore[no-any-return]
+        np.ascontiguousarray(g[order]), np.ascontiguousarray(w), pk[pstarts[:-1]], pstarts, keys, radius
+    )

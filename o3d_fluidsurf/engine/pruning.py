@@ -11,6 +11,8 @@ from __future__ import annotations
 
 import numpy as np
 
+from o3d_fluidsurf.kernels.pruning import tile_labels, window_min, window_min_serial
+from o3d_fluidsurf.kernels.runtime import use_compiled
 from o3d_fluidsurf.structures.blocks import BLOCK, BlockGrid, bounding_box, linear_index, pack_keys, unpack_keys
 
 __all__ = [
@@ -18,7 +20,6 @@ __all__ = [
     "occupancy_grid",
     "candidate_tiles",
     "window_counts",
-    "window_counts_reference",
     "classify",
     "feature_inside",
     "label_tiles",
@@ -145,8 +146,6 @@ def label_tiles(
     tile: int,
     inside_fraction: float,
     margin: int,
-    *,
-    compiled: bool | None = None,
 ) -> np.ndarray:
     """Prune labels of the fine nodes of each tile.
 
@@ -157,29 +156,30 @@ def label_tiles(
     at least ``margin`` nodes away from the inferred band, so the zero level set and
     the values next to it never depend on pruning.
 
-    compiled : bool or None, the numba kernel (gather, running-sum counts, classes and
-        erosion per tile in one pass; None: when numba is installed) or the numpy
-        reference (summed-volume table and scipy's minimum filter). Same labels.
+    The compiled kernel (gather, running-sum counts, classes and erosion per tile in
+    one pass) or the numpy reference (summed-volume table and scipy's minimum filter),
+    by :func:`~o3d_fluidsurf.kernels.runtime.use_compiled`; the same labels.
 
     Returns
     -------
     labels : (T, tile, tile, tile) int8, ``INSIDE``, ``OUTSIDE`` or ``INFER``.
     """
+    if not use_compiled():
+        return _label_tiles_numpy(occupancy, tiles, tile, inside_fraction, margin)
+    tiles = np.asarray(tiles, np.int64).reshape(-1, 3)
+    if occupancy.data.dtype != np.uint8:
+        raise ValueError("occupancy must be a uint8 BlockGrid from occupancy_grid()")
+    edge = tile + 2 * margin
+    lows = np.ascontiguousarray(tiles * tile - margin - _HALF)
+    threshold = float(inside_fraction * WINDOW_FINE**3)
+    return tile_labels(occupancy.keys, occupancy.data, lows, edge + WINDOW_FINE, edge, threshold, margin)  # type: ignore[no-any-return]
+
+
+def _label_tiles_numpy(
+    occupancy: BlockGrid, tiles: np.ndarray, tile: int, inside_fraction: float, margin: int
+) -> np.ndarray:
+    """The reference of :func:`label_tiles`: a summed-volume table and scipy's minimum filter."""
     from scipy.ndimage import minimum_filter1d
-
-    import o3d_fluidsurf.kernels.pruning as _pruning
-    import o3d_fluidsurf.kernels.runtime as _runtime
-
-    if compiled is None:
-        compiled = _runtime.HAVE_NUMBA
-    if compiled:
-        tiles = np.asarray(tiles, np.int64).reshape(-1, 3)
-        if occupancy.data.dtype != np.uint8:
-            raise ValueError("occupancy must be a uint8 BlockGrid from occupancy_grid()")
-        edge = tile + 2 * margin
-        lows = np.ascontiguousarray(tiles * tile - margin - _HALF)
-        threshold = float(inside_fraction * WINDOW_FINE**3)
-        return _pruning.tile_labels(occupancy.keys, occupancy.data, lows, edge + WINDOW_FINE, edge, threshold, margin)
 
     counts = window_counts(occupancy, tiles, tile, pad=margin)
     labels = classify(counts, inside_fraction)
@@ -195,24 +195,7 @@ def label_tiles(
     return np.ascontiguousarray(labels)
 
 
-def window_counts_reference(fine_cells: np.ndarray, nodes: np.ndarray) -> np.ndarray:
-    """Brute-force counts: distinct occupied fine cells in ``[N−8, N+8)³`` for each node.
-
-    Parameters
-    ----------
-    fine_cells : (N, 3) int64, fine cell of each particle; nodes : (M, 3) int64.
-    """
-    occ = np.unique(fine_cells, axis=0)
-    out = np.empty(nodes.shape[0], np.int64)
-    for i, n in enumerate(nodes):
-        inside = ((occ >= n - _HALF) & (occ < n + _HALF)).all(axis=1)
-        out[i] = int(inside.sum())
-    return out
-
-
-def feature_inside(
-    cells: np.ndarray, tile: int, threshold: float, *, compiled: bool | None = None, parallel: bool = True
-) -> np.ndarray:
+def feature_inside(cells: np.ndarray, tile: int, threshold: float, *, parallel: bool = True) -> np.ndarray:
     """Our inside rule, from the features the network would see (SPEC §6 welcomes one).
 
     A node is inside when every feature in its 8³ window, widened by ``k`` cells on
@@ -226,28 +209,25 @@ def feature_inside(
     ----------
     cells : (T, tile + 7 + 2k, …) float32, features of each tile widened by ``k``.
     tile : int, coarse nodes per tile edge.
-    compiled : bool or None, the numba kernel (separable running counts of the cells
-        below the threshold; None: when numba is installed) or numpy's sliding windows
-        (the reference; same result).
     parallel : bool, the compiled kernel on all kernel threads or on the calling one.
 
     Returns
     -------
     inside : (T, tile, tile, tile) bool.
     """
-    from numpy.lib.stride_tricks import sliding_window_view
-
-    import o3d_fluidsurf.kernels.pruning as _pruning
-    import o3d_fluidsurf.kernels.runtime as _runtime
-
-    if compiled is None:
-        compiled = _runtime.HAVE_NUMBA
     cells = np.asarray(cells)
     if cells.ndim != 4 or len(set(cells.shape[1:])) != 1 or cells.shape[1] < tile:
         raise ValueError(f"cells must be (T, E, E, E) boxes with E >= tile = {tile}, got shape {cells.shape}")
-    if compiled:
-        kernel = _pruning.window_min if parallel else _pruning.window_min_serial
-        return kernel(np.ascontiguousarray(cells, np.float32), int(tile), np.float32(threshold))
+    if not use_compiled():
+        return _feature_inside_numpy(cells, tile, threshold)
+    kernel = window_min if parallel else window_min_serial
+    return kernel(np.ascontiguousarray(cells, np.float32), int(tile), np.float32(threshold))  # type: ignore[no-any-return]
+
+
+def _feature_inside_numpy(cells: np.ndarray, tile: int, threshold: float) -> np.ndarray:
+    """The reference of :func:`feature_inside`: numpy's sliding windows (the same result)."""
+    from numpy.lib.stride_tricks import sliding_window_view
+
     w = cells.shape[1] - tile + 1  # window edge 8 + 2k
     m = cells
     for axis in (1, 2, 3):

@@ -29,6 +29,7 @@ from typing import TYPE_CHECKING
 import numpy as np
 
 from o3d_fluidsurf.errors import InputError, InputTypeError, MeshError
+from o3d_fluidsurf.kernels.runtime import use_compiled
 from o3d_fluidsurf.structures.blocks import pack_keys, unpack_keys
 from o3d_fluidsurf.structures.level_set import LevelSet
 
@@ -107,11 +108,11 @@ def _condition(values: np.ndarray, low_nodes: np.ndarray, iso: float, delta: flo
 
 
 def _compiled_kernels() -> ModuleType | None:
-    """The :mod:`._mc_kernels` module, or None without numba (the reference path runs then)."""
-    try:
-        from o3d_fluidsurf.kernels import meshing as _mc_kernels
-    except ImportError:  # pragma: no cover - numba is a dependency
+    """The compiled marching-cubes kernels, or None where the reference runs (the one switch)."""
+    if not use_compiled():
         return None
+    from o3d_fluidsurf.kernels import meshing as _mc_kernels
+
     return _mc_kernels
 
 

@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from o3d_fluidsurf.kernels.runtime import HAVE_NUMBA, _serialised, numba
+from o3d_fluidsurf.kernels.runtime import _serialised, njit, prange
 
 
 def _job_labels_py(labels, members, tile, a, b, c, step, deep):  # pragma: no cover - compiled below
@@ -66,12 +66,9 @@ def _job_store_py(labels, values, members, tile, a, b, c, step, sub_labels, phi,
     return n
 
 
-if HAVE_NUMBA:
-    # called from the network's worker threads: one thread each, no launch lock
-    job_labels = numba.njit(cache=True, nogil=True)(_job_labels_py)
-    job_store = numba.njit(cache=True, nogil=True)(_job_store_py)
-else:  # pragma: no cover
-    job_labels = job_store = None
+# called from the network's worker threads: one thread each, no launch lock
+job_labels = njit(cache=True, nogil=True)(_job_labels_py)
+job_store = njit(cache=True, nogil=True)(_job_store_py)
 
 
 def _block_flags_py(values, band):  # pragma: no cover - compiled below
@@ -80,7 +77,7 @@ def _block_flags_py(values, band):  # pragma: no cover - compiled below
     nt, e = values.shape[0], values.shape[1]
     n = e // 8
     out = np.zeros((nt, n, n, n), np.bool_)
-    for t in numba.prange(nt):
+    for t in prange(nt):
         for x in range(e):
             for y in range(e):
                 row = values[t, x, y]
@@ -94,7 +91,7 @@ def _take_blocks_py(values, tiles, sub):  # pragma: no cover - compiled below
     """The 8³ blocks ``sub[m]`` (M, 3) of tiles ``tiles[m]`` of ``values`` (T, E, E, E) → (M, 8, 8, 8)."""
     m = tiles.shape[0]
     out = np.empty((m, 8, 8, 8), values.dtype)
-    for q in numba.prange(m):
+    for q in prange(m):
         t = tiles[q]
         x0, y0, z0 = 8 * sub[q, 0], 8 * sub[q, 1], 8 * sub[q, 2]
         for x in range(8):
@@ -118,12 +115,9 @@ def _label_counts_py(labels):  # pragma: no cover - compiled below
     return out
 
 
-if HAVE_NUMBA:
-    block_flags = _serialised(numba.njit(cache=True, nogil=True, parallel=True)(_block_flags_py))
-    take_blocks = _serialised(numba.njit(cache=True, nogil=True, parallel=True)(_take_blocks_py))
-    label_counts = numba.njit(cache=True, nogil=True)(_label_counts_py)
-else:  # pragma: no cover
-    block_flags = take_blocks = label_counts = None
+block_flags = _serialised(njit(cache=True, nogil=True, parallel=True)(_block_flags_py))
+take_blocks = _serialised(njit(cache=True, nogil=True, parallel=True)(_take_blocks_py))
+label_counts = njit(cache=True, nogil=True)(_label_counts_py)
 
 
 def _stagger_flags_py(labels, value):  # pragma: no cover - compiled below
@@ -132,7 +126,7 @@ def _stagger_flags_py(labels, value):  # pragma: no cover - compiled below
     reduction over the strided parity axes is ~20× slower, measured)."""
     nt, ex, ey, ez = labels.shape
     out = np.zeros((nt, 2, 2, 2), np.bool_)
-    for t in numba.prange(nt):
+    for t in prange(nt):
         for x in range(ex):
             for y in range(ey):
                 row = labels[t, x, y]
@@ -142,7 +136,4 @@ def _stagger_flags_py(labels, value):  # pragma: no cover - compiled below
     return out
 
 
-if HAVE_NUMBA:
-    stagger_flags = _serialised(numba.njit(cache=True, nogil=True, parallel=True)(_stagger_flags_py))
-else:  # pragma: no cover
-    stagger_flags = None
+stagger_flags = _serialised(njit(cache=True, nogil=True, parallel=True)(_stagger_flags_py))

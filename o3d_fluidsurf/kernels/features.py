@@ -1,4 +1,4 @@
-"""Compiled kernels of the feature stage: cell splat, particle density, fine splat, strided gathers."""
+"""Compiled kernels of the feature stage: cell splat, particle density, the fine splat of all eight staggers."""
 
 from __future__ import annotations
 
@@ -6,7 +6,7 @@ import math
 
 import numpy as np
 
-from o3d_fluidsurf.kernels.runtime import HAVE_NUMBA, KEY_BITS, KEY_OFFSET, _serial_twin, _serialised, _with_slp, numba
+from o3d_fluidsurf.kernels.runtime import KEY_BITS, KEY_OFFSET, _serialised, _with_slp, njit, prange
 
 
 def _splat_py(u, inv_rho, keys, data, radius, slab_starts, order):  # pragma: no cover - compiled below
@@ -20,7 +20,7 @@ def _splat_py(u, inv_rho, keys, data, radius, slab_starts, order):  # pragma: no
     """
     n_slabs = slab_starts.shape[0] - 1
     for colour in range(2):
-        for s2 in numba.prange((n_slabs - colour + 1) // 2):
+        for s2 in prange((n_slabs - colour + 1) // 2):
             s = 2 * s2 + colour
             _splat_range(u, inv_rho, keys, data, radius, order, slab_starts[s], slab_starts[s + 1])
 
@@ -76,7 +76,7 @@ def _touches_py(u, keys, lo_off, hi_off):  # pragma: no cover - compiled below
     n = u.shape[0]
     out = np.zeros(n, np.bool_)
     nk = keys.shape[0]
-    for p in numba.prange(n):
+    for p in prange(n):
         lo0 = (int(math.floor(u[p, 0] + lo_off)) + 1) >> 3
         lo1 = (int(math.floor(u[p, 1] + lo_off)) + 1) >> 3
         lo2 = (int(math.floor(u[p, 2] + lo_off)) + 1) >> 3
@@ -116,7 +116,7 @@ def _density_py(xs, ys, zs, sorted_keys, queries, group_starts, radius, m, table
     ng = group_starts.shape[0] - 1
     nr = (2 * m + 1) * (2 * m + 1)
     use_table = table.shape[0] > 0
-    for g in numba.prange(ng):
+    for g in prange(ng):
         p0 = queries[group_starts[g]]
         gx = int(math.floor(xs[p0] / h))
         gy = int(math.floor(ys[p0] / h))
@@ -188,7 +188,7 @@ def _splat_fine_py(g, w, pkeys, pstarts, bkeys, radius):  # pragma: no cover - c
     R2 = radius * radius
     npk = pkeys.shape[0]
     mask = (1 << KEY_BITS) - 1
-    for bi in numba.prange(nb):
+    for bi in prange(nb):
         key0 = bkeys[bi]
         bx = ((key0 >> (2 * KEY_BITS)) & mask) - KEY_OFFSET
         by = ((key0 >> KEY_BITS) & mask) - KEY_OFFSET
@@ -247,55 +247,10 @@ def _splat_fine_py(g, w, pkeys, pstarts, bkeys, radius):  # pragma: no cover - c
     return out
 
 
-def _gather_strided_py(keys, data, fill, lows, size, stride):  # pragma: no cover - compiled below
-    """Boxes ``lows[t] + stride·[0, size)³`` of a grid of 16³ blocks ``(keys, data)``, ``fill`` elsewhere."""
-    nt = lows.shape[0]
-    out = np.empty((nt, size, size, size), data.dtype)
-    nk = keys.shape[0]
-    span = stride * (size - 1)
-    for t in numba.prange(nt):
-        lx, ly, lz = lows[t, 0], lows[t, 1], lows[t, 2]
-        for bx in range(lx >> 4, ((lx + span) >> 4) + 1):
-            # outputs x with lx + stride·x in [16 bx, 16 bx + 16)
-            x0 = max(0, -((lx - 16 * bx) // stride))
-            x1 = min(size, -((lx - 16 * bx - 16) // stride))
-            for by in range(ly >> 4, ((ly + span) >> 4) + 1):
-                y0 = max(0, -((ly - 16 * by) // stride))
-                y1 = min(size, -((ly - 16 * by - 16) // stride))
-                for bz in range(lz >> 4, ((lz + span) >> 4) + 1):
-                    z0 = max(0, -((lz - 16 * bz) // stride))
-                    z1 = min(size, -((lz - 16 * bz - 16) // stride))
-                    key = (((bx + KEY_OFFSET) << (2 * KEY_BITS)) | ((by + KEY_OFFSET) << KEY_BITS)) | (bz + KEY_OFFSET)
-                    pos = np.searchsorted(keys, key)
-                    if pos < nk and keys[pos] == key:
-                        gz0 = lz - 16 * bz
-                        for x in range(x0, x1):
-                            gx = lx + stride * x - 16 * bx
-                            for y in range(y0, y1):
-                                gy = ly + stride * y - 16 * by
-                                for z in range(z0, z1):
-                                    out[t, x, y, z] = data[pos, gx, gy, gz0 + stride * z]
-                    else:
-                        for x in range(x0, x1):
-                            for y in range(y0, y1):
-                                for z in range(z0, z1):
-                                    out[t, x, y, z] = fill
-    return out
-
-
-if HAVE_NUMBA:
-    _splat_range = numba.njit(cache=True, nogil=True)(_splat_range_py)
-    splat = _serialised(numba.njit(cache=True, nogil=True, parallel=True)(_splat_py))
-    touches = _serialised(numba.njit(cache=True, nogil=True, parallel=True)(_touches_py))
-    # reassociation lets the inner sums vectorise; no other fast-math liberties
-    _row_sum = numba.njit(inline="always", fastmath={"reassoc", "nsz", "contract"})(_row_sum_py)
-    density = _serialised(
-        numba.njit(cache=True, nogil=True, parallel=True, fastmath={"reassoc", "nsz", "contract"})(_density_py)
-    )
-    splat_fine = _serialised(_with_slp(numba.njit(cache=True, nogil=True, parallel=True)(_splat_fine_py)))
-    gather_strided = _serialised(numba.njit(cache=True, nogil=True, parallel=True)(_gather_strided_py))
-    # one-thread twins for callers that already run in parallel threads (the network's
-    # workers): no launch lock, no oversubscription
-    gather_strided_serial = numba.njit(cache=True, nogil=True)(_serial_twin(_gather_strided_py))
-else:  # pragma: no cover
-    splat = touches = density = splat_fine = gather_strided = gather_strided_serial = None
+_splat_range = njit(cache=True, nogil=True)(_splat_range_py)
+splat = _serialised(njit(cache=True, nogil=True, parallel=True)(_splat_py))
+touches = _serialised(njit(cache=True, nogil=True, parallel=True)(_touches_py))
+# reassociation lets the inner sums vectorise; no other fast-math liberties
+_row_sum = njit(inline="always", fastmath={"reassoc", "nsz", "contract"})(_row_sum_py)
+density = _serialised(njit(cache=True, nogil=True, parallel=True, fastmath={"reassoc", "nsz", "contract"})(_density_py))
+splat_fine = _serialised(_with_slp(njit(cache=True, nogil=True, parallel=True)(_splat_fine_py)))

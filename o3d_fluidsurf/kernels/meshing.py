@@ -18,7 +18,8 @@ from __future__ import annotations
 import base64
 
 import numpy as np
-from numba import njit, prange
+
+from o3d_fluidsurf.kernels.runtime import njit, prange
 
 __all__ = [
     "TRI_HAS_CENTRE",

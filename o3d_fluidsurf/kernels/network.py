@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from o3d_fluidsurf.kernels.runtime import HAVE_NUMBA, numba
+from o3d_fluidsurf.kernels.runtime import njit
 
 # Rational approximation of tanh on [-c, c] (odd degree-13 over even degree-6, the
 # minimax fit Eigen uses for float32); |error| < 4e-7 against float64 tanh, tested.
@@ -249,31 +249,27 @@ def _bias_tanh_dot_f32_py(h, bias, w, b2, out):  # pragma: no cover - compiled b
     return out
 
 
-if HAVE_NUMBA:
-    # error_model="numpy": no zero-division checks, which would keep the loops scalar;
-    # "contract": the polynomial's multiply-adds as FMAs (the loops are bound by the
-    # number of vector operations: ~0.4× the time)
-    _tanh32 = numba.njit(inline="always", error_model="numpy", fastmath={"contract"})(_tanh32_py)
-    _bf16_to_f32 = numba.njit(inline="always")(_bf16_to_f32_py)
-    _f32_to_bf16 = numba.njit(inline="always")(_f32_to_bf16_py)
-    # inlined as numba IR: each caller's fastmath flags apply (FMA in float32, none in bfloat16)
-    _conv0_tap_relu = numba.njit(inline="always")(_conv0_tap_relu_py)
-    _crop_mask = numba.njit(inline="always")(_crop_mask_py)
-    tanh32_array = numba.njit(cache=True, error_model="numpy", fastmath={"contract"})(_tanh32_array_py)
-    relu_max_pool = numba.njit(cache=True, nogil=True, error_model="numpy")(_relu_max_pool_py)
-    relu_rows = numba.njit(cache=True, nogil=True, error_model="numpy")(_relu_rows_py)
-    # no "contract": the products and sums rounded one by one, as in the AMX tiles
-    conv0_relu_bf16 = numba.njit(cache=True, nogil=True, error_model="numpy")(_conv0_relu_bf16_py)
-    bias_tanh_bf16 = numba.njit(cache=True, nogil=True, error_model="numpy", fastmath={"contract"})(_bias_tanh_bf16_py)
-    # reassociation lets the dot product vectorise (its order is fixed by the build)
-    bias_tanh_dot_bf16 = numba.njit(cache=True, nogil=True, error_model="numpy", fastmath={"reassoc", "contract"})(
-        _bias_tanh_dot_bf16_py
-    )
-    conv0_relu_f32 = numba.njit(cache=True, nogil=True, error_model="numpy", fastmath={"contract"})(_conv0_relu_f32_py)
-    bias_tanh_f32 = numba.njit(cache=True, nogil=True, error_model="numpy", fastmath={"contract"})(_bias_tanh_f32_py)
-    bias_tanh_dot_f32 = numba.njit(cache=True, nogil=True, error_model="numpy", fastmath={"reassoc", "contract"})(
-        _bias_tanh_dot_f32_py
-    )
-else:  # pragma: no cover
-    tanh32_array = relu_max_pool = relu_rows = conv0_relu_bf16 = bias_tanh_bf16 = bias_tanh_dot_bf16 = None
-    conv0_relu_f32 = bias_tanh_f32 = bias_tanh_dot_f32 = None
+# error_model="numpy": no zero-division checks, which would keep the loops scalar;
+# "contract": the polynomial's multiply-adds as FMAs (the loops are bound by the
+# number of vector operations: ~0.4× the time)
+_tanh32 = njit(inline="always", error_model="numpy", fastmath={"contract"})(_tanh32_py)
+_bf16_to_f32 = njit(inline="always")(_bf16_to_f32_py)
+_f32_to_bf16 = njit(inline="always")(_f32_to_bf16_py)
+# inlined as numba IR: each caller's fastmath flags apply (FMA in float32, none in bfloat16)
+_conv0_tap_relu = njit(inline="always")(_conv0_tap_relu_py)
+_crop_mask = njit(inline="always")(_crop_mask_py)
+tanh32_array = njit(cache=True, error_model="numpy", fastmath={"contract"})(_tanh32_array_py)
+relu_max_pool = njit(cache=True, nogil=True, error_model="numpy")(_relu_max_pool_py)
+relu_rows = njit(cache=True, nogil=True, error_model="numpy")(_relu_rows_py)
+# no "contract": the products and sums rounded one by one, as in the AMX tiles
+conv0_relu_bf16 = njit(cache=True, nogil=True, error_model="numpy")(_conv0_relu_bf16_py)
+bias_tanh_bf16 = njit(cache=True, nogil=True, error_model="numpy", fastmath={"contract"})(_bias_tanh_bf16_py)
+# reassociation lets the dot product vectorise (its order is fixed by the build)
+bias_tanh_dot_bf16 = njit(cache=True, nogil=True, error_model="numpy", fastmath={"reassoc", "contract"})(
+    _bias_tanh_dot_bf16_py
+)
+conv0_relu_f32 = njit(cache=True, nogil=True, error_model="numpy", fastmath={"contract"})(_conv0_relu_f32_py)
+bias_tanh_f32 = njit(cache=True, nogil=True, error_model="numpy", fastmath={"contract"})(_bias_tanh_f32_py)
+bias_tanh_dot_f32 = njit(cache=True, nogil=True, error_model="numpy", fastmath={"reassoc", "contract"})(
+    _bias_tanh_dot_f32_py
+)

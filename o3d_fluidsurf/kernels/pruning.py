@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from o3d_fluidsurf.kernels.runtime import HAVE_NUMBA, KEY_BITS, KEY_OFFSET, _serial_twin, _serialised, _with_slp, numba
+from o3d_fluidsurf.kernels.runtime import KEY_BITS, KEY_OFFSET, _serial_twin, _serialised, _with_slp, njit, prange
 
 
 def _window_sums_py(box, w, o):  # pragma: no cover - compiled below
@@ -79,7 +79,7 @@ def _tile_labels_py(keys, data, lows, size, edge, threshold, margin):  # pragma:
     span = 2 * margin + 1
     out = np.empty((nt, e2, e2, e2), np.int8)
     nk = keys.shape[0]
-    for t in numba.prange(nt):
+    for t in prange(nt):
         box = np.zeros((size, size, size), np.int16)
         lx, ly, lz = lows[t, 0], lows[t, 1], lows[t, 2]
         b0x, b0y, b0z = lx >> 3, ly >> 3, lz >> 3
@@ -153,11 +153,8 @@ def _tile_labels_py(keys, data, lows, size, edge, threshold, margin):  # pragma:
     return out
 
 
-if HAVE_NUMBA:
-    _window_sums = numba.njit(inline="always")(_window_sums_py)
-    tile_labels = _serialised(numba.njit(cache=True, nogil=True, parallel=True)(_tile_labels_py))
-else:  # pragma: no cover
-    tile_labels = None
+_window_sums = njit(inline="always")(_window_sums_py)
+tile_labels = _serialised(njit(cache=True, nogil=True, parallel=True)(_tile_labels_py))
 
 
 def _gather_boxes_py(keys, data, fill, lows, size):  # pragma: no cover - compiled below
@@ -165,7 +162,7 @@ def _gather_boxes_py(keys, data, fill, lows, size):  # pragma: no cover - compil
     nt = lows.shape[0]
     out = np.empty((nt, size, size, size), data.dtype)
     nk = keys.shape[0]
-    for t in numba.prange(nt):
+    for t in prange(nt):
         lx, ly, lz = lows[t, 0], lows[t, 1], lows[t, 2]
         for bx in range(lx >> 3, ((lx + size - 1) >> 3) + 1):
             x0 = max(bx * 8, lx)
@@ -186,11 +183,8 @@ def _gather_boxes_py(keys, data, fill, lows, size):  # pragma: no cover - compil
     return out
 
 
-if HAVE_NUMBA:
-    gather_boxes = _serialised(numba.njit(cache=True, nogil=True, parallel=True)(_gather_boxes_py))
-    gather_boxes_serial = numba.njit(cache=True, nogil=True)(_serial_twin(_gather_boxes_py))
-else:  # pragma: no cover
-    gather_boxes = gather_boxes_serial = None
+gather_boxes = _serialised(njit(cache=True, nogil=True, parallel=True)(_gather_boxes_py))
+gather_boxes_serial = njit(cache=True, nogil=True)(_serial_twin(_gather_boxes_py))
 
 
 def _window_min_py(cells, out_edge, threshold):  # pragma: no cover - compiled below
@@ -206,7 +200,7 @@ def _window_min_py(cells, out_edge, threshold):  # pragma: no cover - compiled b
     out = np.empty((nt, o, o, o), np.bool_)
     if cells.shape[2] != e or cells.shape[3] != e:
         raise ValueError("window_min needs cubic boxes")
-    for t in numba.prange(nt):
+    for t in prange(nt):
         below = np.empty((e, e, e), np.int16)
         for x in range(e):
             for y in range(e):
@@ -224,8 +218,5 @@ def _window_min_py(cells, out_edge, threshold):  # pragma: no cover - compiled b
     return out
 
 
-if HAVE_NUMBA:
-    window_min = _serialised(_with_slp(numba.njit(cache=True, nogil=True, parallel=True)(_window_min_py)))
-    window_min_serial = _with_slp(numba.njit(cache=True, nogil=True)(_serial_twin(_window_min_py)))
-else:  # pragma: no cover
-    window_min = window_min_serial = None
+window_min = _serialised(_with_slp(njit(cache=True, nogil=True, parallel=True)(_window_min_py)))
+window_min_serial = _with_slp(njit(cache=True, nogil=True)(_serial_twin(_window_min_py)))

@@ -24,14 +24,47 @@ if "numba" not in sys.modules:
     os.environ.setdefault("NUMBA_THREADING_LAYER", _LAYER)
 
 
+numba: Any
+njit: Any
+prange: Any
 try:
     import numba
 
     HAVE_NUMBA = True
     numba.config.THREADING_LAYER = _LAYER  # if numba was imported before us
-except ImportError:  # pragma: no cover - numba is a dependency, but keep working without it
+    njit, prange = numba.njit, numba.prange
+except ImportError:  # pragma: no cover - numba is a dependency; without it every stage runs its reference
     numba = None
     HAVE_NUMBA = False
+
+    def njit(*args: Any, **kwargs: Any) -> Any:
+        """Stand-in for ``numba.njit``: the kernels stay plain (never called: :func:`use_compiled` is False)."""
+        if len(args) == 1 and callable(args[0]) and not kwargs:
+            return args[0]
+        return lambda func: func
+
+    prange = range
+
+#: The one switch between each stage's compiled kernels and its numpy reference:
+#: ``O3D_FLUIDSURF_KERNELS=reference`` in the environment, or :func:`reference_kernels`.
+KERNELS_ENV = "O3D_FLUIDSURF_KERNELS"
+_reference = [os.environ.get(KERNELS_ENV, "compiled").strip().lower() == "reference"]
+
+
+def use_compiled() -> bool:
+    """Whether the stages run their compiled kernels (True) or their numpy references."""
+    return HAVE_NUMBA and not _reference[0]
+
+
+@contextlib.contextmanager
+def reference_kernels(reference: bool = True) -> Iterator[None]:
+    """Run every stage on its numpy reference inside the block (process-wide, for tests and checks)."""
+    before = _reference[0]
+    _reference[0] = bool(reference)
+    try:
+        yield
+    finally:
+        _reference[0] = before
 
 
 KEY_BITS = 21

@@ -13,6 +13,8 @@ import torch
 
 from o3d_fluidsurf._types import Device, Precision
 from o3d_fluidsurf.errors import InputError, InputTypeError
+from o3d_fluidsurf.kernels.runtime import use_compiled
+from o3d_fluidsurf.model.head import CompiledHead
 from o3d_fluidsurf.model.network import SHRINK, FluidSDFNet
 
 __all__ = ["resolve_device", "resolve_precision", "prepare_model", "torch_threads", "run_dense"]
@@ -66,10 +68,7 @@ def prepare_model(model: FluidSDFNet, precision: Precision, device: torch.device
     compiled pooling; elsewhere float32 is the model itself, moved to ``device``.
     """
     device = torch.device(device)
-    import o3d_fluidsurf.kernels.runtime as _runtime
-    from o3d_fluidsurf.model.head import CompiledHead
-
-    compiled = device.type == "cpu" and _runtime.HAVE_NUMBA
+    compiled = device.type == "cpu" and use_compiled()
     bf16 = precision == "bfloat16"
     if not (bf16 or compiled):
         return model.to(device).eval()

@@ -10,6 +10,7 @@ import torch.nn.functional as F
 from torch import nn
 
 from o3d_fluidsurf.errors import ModelError
+from o3d_fluidsurf.kernels.runtime import use_compiled
 
 FORMAT = "o3d_fluidsurf-sdfnet"
 
@@ -77,9 +78,7 @@ class FluidSDFNet(nn.Module):
         y = self._head(x.movedim(1, -1))  # linear layers act on channels, i.e. 1×1×1 convs
         return y.movedim(-1, 1)
 
-    def dense_values(
-        self, cells: torch.Tensor, mask: torch.Tensor | None = None, *, compiled: bool | None = None
-    ) -> torch.Tensor:
+    def dense_values(self, cells: torch.Tensor, mask: torch.Tensor | None = None) -> torch.Tensor:
         """:meth:`dense` for inference only: the same values, computed with less memory traffic.
 
         ReLUs and the pooling's maxima taken in place on the integer view of the
@@ -91,13 +90,14 @@ class FluidSDFNet(nn.Module):
         ----------
         cells : (B, 1, L, L, L) features (float32, or bfloat16 for a converted trunk).
         mask : (B, L−7, L−7, L−7) bool or None.
-        compiled : bool or None. The compiled path (:class:`CompiledHead`): the
-            pooling in one pass (exact) and the head as two matrix products in the
-            trunk's dtype with compiled bias, tanh and output passes (in bfloat16 within
-            its rounding of the torch path, in float32 within ~10⁻⁶; tested). None: when
-            the model was prepared for it (:func:`o3d_fluidsurf.model.inference.prepare_model`
-            on the CPU with numba) and ``cells`` has the trunk's dtype. False: torch
-            only, the reference.
+
+        The compiled path (:class:`~o3d_fluidsurf.model.head.CompiledHead`: the pooling
+        in one pass, exact, and the head as two matrix products in the trunk's dtype with
+        compiled bias, tanh and output passes; in bfloat16 within its rounding of the torch
+        path, in float32 within ~10⁻⁶, tested) runs when the model was prepared for it
+        (:func:`o3d_fluidsurf.model.inference.prepare_model` on the CPU), ``cells`` has
+        the trunk's dtype and :func:`~o3d_fluidsurf.kernels.runtime.use_compiled` holds;
+        else torch only, the reference.
 
         Returns
         -------
@@ -105,12 +105,7 @@ class FluidSDFNet(nn.Module):
         ``mask.nonzero()`` when a mask is given.
         """
         head = getattr(self, "compiled_head", None)
-        if compiled is None:
-            compiled = head is not None and cells.dtype == head.dtype and cells.device.type == "cpu"
-        if compiled and head is None:
-            raise ModelError(
-                "compiled=True needs a model from prepare_model(model, precision, cpu) with numba installed"
-            )
+        compiled = use_compiled() and head is not None and cells.dtype == head.dtype and cells.device.type == "cpu"
         x = _relu_(self.conv0(cells))
         if compiled:
             return self._compiled_after_conv0(x, mask)

@@ -11,16 +11,17 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from o3d_fluidsurf.kernels.pruning import gather_boxes, gather_boxes_serial
+from o3d_fluidsurf.kernels.runtime import KEY_BITS, KEY_OFFSET, use_compiled
+
 __all__ = ["BLOCK", "BlockGrid", "pack_keys", "unpack_keys", "column_min", "column_max", "bounding_box", "linear_index"]
 
 #: Edge of one block in grid points (OpenVDB leaf nodes are 8³ too).
 BLOCK = 8
 
-_BITS = 21
-_OFFSET = 1 << (_BITS - 1)
-_MASK = (1 << _BITS) - 1
+_MASK = (1 << KEY_BITS) - 1
 #: Block coordinates must lie in ``[-KEY_LIMIT, KEY_LIMIT)`` on each axis.
-KEY_LIMIT = _OFFSET
+KEY_LIMIT = KEY_OFFSET
 
 
 def column_min(a: np.ndarray) -> np.ndarray:
@@ -55,18 +56,18 @@ def pack_keys(coords: np.ndarray) -> np.ndarray:
 
     The order of keys is the lexicographic order of ``(x, y, z)``.
     """
-    c = np.asarray(coords, dtype=np.int64) + _OFFSET
-    return (c[:, 0] << (2 * _BITS)) | (c[:, 1] << _BITS) | c[:, 2]
+    c = np.asarray(coords, dtype=np.int64) + KEY_OFFSET
+    return (c[:, 0] << (2 * KEY_BITS)) | (c[:, 1] << KEY_BITS) | c[:, 2]
 
 
 def unpack_keys(keys: np.ndarray) -> np.ndarray:
     """Inverse of :func:`pack_keys`: ``(M,) int64`` → ``(M, 3) int64``."""
     keys = np.asarray(keys, dtype=np.int64)
     out = np.empty((keys.shape[0], 3), dtype=np.int64)
-    out[:, 0] = (keys >> (2 * _BITS)) & _MASK
-    out[:, 1] = (keys >> _BITS) & _MASK
+    out[:, 0] = (keys >> (2 * KEY_BITS)) & _MASK
+    out[:, 1] = (keys >> KEY_BITS) & _MASK
     out[:, 2] = keys & _MASK
-    return out - _OFFSET
+    return out - KEY_OFFSET
 
 
 @dataclass
@@ -158,50 +159,30 @@ class BlockGrid:
         out[hit] = self.data[idx[hit], local[hit, 0], local[hit, 1], local[hit, 2]]
         return out
 
-    def gather_boxes(
-        self, lows: np.ndarray, size: int, *, stride: int = 1, compiled: bool | None = None, parallel: bool = True
-    ) -> np.ndarray:
+    def gather_boxes(self, lows: np.ndarray, size: int, *, parallel: bool = True) -> np.ndarray:
         """Dense boxes of the grid → ``(T, size, size, size)``: box ``t`` holds the points
-        ``lows[t] + stride·(x, y, z)`` for ``x, y, z`` in ``[0, size)``.
+        ``lows[t] + (x, y, z)`` for ``x, y, z`` in ``[0, size)``.
 
         Parameters
         ----------
         lows : (T, 3) int64, lower corner of each box in grid points.
         size : int, edge of the boxes (in samples).
-        stride : int (≥ 1), step between samples (2 reads one stagger of a fine
-            feature grid, see :func:`o3d_fluidsurf.engine.features.fine_features`).
-        compiled : bool or None, the numba kernel (one pass, parallel over boxes; None:
-            when numba is installed and blocks are 8³, or 16³ for strided boxes) or the
-            numpy version (same values).
         parallel : bool, the compiled kernel on all kernel threads (True) or on the
             calling thread only, for callers that already run in parallel threads.
+
+        The compiled kernel (8³ blocks) or the numpy reference, by
+        :func:`o3d_fluidsurf.kernels.runtime.use_compiled`; the same values.
         """
         lows = np.asarray(lows, dtype=np.int64).reshape(-1, 3)
         b = self.block
-        if isinstance(stride, bool) or not isinstance(stride, (int, np.integer)) or stride < 1:
-            raise ValueError(f"stride must be a positive integer, got {stride!r}")
-        if compiled is None:
-            from o3d_fluidsurf.kernels.runtime import HAVE_NUMBA
+        if use_compiled() and len(self) > 0 and b == 8:
+            kernel = gather_boxes if parallel else gather_boxes_serial
+            return kernel(self.keys, self.data, self.data.dtype.type(self.fill), np.ascontiguousarray(lows), int(size))  # type: ignore[no-any-return]
+        return self._gather_boxes_numpy(lows, size)
 
-            compiled = HAVE_NUMBA and len(self) > 0 and ((b == 8 and stride == 1) or b == 16)
-        if compiled:
-            import o3d_fluidsurf.kernels.features as _features
-            import o3d_fluidsurf.kernels.pruning as _pruning
-
-            fill = self.data.dtype.type(self.fill)
-            lows = np.ascontiguousarray(lows)
-            if b == 16:
-                kernel = _features.gather_strided if parallel else _features.gather_strided_serial
-                return kernel(self.keys, self.data, fill, lows, int(size), int(stride))
-            if b != 8 or stride != 1:
-                raise ValueError(
-                    f"the compiled gather reads 8³ blocks (stride 1) or 16³ blocks, not {b}³ with stride {stride}"
-                )
-            kernel = _pruning.gather_boxes if parallel else _pruning.gather_boxes_serial
-            return kernel(self.keys, self.data, fill, lows, int(size))
-        if stride > 1:
-            dense = self.gather_boxes(lows, stride * (size - 1) + 1, compiled=False)
-            return np.ascontiguousarray(dense[:, ::stride, ::stride, ::stride])
+    def _gather_boxes_numpy(self, lows: np.ndarray, size: int) -> np.ndarray:
+        """The reference of :meth:`gather_boxes` (any block size)."""
+        b = self.block
         nb = (size + 2 * b - 2) // b  # blocks per axis that always cover the box
         b0 = np.floor_divide(lows, b)
         offs = lows - b0 * b

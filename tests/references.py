@@ -1,0 +1,37 @@
+"""Slow, obviously correct references that only the tests use (the fast paths are the library's)."""
+
+from __future__ import annotations
+
+import numpy as np
+
+from o3d_fluidsurf.engine.features import poly6
+from o3d_fluidsurf.engine.pruning import WINDOW_FINE
+
+_HALF = WINDOW_FINE // 2
+
+
+def cell_features_reference(u: np.ndarray, inv_rho: np.ndarray, cells: np.ndarray) -> np.ndarray:
+    """Brute-force ``m_c = Σ_p W(|c + ½ − u_p|) / ρ_p`` at the given cells.
+
+    u : (N, 3) float64, particles in cell units; inv_rho : (N,) float64;
+    cells : (M, 3) int64, cell indices. Returns m : (M,) float64.
+    """
+    centres = np.asarray(cells, dtype=np.float64) + 0.5
+    out = np.zeros(centres.shape[0])
+    for i in range(0, centres.shape[0], 2048):
+        d2 = ((centres[i : i + 2048, None, :] - u[None, :, :]) ** 2).sum(axis=-1)
+        out[i : i + 2048] = poly6(d2) @ inv_rho
+    return out
+
+
+def window_counts_reference(fine_cells: np.ndarray, nodes: np.ndarray) -> np.ndarray:
+    """Brute-force counts: distinct occupied fine cells in ``[N−8, N+8)³`` for each node.
+
+    fine_cells : (N, 3) int64, fine cell of each particle; nodes : (M, 3) int64. Returns (M,) int64.
+    """
+    occ = np.unique(fine_cells, axis=0)
+    out = np.empty(nodes.shape[0], np.int64)
+    for i, n in enumerate(nodes):
+        inside = ((occ >= n - _HALF) & (occ < n + _HALF)).all(axis=1)
+        out[i] = int(inside.sum())
+    return out
