@@ -480,3 +480,81 @@ def test_write_mesh_with_attributes_failure_keeps_the_old_file(tmp_path, monkeyp
     with pytest.raises(OSError, match="disk full"):
         write_mesh(mesh, target, attributes={"density": np.ones(len(mesh.vertices))})
     assert target.read_bytes() == b"previous" and _listing(tmp_path) == ["m.ply"]
+
+
+# ------------------------------------------------------------ JSON particles (issue 18)
+def test_json_particles_round_trip(tmp_path):
+    import json
+
+    from o3d_fluidsurf.formats.particle_files import PARTICLE_EXTENSIONS, read_particle_data, read_particles
+
+    assert ".json" in PARTICLE_EXTENSIONS
+    pts = np.random.default_rng(0).uniform(-1, 1, (50, 3))
+    p = tmp_path / "frame_50_particles.json"
+    p.write_text(json.dumps(pts.tolist()))
+    np.testing.assert_array_equal(read_particles(p), pts)
+    data = read_particle_data(p)
+    np.testing.assert_array_equal(data.positions, pts)
+    assert data.names == ()
+    p.write_text("[[1, 2, 3], [4, 5, 6]]")  # integers are fine
+    np.testing.assert_array_equal(read_particles(p), [[1.0, 2, 3], [4, 5, 6]])
+
+
+@pytest.mark.parametrize(
+    "text,match",
+    [
+        ("[[1, 2, 3], [4, 5]]", r"particle 1 is not an \[x, y, z\] triple"),
+        ('{"positions": []}', "must be a list"),
+        ("[[1, 2, true]]", "particle 0 is not"),
+        ('[[1, 2, "3"]]', "particle 0 is not"),
+        ("[[1, 2, 3]", "not valid JSON"),
+        ("[]", "holds no particles"),
+        ("[" * 100000, "nested too deeply"),
+        ("[[1, 2, NaN]]", "non-finite"),
+        ("[[1, 2, 1" + "0" * 400 + "]]", "too large"),
+        ("[[1, 2, 1" + "0" * 5000 + "]]", "not a readable JSON"),
+    ],
+)
+def test_json_particles_malformed(tmp_path, text, match):
+    from o3d_fluidsurf.errors import ParticleFileError
+    from o3d_fluidsurf.formats.particle_files import read_particles
+
+    p = tmp_path / "bad.json"
+    p.write_text(text, encoding="utf-8")
+    with pytest.raises(ParticleFileError, match=match):
+        read_particles(p)
+
+
+def test_json_not_utf8(tmp_path):
+    from o3d_fluidsurf.errors import ParticleFileError
+    from o3d_fluidsurf.formats.particle_files import read_particles
+
+    p = tmp_path / "bad.json"
+    p.write_bytes(b"\xff\xfe[[1,2,3]]")
+    with pytest.raises(ParticleFileError, match="bad.json"):
+        read_particles(p)
+
+
+def test_npy_header_claiming_a_huge_array_is_refused(tmp_path):
+    """Found by the fuzzer: numpy allocated the header's shape (terabytes) before reading."""
+    from o3d_fluidsurf.errors import ParticleFileError
+    from o3d_fluidsurf.formats.particle_files import read_particles
+
+    p = tmp_path / "huge.npy"
+    blob = np.lib.format.header_data_from_array_1_0(np.zeros((4, 3)))
+    blob["shape"] = (10**11, 3)
+    import io
+
+    buf = io.BytesIO()
+    np.lib.format.write_array_header_1_0(buf, blob)
+    p.write_bytes(buf.getvalue() + np.zeros((4, 3)).tobytes())
+    with pytest.raises(ParticleFileError, match="truncated or corrupt"):
+        read_particles(p)
+    q = tmp_path / "huge.npz"
+    np.savez(q, positions=np.zeros((4, 3)))
+    import zipfile
+
+    with zipfile.ZipFile(q, "w") as z:
+        z.writestr("positions.npy", buf.getvalue() + np.zeros((4, 3)).tobytes())
+    with pytest.raises(ParticleFileError, match="truncated or corrupt"):
+        read_particles(q)

@@ -210,7 +210,10 @@ def _read_ply(path: Path) -> np.ndarray:
     # a full-size (zero-padded) cloud, so its diagnostics decide success here.
     with _capture_c_stderr() as captured, o3d.utility.VerbosityContextManager(o3d.utility.VerbosityLevel.Error):
         cloud = o3d.io.read_point_cloud(
-            os.fspath(path), format="ply", remove_nan_points=False, remove_infinite_points=False
+            os.fspath(path),  # type: ignore[arg-type]  # Open3D takes str too
+            format="ply",
+            remove_nan_points=False,
+            remove_infinite_points=False,
         )
     diagnostics = [line for line in captured.text.splitlines() if line.strip()]
     rply = [line for line in diagnostics if line.startswith("RPly")]
@@ -279,7 +282,10 @@ def _read_ply_data(path: Path) -> tuple[np.ndarray, dict[str, np.ndarray]]:
 
     with _capture_c_stderr(), o3d.utility.VerbosityContextManager(o3d.utility.VerbosityLevel.Error):
         cloud = o3d.t.io.read_point_cloud(
-            os.fspath(path), format="ply", remove_nan_points=False, remove_infinite_points=False
+            os.fspath(path),  # type: ignore[arg-type]  # Open3D takes str too
+            format="ply",
+            remove_nan_points=False,
+            remove_infinite_points=False,
         )
     columns = {k: cloud.point[k].numpy() for k in cloud.point if k != "positions"}
     if any(v.shape[0] != positions.shape[0] for v in columns.values()):
@@ -304,9 +310,11 @@ def _group_components(columns: dict[str, np.ndarray], order: Sequence[str]) -> d
             groups.setdefault(m.group(1), {})[int(m.group(2))] = key
     stacked: dict[str, list[str]] = {}
     for base, parts in groups.items():
-        keys = [parts.get(i) for i in range(len(parts))]
-        if len(keys) >= 2 and None not in keys and len({columns[k].dtype for k in keys}) == 1:  # type: ignore[index]
-            stacked[base] = keys  # type: ignore[assignment]
+        if any(i not in parts for i in range(len(parts))):
+            continue  # the components must be 0 … k−1
+        keys = [parts[i] for i in range(len(parts))]
+        if len(keys) >= 2 and len({columns[k].dtype for k in keys}) == 1:
+            stacked[base] = keys
     members = {k for keys in stacked.values() for k in keys}
     items: list[tuple[int, str, np.ndarray]] = []
     for base, keys in stacked.items():
@@ -395,7 +403,39 @@ def _parse_xyz_text(path: Path, data: bytes) -> np.ndarray:
     return arr
 
 
+def _npy_header_fits(path: Path, fh: Any, available: int, what: str) -> None:
+    """Check the ``.npy`` header at ``fh``'s position: readable, and its array fits in ``available`` bytes.
+
+    numpy allocates the array the header describes before reading it, so a corrupt
+    count would ask for terabytes; refused here instead (found by tests/test_particle_fuzz.py).
+    """
+    from numpy.lib import format as npy_format
+
+    start = fh.tell()
+    try:
+        version = npy_format.read_magic(fh)
+        if version == (1, 0):
+            shape, _order, dtype = npy_format.read_array_header_1_0(fh)
+        else:
+            shape, _order, dtype = npy_format.read_array_header_2_0(fh)
+    except Exception as exc:  # ValueError, tokenize.TokenError, SyntaxError, ... from a corrupt header
+        raise ParticleFileError(
+            f"{path}: {what} is not a readable .npy array (corrupt header: {type(exc).__name__})"
+        ) from None
+    need = int(np.prod(shape, dtype=np.float64)) * max(1, dtype.itemsize) if not dtype.hasobject else 0
+    body = available - (fh.tell() - start)
+    if need > body:
+        raise ParticleFileError(
+            f"{path}: {what} is truncated or corrupt: its header describes a {dtype} array of shape {shape} "
+            f"({need:,} bytes) but only {max(body, 0):,} bytes follow"
+        )
+
+
 def _read_npy(path: Path) -> np.ndarray:
+    with open(path, "rb") as fh:
+        if fh.read(6) == b"\x93NUMPY":  # else np.load says what it is (an .npz, garbage)
+            fh.seek(0)
+            _npy_header_fits(path, fh, path.stat().st_size, "the file")
     try:
         obj = np.load(path, allow_pickle=False)
     except (ValueError, EOFError, zipfile.BadZipFile) as exc:
@@ -433,6 +473,10 @@ def _npz_position_key(path: Path, keys: list[str]) -> str:
 
 def _npz_array(path: Path, archive: Any, key: str) -> np.ndarray:
     try:
+        name = key if key in archive.zip.namelist() else f"{key}.npy"
+        info = archive.zip.getinfo(name)
+        with archive.zip.open(name) as fh:
+            _npy_header_fits(path, fh, info.file_size, f"array {key!r} of the .npz archive")
         return archive[key]
     except (ValueError, EOFError, zlib.error, zipfile.BadZipFile, OSError) as exc:
         raise ParticleFileError(
