@@ -21,11 +21,14 @@ import math
 import os
 import sys
 import time
-from collections.abc import Sequence
+from collections.abc import Generator, Sequence
 from pathlib import Path
-from typing import Any, NoReturn
+from typing import TYPE_CHECKING, Any, NoReturn
 
 from o3d_fluidsurf.errors import FluidSurfError
+
+if TYPE_CHECKING:  # annotations only: the CLI imports its commands' modules when they run
+    from o3d_fluidsurf.sequence.frames import FrameResult
 
 __all__ = ["main"]
 
@@ -562,9 +565,14 @@ def _cmd_sequence(args: argparse.Namespace) -> int:
         bar_format="{l_bar}{bar}| {n_fmt}/{total_fmt} [{elapsed}<{remaining}{postfix}]",
     )
     bar.set_postfix_str(_bar_postfix(counts, frame_seconds), refresh=False)
-    results = run_mod._run(plan, executor, own=True) if executor is not None else (r for r in plan.items)
+    # without an executor every frame was decided while planning (nothing to run)
+    results: Generator[FrameResult, None, None] = (
+        run_mod._run(plan, executor, own=True)
+        if executor is not None
+        else (r for r in plan.items if isinstance(r, FrameResult))
+    )
     # closing(): an interrupt in this loop must stop the workers now, not at garbage collection
-    with contextlib.closing(results), bar:  # type: ignore[arg-type]
+    with contextlib.closing(results), bar:
         for r in results:
             counts[r.status] += 1
             if r.status == "done":

@@ -28,11 +28,11 @@ class ReconstructionParams:
         ``+band·Δx``. Must cover the trained range of the network (targets reach
         about 3.7 Δx), hence the default 4.
     doubling : bool
-        Resolution doubling (SPEC §5): eight staggered coarse reconstructions
+        Resolution doubling (docs/method.md §5): eight staggered coarse reconstructions
         interleaved into a grid of spacing Δx/2.
     prune : {"occupancy", "none"}
         ``"occupancy"`` skips nodes by counting occupied fine cells (size Δx/2) in the
-        node's 16³ fine-cell window through a summed-volume table (SPEC §6);
+        node's 16³ fine-cell window through a summed-volume table (docs/method.md §6);
         ``"none"`` runs the network on every node within reach of a particle.
     prune_inside_fraction : float, fraction of the 4096 fine cells of a window
         A node whose window has more occupied fine cells than this fraction is

@@ -37,7 +37,7 @@ class FluidSurface(LevelSet):
 
     # ----------------------------------------------------------------- outputs
     def to_vdb(self, path: str | os.PathLike[str], name: str = "surface") -> None:
-        """Write an OpenVDB level set (SPEC §7), atomically."""
+        """Write an OpenVDB level set (docs/method.md §7), atomically."""
         write_vdb(self, path, name=name)
 
     def to_mesh(

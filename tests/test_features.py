@@ -1,4 +1,4 @@
-"""Kernel, densities and cell features against brute-force references (SPEC §3)."""
+"""Kernel, densities and cell features against brute-force references (docs/method.md §3)."""
 
 from __future__ import annotations
 

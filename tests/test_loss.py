@@ -1,4 +1,4 @@
-"""The polynomial regulariser's matrix K (SPEC §8)."""
+"""The polynomial regulariser's matrix K (docs/method.md §8)."""
 
 from __future__ import annotations
 

@@ -1,4 +1,4 @@
-"""Triangle meshes of the narrow band (o3d_fluidsurf.formats.meshing, SPEC §7)."""
+"""Triangle meshes of the narrow band (o3d_fluidsurf.formats.meshing, docs/method.md §7)."""
 
 from __future__ import annotations
 

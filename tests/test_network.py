@@ -1,4 +1,4 @@
-"""Network: dense form against the per-node form, and checkpoint files (SPEC §4)."""
+"""Network: dense form against the per-node form, and checkpoint files (docs/method.md §4)."""
 
 from __future__ import annotations
 

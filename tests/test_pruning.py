@@ -1,4 +1,4 @@
-"""Sparse blocks and pruning counts against brute force (SPEC §6)."""
+"""Sparse blocks and pruning counts against brute force (docs/method.md §6)."""
 
 from __future__ import annotations
 

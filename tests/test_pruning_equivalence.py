@@ -1,4 +1,4 @@
-"""Pruning is an optimisation: pruned and unpruned runs give the same surface (SPEC §6).
+"""Pruning is an optimisation: pruned and unpruned runs give the same surface (docs/method.md §6).
 
 Needs a network that produces a surface: the shipped model.
 """

@@ -269,7 +269,7 @@ def test_shell_sdf_is_exact(kind, seed, frac):
 
 @pytest.mark.parametrize("kind", ALL_KINDS)
 def test_shell_agrees_with_spec_formula(kind):
-    # SPEC §9's max(φ, −φ − δ) has the same zero set and sign; its values are equal for
+    # docs/method.md §9's max(φ, −φ − δ) has the same zero set and sign; its values are equal for
     # smooth bodies and never exceed the exact distance in magnitude (a lower bound).
     rng = np.random.default_rng(3)
     shape = make_shape(kind, rng)

@@ -1,4 +1,4 @@
-"""OpenVDB output and input (o3d_fluidsurf.formats.vdb, SPEC §7)."""
+"""OpenVDB output and input (o3d_fluidsurf.formats.vdb, docs/method.md §7)."""
 
 from __future__ import annotations
 

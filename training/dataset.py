@@ -1,4 +1,4 @@
-"""Training samples from analytic shapes (SPEC §9), generated with the engine's own features.
+"""Training samples from analytic shapes (docs/method.md §9), generated with the engine's own features.
 
 ``python -m training.dataset --spec data_specs/cpu_small.yaml [--out datasets] [--jobs 2]``
 ``python -m training.dataset --spec data_specs/v2_small.yaml --benchmark 1000`` (seconds per
@@ -49,7 +49,7 @@ CENTRE_BAND = 2.0
 #: window sees the missing particles beyond the walls: half a block (5) + kernel R (3).
 WALL_CLEARANCE = 8.0
 _SPLITS = {"train": 0, "val": 1}
-#: Strategies of the paper (SPEC §9) and the v2 strategies for stretched flows.
+#: Strategies of the paper (docs/method.md §9) and the v2 strategies for stretched flows.
 V1_STRATEGIES = ("regular", "inverted", "thin_sheet")
 V2_STRATEGIES = ("deformed", "thin", "sparse")
 #: Defaults of the v2 strategies' parameters (a spec overrides any of them).

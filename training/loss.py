@@ -1,4 +1,4 @@
-"""The loss of SPEC §8: squared error plus the polynomial-fit regulariser ``λ ΦᵀKΦ``."""
+"""The loss of docs/method.md §8: squared error plus the polynomial-fit regulariser ``λ ΦᵀKΦ``."""
 
 from __future__ import annotations
 

@@ -1,4 +1,4 @@
-"""Particles filling analytic bodies, as in paper §3.4 (SPEC §9).
+"""Particles filling analytic bodies, as in paper §3.4 (docs/method.md §9).
 
 Pipeline of :func:`sample_particles`:
 

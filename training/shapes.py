@@ -1,4 +1,4 @@
-"""Analytic bodies with exact signed distance functions (SPEC §9, paper §3.4).
+"""Analytic bodies with exact signed distance functions (docs/method.md §9, paper §3.4).
 
 Every ``sdf`` is the exact Euclidean signed distance (negative inside), so that the
 training targets ``φ/Δx`` are true distances and not merely some function with the right
@@ -453,7 +453,7 @@ class Inverted(Shape):
 class Shell(Shape):
     """Thin sheet: the layer of ``shape`` within ``delta`` of its surface.
 
-    SPEC §9 writes the SDF as ``max(φ, −φ − δ)``. That is exact for smooth bodies whose
+    docs/method.md §9 writes the SDF as ``max(φ, −φ − δ)``. That is exact for smooth bodies whose
     curvature radii exceed δ (sphere, torus) but underestimates the distance near the
     inner side of sharp edges (cylinder, cone, box), where the inner boundary
     ``{φ = −δ}`` is not at distance ``φ + δ``. With ``exact=True`` (default) and a
@@ -589,7 +589,7 @@ def random_shape(
         The centre is a random cell of that cube plus a uniform sub-cell offset in
         ``[0, Δx)³``, so all phases of the surface against the grid are sampled. ``None``
         means one cell: features and targets are invariant under whole-cell
-        translations (SPEC §2), so only the sub-cell offset matters, and small
+        translations (docs/method.md §2), so only the sub-cell offset matters, and small
         coordinates lose no float precision.
     ranges : optional overrides of :data:`PARAM_RANGES[kind]`, in multiples of Δx
         (``top_fraction`` is a fraction).

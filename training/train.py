@@ -1,4 +1,4 @@
-"""Train the SDF network (SPEC §8) on a generated dataset.
+"""Train the SDF network (docs/method.md §8) on a generated dataset.
 
 ``python -m training.train --spec data_specs/cpu_small.yaml [--epochs 5] [--device auto]``
 

@@ -236,10 +236,10 @@ def mesh_signed_distance(
         _triangle_distances(v, triangles, reach / h, sc.block_coords, lookup[0], lookup[1], dist)
         scene = o3d.t.geometry.RaycastingScene()
         scene.add_triangles(
-            o3d.core.Tensor(np.ascontiguousarray(v, dtype=np.float32)),
-            o3d.core.Tensor(np.ascontiguousarray(triangles, dtype=np.uint32)),
+            o3d.core.Tensor(np.ascontiguousarray(v, dtype=np.float32)),  # type: ignore[call-overload]
+            o3d.core.Tensor(np.ascontiguousarray(triangles, dtype=np.uint32)),  # type: ignore[call-overload]
         )
-        inside = scene.compute_occupancy(o3d.core.Tensor(nodes.astype(np.float32))).numpy() > 0
+        inside = scene.compute_occupancy(o3d.core.Tensor(nodes.astype(np.float32))).numpy() > 0  # type: ignore[call-overload]
     else:
         inside = np.zeros(nodes.shape[0], bool)
     mag = np.minimum(dist * h, band)
@@ -386,7 +386,7 @@ def mesh_distance_reference(vertices: np.ndarray, triangles: np.ndarray, points:
 
     scene = o3d.t.geometry.RaycastingScene()
     scene.add_triangles(
-        o3d.core.Tensor(np.ascontiguousarray(vertices, dtype=np.float32)),
-        o3d.core.Tensor(np.ascontiguousarray(triangles, dtype=np.uint32)),
+        o3d.core.Tensor(np.ascontiguousarray(vertices, dtype=np.float32)),  # type: ignore[call-overload]
+        o3d.core.Tensor(np.ascontiguousarray(triangles, dtype=np.uint32)),  # type: ignore[call-overload]
     )
-    return scene.compute_signed_distance(o3d.core.Tensor(points.astype(np.float32))).numpy().astype(np.float64)
+    return scene.compute_signed_distance(o3d.core.Tensor(points.astype(np.float32))).numpy().astype(np.float64)  # type: ignore[call-overload]

@@ -8,7 +8,7 @@ Settings. All particles share one radius, so ``r̄ = r`` wherever a particle is 
 ``R``. We take ``r = Δp`` and ``R = 2Δp`` (Δp the mean particle spacing), the values of
 PhysBAM's implementation of this method (``SURFACE_RECONSTRUCTION_ZHU_AND_BRIDSON``,
 C. Jiang 2013: ``particle_radii = Δp``, ``radius_of_neighborhood = 2Δp``; PhysBAM is the public
-simulation library of Fedkiw's group). Zhao et al. (§4, SPEC §10) name the baseline but
+simulation library of Fedkiw's group). Zhao et al. (§4, docs/method.md §10) name the baseline but
 give no settings, and Zhu & Bridson's own text is not in this repository. Both are options (``radius_factor``, ``neighborhood_factor``). The
 optional grid smoothing passes of Zhu & Bridson are not applied (φ is the raw field).
 

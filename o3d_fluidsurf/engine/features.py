@@ -1,4 +1,4 @@
-"""Stage 3: cell features ``m_c`` (SPEC §3) in sparse blocks.
+"""The features stage: cell features ``m_c`` (docs/method.md §3) in sparse blocks.
 
 Everything here works in *cell units*: positions are divided by ``Δx`` and taken
 relative to a world-aligned origin. ``m_c`` is a ratio of two kernel sums, so the
@@ -32,7 +32,7 @@ __all__ = [
 #: Fine-lattice points per axis of one 8³ coarse block of all eight staggers.
 FINE_BLOCK = 16
 
-#: Kernel support ``R`` in units of Δx (SPEC §3). The network is trained for this value.
+#: Kernel support ``R`` in units of Δx (docs/method.md §3). The network is trained for this value.
 KERNEL_RADIUS = 3.0
 
 # Cell offsets a particle can reach: centres (c + ½) within R of u need
@@ -246,7 +246,7 @@ def _cell_features_compiled(u: np.ndarray, inv_rho: np.ndarray, blocks: np.ndarr
 
 @dataclass(frozen=True)
 class StaggeredFeatures:
-    """The cell features of all eight staggers (SPEC §5), block by block.
+    """The cell features of all eight staggers (docs/method.md §5), block by block.
 
     Attributes
     ----------
@@ -278,7 +278,7 @@ class StaggeredFeatures:
 
 
 def stagger_features(u: np.ndarray, inv_rho: np.ndarray, *, blocks: np.ndarray | None = None) -> StaggeredFeatures:
-    """The features of all eight staggers (SPEC §5) in one pass over the particles.
+    """The features of all eight staggers (docs/method.md §5) in one pass over the particles.
 
     Stagger ``(a, b, c)`` holds :func:`cell_features` of the particles shifted by
     ``−(a, b, c)/2`` cells: its cell ``c`` is centred at ``c + ½ + (a, b, c)/2``.

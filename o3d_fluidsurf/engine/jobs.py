@@ -5,7 +5,7 @@ stagger, the tiles with nodes to infer become :class:`Job` s: aligned 2×2×2 bl
 tiles run as one region where enough of them need the network (the dense form's
 7-cell margin is then shared), the rest tile by tile; every box is cropped to the span
 of its nodes to infer; boxes of one crop shape share jobs. Measurements behind these
-choices: ``docs/performance.md`` ("Regions of tiles", "Crops").
+choices: ``docs/performance.md`` ("What was made faster", rows "regions" and "crops").
 """
 
 from __future__ import annotations
@@ -25,7 +25,7 @@ from o3d_fluidsurf.structures.blocks import BLOCK, pack_keys, unpack_keys
 __all__ = ["Job", "plan_jobs", "crops", "feature_blocks", "touch_mask", "stagger_flags"]
 
 #: An aligned 2×2×2 block of tiles runs as one region when at least this many of its
-#: tiles need the network (``docs/performance.md``, "Regions of tiles").
+#: tiles need the network (``docs/performance.md``, "What was made faster", row "regions").
 BLOCK_MIN_TILES = 4
 #: Crops of the boxes are multiples of this many nodes per axis: few shapes (oneDNN
 #: builds a primitive per shape), most of the saving.

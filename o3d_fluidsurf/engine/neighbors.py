@@ -1,4 +1,4 @@
-"""Stage 2: fixed-radius neighbour search between particles.
+"""The neighbours stage: fixed-radius neighbour search between particles (for the densities).
 
 The fast paths are Open3D's batched ``o3d.core.nns`` (measured fastest here) and
 SciPy's ``cKDTree``; ``"brute"`` is the O(N²) reference the tests compare them to.

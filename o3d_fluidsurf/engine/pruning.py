@@ -1,4 +1,4 @@
-"""Stage 4: pruning (SPEC §6) — which nodes need the network at all.
+"""The pruning stage (docs/method.md §6) — which nodes need the network at all.
 
 Fine cells have size ``Δx/2`` and fine cell ``F`` covers ``[F, F+1)·Δx/2`` in the
 local frame. The feature window of fine node ``N`` (coarse node ``n`` on stagger
@@ -196,7 +196,7 @@ def _label_tiles_numpy(
 
 
 def feature_inside(cells: np.ndarray, tile: int, threshold: float, *, parallel: bool = True) -> np.ndarray:
-    """Our inside rule, from the features the network would see (SPEC §6 welcomes one).
+    """Our inside rule, from the features the network would see (docs/method.md §6 welcomes one).
 
     A node is inside when every feature in its 8³ window, widened by ``k`` cells on
     each side, is at least ``threshold``: ``m_c ≈ 1`` deep in the fluid whatever the

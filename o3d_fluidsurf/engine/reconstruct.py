@@ -1,4 +1,4 @@
-"""The entry point: particles → narrow-band SDF (stages 1–7 in order)."""
+"""The entry point: particles → narrow-band SDF, the stages in order (see ``STAGES``) and their timings."""
 
 from __future__ import annotations
 

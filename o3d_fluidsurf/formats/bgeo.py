@@ -47,12 +47,9 @@ def _parse_bgeo(path: Path, *, with_attributes: bool) -> tuple[np.ndarray, dict[
     Why our own reader: the only BGEO reader in a maintained Python package here is
     ``pysplashsurf.bgeo.readbgeo_to_meshio`` (pysplashsurf 0.14.1, pure Python, copied
     from blender-sequence-loader; splashsurf's Rust BGEO parser is not exposed). On the
-    five SPlisHSPlasH frames in ``../shared/data/splashsurf/*.bgeo`` (6,859–46,843
-    points) both give bit-identical positions and attributes (tests/test_formats.py
-    checks two of them on every run), in about the same time: gzip decompression
-    dominates both (3.4 ms of ~4 ms for the 32,614-point octocat frame; best of 20 on
-    the 2-core CPU machine, 2026-12-15: 1.5 vs 1.6 ms for 6,859 points, 9–10 vs 6–9 ms
-    for 46,843 — ours also converts to float64 and validates). Ours also reads
+    SPlisHSPlasH frames both give bit-identical positions and attributes
+    (tests/test_formats.py checks two of them on every run) in about the same time,
+    gzip decompression dominating both (``docs/performance.md``, "Measurements behind the code", "BGEO reader"). Ours also reads
     uncompressed files (theirs opens every file with ``gzip.open``) and indexed-string
     attributes (theirs raises), and reports truncation with the path and byte counts;
     and pysplashsurf is no dependency of this package.

@@ -240,7 +240,7 @@ def _check_mesh_open3d(p: Path) -> str | None:
     import open3d as o3d
 
     with o3d.utility.VerbosityContextManager(o3d.utility.VerbosityLevel.Error):
-        mesh = o3d.io.read_triangle_mesh(os.fspath(p))
+        mesh = o3d.io.read_triangle_mesh(os.fspath(p))  # type: ignore[arg-type]  # Open3D takes str too
     if len(mesh.triangles) == 0:
         return "Open3D reads no triangles"
     return None

@@ -12,7 +12,7 @@ import contextlib
 import os
 from collections.abc import Sequence
 from pathlib import Path
-from typing import Any, cast
+from typing import TYPE_CHECKING, Any, cast
 
 import numpy as np
 
@@ -20,7 +20,9 @@ from o3d_fluidsurf.errors import InputError, InputTypeError
 from o3d_fluidsurf.formats.atomic import atomic_output
 from o3d_fluidsurf.formats.mesh_files import ATTRIBUTE_MESH_EXTENSIONS, write_mesh
 from o3d_fluidsurf.formats.mesh_options import MeshOptions
-from o3d_fluidsurf.structures.level_set import LevelSet
+
+if TYPE_CHECKING:  # annotations only: the surface writes itself (formats sit below it)
+    from o3d_fluidsurf.surface import FluidSurface
 from o3d_fluidsurf.structures.particles import ParticleData
 
 __all__ = ["VDB_GRID_NAMES", "check_attributes", "vdb_grid_name", "write_frame"]
@@ -42,7 +44,7 @@ def vdb_grid_name(attribute: str) -> str:
 
 
 def write_frame(
-    surface: "LevelSet",
+    surface: FluidSurface,
     *,
     vdb_path: str | os.PathLike[str] | None,
     mesh_path: str | os.PathLike[str] | None = None,

@@ -126,7 +126,7 @@ def write_mesh(
 
     def _write(tmp: str) -> None:
         with o3d.utility.VerbosityContextManager(o3d.utility.VerbosityLevel.Error):
-            ok = o3d.io.write_triangle_mesh(tmp, mesh, write_ascii=write_ascii)
+            ok = o3d.io.write_triangle_mesh(tmp, mesh, write_ascii=write_ascii)  # type: ignore[arg-type]
         if not ok:
             raise MeshError(
                 f"{target}: Open3D could not write the mesh ({len(mesh.vertices)} vertices, "

@@ -1,4 +1,4 @@
-"""Triangle meshes of a narrow-band SDF: block-wise marching cubes, welded (SPEC §7).
+"""Triangle meshes of a narrow-band SDF: block-wise marching cubes, welded (docs/method.md §7).
 
 Marching cubes (Lewiner et al.'s variant as scikit-image implements it, topologically
 consistent across cell faces) covers the band block by block: one 9³ node box per 8³

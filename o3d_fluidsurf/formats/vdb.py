@@ -97,8 +97,8 @@ def _copy_groups(grid: Any, origins: np.ndarray, dense: np.ndarray, tolerance: A
     """``copyFromArray`` of each dense group ``dense[q]`` at voxel ``origins[q]``.
 
     One call per group of ``_COPY_GROUP³`` leaves instead of one per leaf: each call has
-    a fixed cost of ~30–70 µs (measured), most of the writer's time when it was paid
-    per leaf. A call sets every voxel of its box (values within ``tolerance`` of the
+    a fixed cost that dominated the writer when it was paid per leaf
+    (``docs/performance.md``, "The VDB writer"). A call sets every voxel of its box (values within ``tolerance`` of the
     background become inactive background), except that leaf-sized parts holding only
     background are skipped and keep what was there: groups must not overlap.
 
@@ -388,7 +388,7 @@ def write_vdb(
     *,
     extra_grids: Mapping[str, ExtraGridValues] | None = None,
 ) -> None:
-    """Write ``surface`` as an OpenVDB level set (SPEC §7), atomically, with optional extra grids.
+    """Write ``surface`` as an OpenVDB level set (docs/method.md §7), atomically, with optional extra grids.
 
     The grid goes to a temporary file in the target directory that is moved over
     ``path`` with :func:`os.replace` (:func:`o3d_fluidsurf.formats.atomic.atomic_output`): readers

@@ -9,7 +9,7 @@ from collections.abc import Iterator
 try:  # numpy ≥ 2 (1.26 has it too); numpy.core is its deprecated alias there
     from numpy._core import multiarray as _multiarray
 except ImportError:  # pragma: no cover - older numpy
-    from numpy.core import multiarray as _multiarray
+    from numpy.core import multiarray as _multiarray  # type: ignore[no-redef]
 
 __all__ = ["small_pages"]
 
@@ -22,11 +22,9 @@ def small_pages() -> Iterator[None]:
     """numpy's transparent huge pages off while reconstructions run (restored after the last).
 
     numpy asks the kernel for 2 MB pages for every large array (``madvise``); each of
-    our many short-lived arrays then faults in fresh huge pages. On this project's
-    virtual machines that made pruning, the densities and assembling ~0.3–0.5 s slower
-    at 1 M particles than 4 KB pages (A/B in one process, medians of four runs each:
-    7.68 s against 8.27 s for reconstruct + mesh); the network's own memory is
-    torch's and is unaffected.
+    our many short-lived arrays then faults in fresh huge pages, which made the numpy
+    stages slower than with 4 KB pages (``docs/performance.md``, "What was made faster", row "memory"). The
+    network's own memory is torch's and is unaffected.
     """
     setter = getattr(_multiarray, "_set_madvise_hugepage", None)
     if setter is None:  # pragma: no cover - other numpy builds

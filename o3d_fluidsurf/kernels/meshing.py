@@ -139,7 +139,12 @@ _TILINGS = (
 
 
 def _build_tables() -> dict[str, np.ndarray]:
-    base, n_sub, starts, n_tri, edges, centre = {}, {}, [], [], [], []
+    base: dict[str, int] = {}
+    n_sub: dict[str, int] = {}
+    starts: list[int] = []
+    n_tri: list[int] = []
+    edges: list[list[int]] = []
+    centre: list[int] = []
     for name in _TILINGS:
         t = _lut(name)
         base[name] = len(starts)
@@ -432,7 +437,7 @@ def _condition_block(
                 gz = cand[c, 2] * 8 + k + origin[2]
                 b = src[c, (i >> 3) * 4 + (j >> 3) * 2 + (k >> 3)]
                 val = np.float64(data[b, i & 7, j & 7, k & 7]) if b >= 0 else np.float64(fill)
-                val = min(max(val, -band), band)
+                val = min(max(val, -band), band)  # type: ignore[arg-type]
                 # mesh._node_pattern and mesh._condition, operation for operation, so that
                 # both paths see bit-identical node values.
                 parity = np.float64((gx * gy + gy * gz + gz * gx) & 1)
@@ -446,8 +451,8 @@ def _condition_block(
                     x = iso - push if d < 0 else iso + push
                 f = np.float32(x)
                 boxes[c, i, j, k] = f
-                lo = min(lo, f)
-                hi = max(hi, f)
+                lo = min(lo, f)  # type: ignore[assignment]
+                hi = max(hi, f)  # type: ignore[assignment]
     straddle[c] = lo < iso and hi > iso
 
 
@@ -517,7 +522,7 @@ def _count_block(
             for k in range(8):
                 index = 0
                 for n in range(8):
-                    index |= np.int64(above[i + _CORNER[n, 0], j + _CORNER[n, 1], k + _CORNER[n, 2]]) << n
+                    index |= np.int64(above[i + _CORNER[n, 0], j + _CORNER[n, 1], k + _CORNER[n, 2]]) << n  # type: ignore[assignment]
                 row = -1
                 if index != 0 and index != 255:
                     _load_cell(box, i, j, k, iso, v)

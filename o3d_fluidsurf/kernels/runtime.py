@@ -117,7 +117,7 @@ def _with_slp(kernel: Callable[..., Any]) -> Callable[..., Any]:
 
     @functools.wraps(kernel, assigned=("__name__", "__qualname__", "__doc__", "__module__"), updated=())
     def launch(*args: Any) -> Any:
-        if kernel.signatures:  # compiled, or loaded from numba's cache, already
+        if kernel.signatures:  # type: ignore[attr-defined]  # compiled, or loaded from numba's cache, already
             return kernel(*args)
         with _SLP_LOCK:
             before = numba.config.SLP_VECTORIZE

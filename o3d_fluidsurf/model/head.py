@@ -17,17 +17,16 @@ class CompiledHead:
     torch runs the head as seven passes over the nodes (the masked row gather, linear0,
     the conversion to float32, tanh, linear1, tanh, linear2), and the small float32
     products are slow on the CPU. Here: conv3's ReLU and the gather of the rows of the
-    nodes asked for are one compiled pass (it was three: torch's ReLU, an index list
-    and index_select; the head now takes ~0.8× the time on 100 jobs captured at 1 M
-    particles); linear0 and linear1 are plain bfloat16
+    nodes asked for are one compiled pass (instead of torch's ReLU, an index list and
+    index_select); linear0 and linear1 are plain bfloat16
     products (AMX); their bias and tanh (a rational approximation, |error| < 4·10⁻⁷)
     are one compiled pass each, the second one ending in linear2's dot product in
     float32.
     Against the torch path this also rounds linear1's weights and inputs to bfloat16.
 
     A float32 model (the path of CPUs without bfloat16 units) gets the same passes in
-    float32: there torch's tanh took 2.4–5 ns per value (AVX2, one thread, measured),
-    ours ~1.5, and the head was the largest layer of the network. It differs from the
+    float32, where torch's tanh is the head's largest cost (``docs/performance.md``,
+    "Measurements behind the code", "Compiled head"). It differs from the
     torch path only by the rational tanh and the order of sums.
 
     Built by :func:`o3d_fluidsurf.model.inference.prepare_model` from the model's weights
@@ -50,7 +49,7 @@ class CompiledHead:
             # conv0 for dense_values_boxes: (8 taps in (dx, dy, dz) order, C0), in the trunk's dtype
             w = model.conv0.weight.detach().to(dt)[:, 0]
             self.w_conv0 = w.permute(1, 2, 3, 0).reshape(8, -1).float().numpy().copy()
-            self.b_conv0 = model.conv0.bias.detach().to(dt).float().numpy().copy()
+            self.b_conv0 = model.conv0.bias.detach().to(dt).float().numpy().copy()  # type: ignore[union-attr]
 
     def conv0(
         self, boxes: np.ndarray, k: int, lo: np.ndarray, want: np.ndarray, crop: Sequence[int]

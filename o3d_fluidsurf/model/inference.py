@@ -1,4 +1,4 @@
-"""Stage 6: batched network inference in the dense form over sparse feature tiles."""
+"""Running the network: device and precision, the prepared (compiled-head) model, the dense form on batches of boxes."""
 
 from __future__ import annotations
 
@@ -61,7 +61,7 @@ def prepare_model(model: FluidSDFNet, precision: Precision, device: torch.device
 
     bfloat16 gets a converted copy in channels-last layout (oneDNN's fast path for
     small 3-D convolutions; ~1.5–2× over bfloat16 in the default layout, measured
-    with ``pipelines/benchmark.py --network``); the caller's model is left unchanged.
+    with ``python -m pipelines.benchmarks.benchmark --network``); the caller's model is left unchanged.
     On the CPU with numba, bfloat16 and float32 alike get a channels-last copy that
     carries a :class:`~o3d_fluidsurf.model.head.CompiledHead` (``model.compiled_head``),
     which :meth:`~o3d_fluidsurf.model.network.FluidSDFNet.dense_values` then uses with its
@@ -78,11 +78,11 @@ def prepare_model(model: FluidSDFNet, precision: Precision, device: torch.device
     # linear0 (~90 % of the products); the rest of the head stays float32 (cheaper tanh,
     # 0.009 instead of 0.014 Δx max deviation)
     for conv in (model.conv0, model.conv1, model.conv2, model.conv3):
-        conv.to(dtype=torch.bfloat16 if bf16 else None, memory_format=torch.channels_last_3d)
+        conv.to(dtype=torch.bfloat16 if bf16 else None, memory_format=torch.channels_last_3d)  # type: ignore[call-overload]
     if bf16:
         model.linear0.to(torch.bfloat16)
     if compiled:
-        model.compiled_head = CompiledHead(model)
+        model.compiled_head = CompiledHead(model)  # type: ignore[assignment]
     return model.eval()
 
 

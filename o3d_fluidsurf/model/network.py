@@ -117,9 +117,9 @@ class FluidSDFNet(nn.Module):
         if mask is not None:
             x = x[mask]
             rows = x.shape[0]
-            # Row counts rounded up to a multiple of _HEAD_ROWS: oneDNN builds and caches a
-            # matmul primitive per shape, and one per distinct count held ~0.4 GB after a
-            # 1 M-particle run (measured); padding rows are computed and dropped.
+            # Row counts rounded up to a multiple of _HEAD_ROWS: oneDNN caches a matmul
+            # primitive per shape, and one per distinct count held much memory; padding
+            # rows are computed and dropped.
             padded = head_rows(rows)
             if padded != rows:
                 x = torch.cat([x, x.new_zeros(padded - rows, x.shape[1])])
@@ -132,7 +132,7 @@ class FluidSDFNet(nn.Module):
         x = _relu_max_pool_compiled(self.conv1(x))
         x = _relu_(F.conv3d(x, self.conv2.weight, self.conv2.bias, dilation=2))
         x = F.conv3d(x, self.conv3.weight, self.conv3.bias, dilation=2)
-        return self.compiled_head(x, mask)  # it applies conv3's ReLU
+        return self.compiled_head(x, mask)  # type: ignore[operator, no-any-return]  # it applies conv3's ReLU
 
     def dense_values_boxes(
         self, boxes: np.ndarray, k: int, lo: np.ndarray, want: np.ndarray, crop: Sequence[int]

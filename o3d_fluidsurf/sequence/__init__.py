@@ -1,1 +1,1 @@
-
+"""Sequences of frames: file-name patterns, executors (processes, Dask), the resumable run."""

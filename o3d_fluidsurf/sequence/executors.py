@@ -171,7 +171,7 @@ def _process_frame(task: _FrameTask) -> FrameResult:
     """Read, reconstruct and write one frame; every failure becomes a failed result."""
     t0 = time.perf_counter()
     frame = task.frame
-    base = {
+    base: dict[str, Any] = {
         "index": frame.index,
         "number": frame.number,
         "label": frame.label,

@@ -5,7 +5,7 @@ from __future__ import annotations
 import collections
 import dataclasses
 import os
-from collections.abc import Iterable, Iterator, Sequence
+from collections.abc import Generator, Iterable, Iterator, Sequence
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
@@ -170,7 +170,7 @@ def _plan(
     return _Plan(items, tuple(removed))
 
 
-def _run(plan: _Plan, executor: FrameExecutor, *, own: bool) -> Iterator[FrameResult]:
+def _run(plan: _Plan, executor: FrameExecutor, *, own: bool) -> Generator[FrameResult, None, None]:
     """Run the plan's tasks on ``executor``; results in frame order."""
     window = 1 if type(executor) is FrameExecutor else 2 * executor.workers
     pending: collections.deque[tuple[_FrameTask | FrameResult, _Future | None]] = collections.deque()

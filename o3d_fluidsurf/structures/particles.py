@@ -51,7 +51,7 @@ def _to_array(points: Any, name: str) -> np.ndarray:
     try:
         import open3d as o3d
     except ImportError:  # pragma: no cover - open3d is a hard dependency
-        o3d = None
+        o3d = None  # type: ignore[assignment]
     if o3d is not None:
         if isinstance(points, o3d.geometry.PointCloud):
             return np.asarray(points.points)
