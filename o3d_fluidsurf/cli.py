@@ -274,7 +274,7 @@ def build_parser() -> argparse.ArgumentParser:
         help="feature cell size Δx in world units (default: about 2 particles per cell); the output spacing is Δx/2",
     )
     rec.add_argument("--threads", metavar="N", type=_positive_int, help="CPU threads for the network")
-    rec.add_argument("--model", metavar="PATH", type=Path, help="model checkpoint (default: the shipped model)")
+    rec.add_argument("--model", metavar="NAME|PATH", type=_model_arg, help=_model_help())
     rec.add_argument("--device", choices=("auto", "cpu", "cuda"), default="auto", help="where the network runs")
     rec.add_argument("--no-progress", action="store_true", help="no progress bar on stderr")
     rec.add_argument(
@@ -287,6 +287,22 @@ def build_parser() -> argparse.ArgumentParser:
     rec.set_defaults(func=_cmd_reconstruct)
     _add_sequence_parser(sub)
     return parser
+
+
+def _model_arg(value: str) -> str | Path:
+    """``--model``: a shipped model's name stays a str, anything else is a path (checked when read)."""
+    from o3d_fluidsurf.model import registry  # standard library only: --help stays cheap
+
+    return value if registry.is_name(value) else Path(value)
+
+
+def _model_help() -> str:
+    from o3d_fluidsurf.model import registry
+
+    return (
+        f"a shipped model by name: {registry.choices_text()}; or a model file's path "
+        f"(default: {registry.DEFAULT}; the members are described in training/MODEL_CARD.md)"
+    )
 
 
 def main(argv: Sequence[str] | None = None) -> int:
@@ -483,7 +499,7 @@ def _add_sequence_parser(sub: Any) -> None:
     seq.add_argument(
         "--threads", metavar="N", type=_positive_int, help="torch threads per frame (default: cores / workers)"
     )
-    seq.add_argument("--model", metavar="PATH", type=Path, help="model checkpoint (default: the shipped model)")
+    seq.add_argument("--model", metavar="NAME|PATH", type=_model_arg, help=_model_help())
     seq.add_argument("--device", choices=("auto", "cpu", "cuda"), default="auto", help="where the network runs")
     seq.add_argument("--no-progress", action="store_true", help="no progress bar on stderr")
     _add_domain_and_mesh_options(seq, " (the same box for every frame)")

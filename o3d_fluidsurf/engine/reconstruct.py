@@ -97,7 +97,7 @@ def reconstruct(
     voxel_size : float or None, absolute length
         Feature cell size ``Δx``. None: :func:`suggest_voxel_size` (~2 particles/cell).
     params : ReconstructionParams or None (defaults).
-    model : FluidSDFNet, path to a model file, or None for the shipped model.
+    model : FluidSDFNet, a shipped model's name ("fast", "reference", "v1"), a file's path, or None (default).
     device : "auto", "cpu" or "cuda".
     threads : int or None, CPU threads for the network (None: torch's default).
     progress : bool, show a progress bar over the stages (tqdm, on stderr).

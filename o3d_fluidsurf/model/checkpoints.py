@@ -7,7 +7,6 @@ import functools
 import hashlib
 import os
 from collections.abc import Mapping
-from importlib import resources
 from pathlib import Path
 from typing import Any
 
@@ -88,27 +87,48 @@ def load_checkpoint(path: str | os.PathLike[str]) -> tuple[FluidSDFNet, dict[str
     return model, meta
 
 
-@functools.lru_cache(maxsize=1)
+@functools.lru_cache(maxsize=8)
 def _shipped_model(path: str) -> FluidSDFNet:
     return load_checkpoint(path)[0]
 
 
 def default_model_path() -> Path:
-    """Path of the model shipped inside the package."""
-    return Path(str(resources.files("o3d_fluidsurf.model") / "weights" / "default.pt"))
+    """Path of the default shipped model (``registry.DEFAULT``; it may be missing in a bare checkout)."""
+    from o3d_fluidsurf.model import registry
+
+    return registry.weights_dir() / registry.MODELS[registry.DEFAULT].file
 
 
 def load_model(model: "FluidSDFNet | str | os.PathLike[str] | None" = None) -> FluidSDFNet:
-    """Resolve the ``model`` argument of :func:`reconstruct`: a module, a path, or None (shipped)."""
+    """Resolve the ``model`` argument of :func:`reconstruct` to a network in eval mode.
+
+    Parameters
+    ----------
+    model : FluidSDFNet (returned as is); a shipped model's name
+        (:data:`o3d_fluidsurf.model.registry.MODELS` and its aliases: ``"fast"``,
+        ``"reference"``, ``"v1"``, ``"default"``); a path to a model file (a str that is
+        no name is a path); or None, the default member.
+
+    Raises
+    ------
+    ModelError
+        An unknown name; a file that is missing, corrupt, not one of ours or whose weights
+        do not match its widths; a shipped file that does not match its sha256. The
+        message names the choices.
+    """
+    from o3d_fluidsurf.model import registry
+
     if isinstance(model, FluidSDFNet):
         return model
-    if model is None:
-        path = default_model_path()
-        if not path.is_file():
-            raise ModelError(f"the shipped model is missing ({path}); reinstall o3d_fluidsurf or pass model=")
-        # read and hashed once per process; a copy per call, so moving it to a device
-        # (reconstruct does) never changes what the next call gets
+    path, shipped = registry.resolve(model)  # names, None and paths; unknown → ModelError
+    if shipped is not None:
+        # read once per process; a copy per call, so moving it to a device (reconstruct
+        # does) never changes what the next call gets
         return copy.deepcopy(_shipped_model(str(path)))
-    if isinstance(model, (str, os.PathLike)):
-        return load_checkpoint(model)[0]
-    raise ModelError(f"model must be a FluidSDFNet, a path to a model file or None, got {type(model).__name__}")
+    try:
+        return load_checkpoint(path)[0]
+    except ModelError as exc:
+        raise ModelError(
+            f"{exc}; choose one of the shipped models ({registry.choices_text()}) or a model file written by "
+            "save_checkpoint"
+        ) from None

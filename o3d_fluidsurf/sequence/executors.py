@@ -28,7 +28,7 @@ if TYPE_CHECKING:  # pragma: no cover
 
 @dataclasses.dataclass(frozen=True)
 class _ModelRef:
-    """A model that workers can load: None (shipped), a path, or serialised weights."""
+    """A model that workers can load: None (the default member), a shipped name, a path, or serialised weights."""
 
     key: str
     path: str | None = None
@@ -36,15 +36,20 @@ class _ModelRef:
 
     @classmethod
     def of(cls, model: FluidSDFNet | str | os.PathLike[str] | None) -> _ModelRef:
+        from o3d_fluidsurf.model import registry
+
         if model is None:
             return cls("shipped")
         if isinstance(model, (str, os.PathLike)):
-            path = os.path.abspath(os.fspath(model))
-            if not os.path.isfile(path):  # said once here, not once per frame by every worker
-                from o3d_fluidsurf.errors import ModelError
+            # Names and paths are resolved and the file read once here, so that an unknown
+            # name or a missing, corrupt or foreign file is one error before any frame
+            # (and before any output), not one per frame from every worker.
+            from o3d_fluidsurf.model.checkpoints import load_model
 
-                raise ModelError(f"model file {os.fspath(model)!r} does not exist")
-            return cls(f"path:{path}", path=path)
+            path, _ = registry.resolve(model)
+            load_model(model)
+            absolute = os.path.abspath(os.fspath(path))
+            return cls(f"path:{absolute}", path=absolute)
         from o3d_fluidsurf.model.network import FluidSDFNet
 
         if isinstance(model, FluidSDFNet):
@@ -56,7 +61,10 @@ class _ModelRef:
             return cls(f"blob:{hashlib.sha256(blob).hexdigest()}", blob=blob)
         from o3d_fluidsurf.errors import ModelError
 
-        raise ModelError(f"model must be a FluidSDFNet, a path to a model file or None, got {type(model).__name__}")
+        raise ModelError(
+            f"model must be a FluidSDFNet, a shipped model's name ({registry.choices_text()}), a path to a model "
+            f"file or None, got {type(model).__name__}"
+        )
 
     def load(self) -> FluidSDFNet:
         from o3d_fluidsurf.model.checkpoints import load_model

@@ -1,0 +1,180 @@
+"""The shipped models: names → weight files in ``weights/``, their widths, hashes and what they are.
+
+``reconstruct(..., model=NAME)``, ``load_model(NAME)`` and the command line's
+``--model NAME`` look names up here (:func:`resolve`); anything else given as a string
+is a path to a model file. A name is either a member (:data:`MODELS`) or an alias of
+one (:data:`ALIASES`: ``"reference"``, ``"fast"``, ``"default"``). ``model=None`` means
+:data:`DEFAULT`.
+
+Every entry is backed by a model card entry in ``training/MODEL_CARD.md`` (data spec,
+recipe, seed, hashes, wall time, machine); the sha256 below is checked when the file is
+read, so a damaged install is refused instead of producing a wrong surface.
+
+This module imports only the standard library (the command line lists the names in
+``--help`` without loading torch).
+"""
+
+from __future__ import annotations
+
+import hashlib
+import os
+from dataclasses import dataclass
+from importlib import resources
+from pathlib import Path
+
+from o3d_fluidsurf.errors import ModelError
+
+__all__ = [
+    "ALIASES",
+    "DEFAULT",
+    "MODELS",
+    "ModelEntry",
+    "choices_text",
+    "entry",
+    "is_name",
+    "names",
+    "resolve",
+    "weights_dir",
+]
+
+
+@dataclass(frozen=True)
+class ModelEntry:
+    """One shipped model.
+
+    name : the member's name. file : its file in ``o3d_fluidsurf/model/weights/``.
+    channels, hidden : the widths (conv0..conv3, linear0..linear1). sha256 : of the file.
+    description : one line: data, recipe, what it is for.
+    """
+
+    name: str
+    file: str
+    channels: tuple[int, int, int, int]
+    hidden: tuple[int, int]
+    sha256: str
+    description: str
+
+
+#: The members, in order from the reference widths to the cheapest.
+MODELS: dict[str, ModelEntry] = {
+    "v1": ModelEntry(
+        name="v1",
+        file="default.pt",
+        channels=(16, 32, 32, 64),
+        hidden=(64, 32),
+        sha256="2a5f561f8dc68999d344afbcc2dad95971167465d61160366a7890da096ebfbe",
+        description="the first shipped model: reference widths trained on data_specs/cpu_small.yaml "
+        "(about 15 % of the paper's data; training/MODEL_CARD.md)",
+    ),
+}
+
+#: Role names → members. Until the v2 family (issue #16) is trained, shipped and has
+#: passed the gates of its table, there is one member: "reference" (the paper's widths)
+#: and "fast" (the fastest member that passes every gate) both resolve to v1.
+ALIASES: dict[str, str] = {
+    "reference": "v1",
+    "fast": "v1",
+}
+
+#: The member ``model=None`` (and ``"default"``) means.
+DEFAULT = "v1"
+
+
+def weights_dir() -> Path:
+    """The folder of the shipped weight files (inside the installed package)."""
+    return Path(str(resources.files("o3d_fluidsurf.model") / "weights"))
+
+
+def names() -> list[str]:
+    """Every name :func:`resolve` accepts: the members, then the aliases and ``"default"``."""
+    return [*MODELS, *ALIASES, "default"]
+
+
+def _target(name: str) -> str:
+    if name == "default":
+        return DEFAULT
+    return ALIASES.get(name, name)
+
+
+def choices_text() -> str:
+    """The accepted names, aliases with their member, for error messages and ``--help``."""
+    parts = [*MODELS]
+    parts += [f"{a} (= {_target(a)})" for a in [*ALIASES, "default"]]
+    return ", ".join(parts)
+
+
+def entry(name: str) -> ModelEntry:
+    """The member a name or alias stands for.
+
+    Raises
+    ------
+    ModelError
+        ``name`` is no member and no alias; the message lists the choices.
+    """
+    if not isinstance(name, str):
+        raise ModelError(f"a model name must be a str, got {type(name).__name__}")
+    member = _target(name)
+    if member not in MODELS:
+        raise ModelError(
+            f"unknown model {name!r}; choose one of the shipped models ({choices_text()}) or give a model file's path"
+        )
+    return MODELS[member]
+
+
+def is_name(value: object) -> bool:
+    """Whether ``value`` is a str naming a member, an alias or ``"default"``."""
+    return isinstance(value, str) and (value == "default" or value in MODELS or value in ALIASES)
+
+
+def resolve(value: str | os.PathLike[str] | None) -> tuple[Path, ModelEntry | None]:
+    """Where the model ``value`` names lies: ``(file, entry)``; entry is None for a path.
+
+    ``None`` and the names of :func:`names` resolve to the shipped file (which must be
+    there and match its sha256); any other str or path must be an existing file (its
+    contents are checked when it is read, by ``load_checkpoint``).
+
+    Raises
+    ------
+    ModelError
+        A shipped file is missing or altered; a path is no file; a bare word that is no
+        name (``"fastest"``) and no file. Every message lists the choices.
+    """
+    if value is None:
+        value = "default"
+    if isinstance(value, str) and is_name(value):
+        e = entry(value)
+        path = weights_dir() / e.file
+        if not path.is_file():
+            raise ModelError(f"the shipped model {e.name!r} is missing ({path}); reinstall o3d_fluidsurf")
+        digest = _sha256(path)
+        if digest != e.sha256:
+            raise ModelError(
+                f"the shipped model {e.name!r} ({path}) does not match its sha256 "
+                f"({digest[:12]}… instead of {e.sha256[:12]}…); reinstall o3d_fluidsurf"
+            )
+        return path, e
+    if not isinstance(value, (str, os.PathLike)):
+        raise ModelError(
+            f"model must be a FluidSDFNet, a shipped model's name ({choices_text()}), a path or None, "
+            f"got {type(value).__name__}"
+        )
+    path = Path(value)
+    if not path.is_file():
+        what = "unknown model" if isinstance(value, str) and os.sep not in value and "." not in value else "model file"
+        raise ModelError(
+            f"{what} {os.fspath(value)!r} not found; choose one of the shipped models ({choices_text()}) "
+            "or give an existing model file's path"
+        )
+    return path, None
+
+
+_HASHES: dict[tuple[str, int, int], str] = {}
+
+
+def _sha256(path: Path) -> str:
+    """sha256 of a file, remembered per (path, size, mtime) so repeated loads hash once."""
+    st = path.stat()
+    key = (str(path), st.st_size, st.st_mtime_ns)
+    if key not in _HASHES:
+        _HASHES[key] = hashlib.sha256(path.read_bytes()).hexdigest()
+    return _HASHES[key]
