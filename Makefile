@@ -4,12 +4,16 @@
 PY := .venv/bin/python
 STAMP := .venv/.installed
 
-.PHONY: demo test test-slow lint format bench bench-compare report report-quick env clean
+.PHONY: warmup demo test test-slow lint format bench bench-compare report report-quick env clean
 
 $(STAMP): pyproject.toml scripts/setup_env.sh
 	bash scripts/setup_env.sh
 
 env: $(STAMP)
+
+# compile the numba kernels into their on-disk cache (the set-up does it; rerun after editing a kernel)
+warmup: $(STAMP)
+	$(PY) -m o3d_fluidsurf.engine.warmup
 
 demo: $(STAMP)
 	$(PY) -m pipelines.examples.demo --out out
