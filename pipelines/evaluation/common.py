@@ -52,6 +52,10 @@ __all__ = [
     "jsonable",
     "largest_component",
     "machine_info",
+    "mesh_topology",
+    "method_identity",
+    "model_label",
+    "register_models",
     "mesh_volume",
     "nominal_spacing",
     "png_size_ok",
@@ -258,23 +262,113 @@ def set_single_thread() -> None:
     numba.set_num_threads(1)
 
 
+#: Methods that run ``ours`` with a chosen model (label → callable), added by
+#: :func:`register_models`; ``select_methods`` finds them beside the baselines.
+_MODEL_METHODS: dict[str, Callable[..., FluidSurface]] = {}
+#: label → what the label stands for: the model as given and its file's sha256.
+MODEL_SPECS: dict[str, dict[str, Any]] = {}
+#: Prefix of the label of a model method: ``ours-v1``, ``ours-v2-reference``.
+MODEL_PREFIX = "ours-"
+
+
+def model_label(spec: str | os.PathLike[str]) -> str:
+    """The method label of a model given by name or path: ``ours-<name>`` or ``ours-<file stem>``."""
+    from o3d_fluidsurf.model import registry
+
+    text = os.fspath(spec)
+    name = text if registry.is_name(text) else Path(text).stem
+    return MODEL_PREFIX + name
+
+
+def register_models(specs: Iterable[str | os.PathLike[str]]) -> list[str]:
+    """Make each model (a shipped name or a model file's path) a method ``ours-<name>``.
+
+    The file is resolved and read here (an unknown name or a bad file fails now, with
+    the registry's one-line error) and its sha256 becomes part of every cached unit's
+    configuration (:func:`method_identity`), so changed weights under the same label
+    are recomputed. Returns the labels in order.
+
+    Raises
+    ------
+    InputError
+        Two models would get the same label (two files with one stem).
+    ModelError
+        As :func:`o3d_fluidsurf.load_model`.
+    """
+    import hashlib
+
+    from o3d_fluidsurf.model import registry
+    from o3d_fluidsurf.model.checkpoints import load_model
+
+    labels: list[str] = []
+    for spec in specs:
+        label = model_label(spec)
+        path, shipped = registry.resolve(spec)
+        load_model(spec)  # validate now: corrupt or foreign files fail before any experiment
+        digest = hashlib.sha256(path.read_bytes()).hexdigest()
+        if label in labels or (label in MODEL_SPECS and MODEL_SPECS[label]["sha256"] != digest):
+            raise InputError(f"two models would both be labelled {label!r}; rename one of the files")
+        given = os.fspath(spec) if shipped is not None else os.path.abspath(path)
+        MODEL_SPECS[label] = {
+            "model": os.fspath(spec) if shipped is not None else os.path.relpath(path, ROOT),
+            "member": None if shipped is None else shipped.name,
+            "sha256": digest,
+            "path": str(path),
+        }
+        _MODEL_METHODS[label] = _model_method(given, label)
+        labels.append(label)
+    return labels
+
+
+def _model_method(model: str, label: str) -> Callable[..., FluidSurface]:
+    def method(positions: np.ndarray, *, voxel_size: float, particle_spacing: float, **kwargs: Any) -> FluidSurface:
+        from o3d_fluidsurf.baselines import ours
+
+        return ours(positions, voxel_size=voxel_size, particle_spacing=particle_spacing, model=model, **kwargs)
+
+    method.__doc__ = f"Our CNN with the model {model!r} (resolution doubling: feature cells ``Δx = 2h``)."
+    method.__name__ = label
+    return method
+
+
+def method_identity(name: str) -> dict[str, Any]:
+    """What a cached result of method ``name`` must also match: the model's sha256 for ours.
+
+    ``ours`` is the default model (its file's hash, so that a new default is not read
+    from caches made with the old one); ``ours-<model>`` its model's. Baselines: ``{}``.
+    """
+    if name in MODEL_SPECS:
+        return {"model_sha256": MODEL_SPECS[name]["sha256"]}
+    if name == "ours":
+        import hashlib
+
+        from o3d_fluidsurf.model.checkpoints import default_model_path
+
+        path = default_model_path()
+        if path.is_file():
+            return {"model_sha256": hashlib.sha256(path.read_bytes()).hexdigest()}
+    return {}
+
+
 def select_methods(names: Iterable[str] | None = None) -> dict[str, Callable[..., FluidSurface]]:
     """The registered methods (``o3d_fluidsurf.baselines.METHODS``), optionally filtered.
 
     Parameters
     ----------
     names : iterable of str or None; None keeps every registered method. Unknown
-        names raise :class:`InputError` listing the registered ones.
+        names raise :class:`InputError` listing the registered ones. Models made
+        methods by :func:`register_models` (``ours-<name>``) are found too.
     """
     from o3d_fluidsurf.baselines import METHODS
 
     if names is None:
         return dict(METHODS)
+    known = {**METHODS, **_MODEL_METHODS}
     wanted = list(names)
-    unknown = [n for n in wanted if n not in METHODS]
+    unknown = [n for n in wanted if n not in known]
     if unknown:
-        raise InputError(f"unknown methods {unknown}; registered: {sorted(METHODS)}")
-    return {n: METHODS[n] for n in wanted}
+        raise InputError(f"unknown methods {unknown}; registered: {sorted(known)}")
+    return {n: known[n] for n in wanted}
 
 
 @dataclass
@@ -417,6 +511,52 @@ def largest_component(mesh: Any) -> tuple[Any, int]:
     keep.remove_triangles_by_mask(labels != int(np.argmax(counts)))
     keep.remove_unreferenced_vertices()
     return keep, int(len(counts) - 1)
+
+
+def mesh_topology(mesh: Any) -> dict[str, int]:
+    """Connected pieces and handles of a triangle mesh, by the Euler characteristic of each piece.
+
+    A closed orientable piece of genus ``g`` has ``χ = V − E + F = 2 − 2g``; a hole
+    punched through a sheet (or a tunnel) adds a handle. The pieces are those of
+    ``cluster_connected_triangles``; ``V`` counts the vertices the piece's triangles use.
+
+    Returns
+    -------
+    dict with ``pieces``; ``genus`` (sum over the pieces of ``(2 − χ)/2``, rounded, of the
+    closed ones); ``genus_largest`` (of the piece with the most triangles);
+    ``boundary_edges`` (edges of one triangle: 0 for a closed mesh; pieces with any are
+    left out of the genus) and ``nonmanifold_edges`` (edges of more than two triangles).
+    """
+    tri = np.asarray(mesh.triangles, dtype=np.int64)
+    if len(tri) == 0:
+        return {"pieces": 0, "genus": 0, "genus_largest": 0, "boundary_edges": 0, "nonmanifold_edges": 0}
+    labels = np.asarray(mesh.cluster_connected_triangles()[0], dtype=np.int64)
+    edges = np.sort(np.concatenate([tri[:, [0, 1]], tri[:, [1, 2]], tri[:, [2, 0]]]), axis=1)
+    edge_label = np.concatenate([labels, labels, labels])
+    uniq, inverse, count = np.unique(edges, axis=0, return_inverse=True, return_counts=True)
+    inverse = inverse.reshape(-1)
+    pieces = int(labels.max()) + 1
+    genus_total = 0
+    genus_of = np.zeros(pieces, dtype=np.int64)
+    boundary = int(np.sum(count == 1))
+    for k in range(pieces):
+        t = tri[labels == k]
+        f = len(t)
+        v = len(np.unique(t))
+        ek = np.unique(inverse[edge_label == k])
+        if np.any(count[ek] == 1):
+            continue
+        chi = v - len(ek) + f
+        genus_of[k] = round((2 - chi) / 2)
+        genus_total += int(genus_of[k])
+    largest = int(np.argmax(np.bincount(labels, minlength=pieces)))
+    return {
+        "pieces": pieces,
+        "genus": genus_total,
+        "genus_largest": int(genus_of[largest]),
+        "boundary_edges": boundary,
+        "nonmanifold_edges": int(np.sum(count > 2)),
+    }
 
 
 def inside_components(surface: FluidSurface, max_points: int = 400**3) -> int:
@@ -609,13 +749,22 @@ def unit(
 def machine_info() -> dict[str, Any]:
     """CPU model and count, platform, date: what the report states about where it ran."""
     cpu = platform.processor() or "unknown"
+    fields: dict[str, str] = {}
     try:
         for line in Path("/proc/cpuinfo").read_text().splitlines():
-            if line.startswith("model name"):
-                cpu = line.split(":", 1)[1].strip()
+            key, _, value = line.partition(":")
+            key = key.strip()
+            if key in ("model name", "cpu family", "model") and key not in fields:
+                fields[key] = value.strip()
+            if not line.strip() and fields:
                 break
     except OSError:
         pass
+    if "model name" in fields:
+        cpu = fields["model name"]
+        # a bare "AMD EPYC" names no generation: the family and model numbers do (25/1: Zen 3)
+        if "cpu family" in fields and "model" in fields:
+            cpu += f" (family {fields['cpu family']} model {fields['model']})"
     import torch
 
     return {

@@ -142,7 +142,7 @@ def run(out_dir: Path, size: str, methods: Sequence[str] | None = None, force: b
     per = {
         name: C.unit(
             out / f"{name}.json",
-            {**cfg, "measured_on": "largest piece", "method": name},
+            {**cfg, "measured_on": "largest piece", "method": name, **C.method_identity(name)},
             force,
             lambda n=name, f=fn: _unit(n, f, cfg, out),
             out / "panels",

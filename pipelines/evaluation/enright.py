@@ -110,21 +110,21 @@ def _markers(shape: Any, n: int) -> np.ndarray:
 
 
 def frame_list(cfg: dict[str, Any]) -> list[int]:
-    """Evaluated frames: every ``stride``-th frame up to ``t_end``, and T/2 if reached."""
+    """Evaluated frames: every ``stride``-th frame up to ``t_end``, and T/4 and T/2 if reached."""
     last = round(cfg["t_end"] / FRAME_DT)
     frames = set(range(0, last + 1, int(cfg["stride"])))
-    half = round(PERIOD / 2 / FRAME_DT)
-    if half <= last:
-        frames.add(half)
+    for mark in (round(PERIOD / 4 / FRAME_DT), round(PERIOD / 2 / FRAME_DT)):
+        if mark <= last:
+            frames.add(mark)
     return sorted(frames)
 
 
 def _run_unit(shape_name: str, name: str, method: Any, cfg: dict[str, Any], out: Path, force: bool) -> dict[str, Any]:
     """One (shape, method) pair over all frames, cached in ``<shape>_<method>.json``."""
-    unit_cfg = {**cfg, "shape": shape_name, "method": name}
+    unit_cfg = {**cfg, "shape": shape_name, "method": name, **C.method_identity(name)}
     path = out / f"{shape_name}_{name}.json"
     hit = C.cached(path, unit_cfg, force, out / "panels")
-    if hit is not None:
+    if hit is not None and "topology" in hit:  # results from before the topology was measured: redo
         return hit
     h, ppc = cfg["h"], cfg["ppc"]
     dx = 2.0 * h
@@ -139,6 +139,7 @@ def _run_unit(shape_name: str, name: str, method: Any, cfg: dict[str, Any], out:
     offset = 0.0
     e0_raw = math.nan
     panels: dict[str, str | None] = {}
+    topology: dict[str, dict[str, int]] = {}
     for frame, x in advect(np.concatenate([particles, markers]), frames):
         run = C.run_method(method, x[:n_p], h, spacing)
         t = frame * FRAME_DT
@@ -161,6 +162,7 @@ def _run_unit(shape_name: str, name: str, method: Any, cfg: dict[str, Any], out:
                 mesh = run.surface.to_mesh(iso=offset)
                 p = C.render_panel(mesh, out / "panels" / f"{shape_name}_{name}_f{frame:03d}.png", view=(20.0, -50.0))
                 panels[str(frame)] = None if p is None else p.name
+                topology[str(frame)] = C.mesh_topology(mesh)
         rows.append(row)
         print(
             f"  enright {shape_name:6s} {name:20s} t={t:4.2f} E={row['E_h']:.3f}h ({run.seconds:.1f}s)"
@@ -179,6 +181,7 @@ def _run_unit(shape_name: str, name: str, method: Any, cfg: dict[str, Any], out:
         "seconds_total": float(sum(r["seconds"] for r in rows)),
         "failed_frames": int(sum(r["error"] is not None for r in rows)),
         "panels": panels,
+        "topology": topology,
         "rows": rows,
     }
     C.write_json(path, result)

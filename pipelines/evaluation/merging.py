@@ -245,6 +245,7 @@ def run(out_dir: Path, size: str, methods: Sequence[str] | None = None, force: b
                     "spacing_dx": [SPACING_START_DX, SPACING_END_DX],
                     "frame_euler_deg": list(_FRAME_EULER_DEG),
                     "method": name,
+                    **C.method_identity(name),
                 },
                 force,
                 lambda c=case, n=name, f=fn: _unit(c, n, f, cfg, out),

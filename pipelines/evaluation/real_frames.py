@@ -157,7 +157,7 @@ def run(out_dir: Path, size: str, methods: Sequence[str] | None = None, force: b
     per = {
         name: C.unit(
             out / f"{name}.json",
-            {**cfg, "ppc": PPC, "method": name},
+            {**cfg, "ppc": PPC, "method": name, **C.method_identity(name)},
             force,
             lambda n=name, f=fn: _unit(n, f, cfg, out),
             out / "panels",

@@ -718,6 +718,10 @@ def _closing(c: dict[str, Any], out: Path, md_dir: Path) -> list[str]:
         L.append("Where ours stands (computed from the tables above; lower is better for E, roughness and change):\n")
         L.extend(f"- {f}" for f in facts)
         L.append("")
+    models = DEFAULT_OUT["full"] / "models.md"  # the model family table (--models), kept across regenerations
+    if models.is_file() and out.resolve() == DEFAULT_OUT["full"].resolve():
+        L.append("## Model family (issue #16)\n")
+        L.append(models.read_text(encoding="utf-8").strip() + "\n")
     note = DEFAULT_OUT["full"] / "note.md"
     if note.is_file() and out.resolve() == DEFAULT_OUT["full"].resolve():
         L.append(note.read_text(encoding="utf-8").strip() + "\n")
@@ -742,7 +746,17 @@ def main(argv: list[str] | None = None) -> int:
         help=f"comma-separated experiments of {list(EXPERIMENTS)} (default: all)",
     )
     ap.add_argument("--force", action="store_true", help="recompute results that are cached")
+    ap.add_argument(
+        "--models",
+        type=lambda s: [m for m in s.split(",") if m],
+        default=None,
+        help="comma-separated models (shipped names or model files): write the model family table instead "
+        "(pipelines/evaluation/family.py; --methods are then the baselines beside them, default "
+        "splashsurf,zhu_bridson; default --out out/models_<size>, --md <out>/family.md)",
+    )
     a = ap.parse_args(argv)
+    if a.models is not None:
+        return _family_main(a)
     out = (a.out or DEFAULT_OUT[a.size]).resolve()
     md = (a.md or (DEFAULT_MD[a.size] if a.out is None else out / "results.md")).resolve()
     C.set_single_thread()
@@ -750,6 +764,28 @@ def main(argv: list[str] | None = None) -> int:
     r = run_all(out, a.size, a.methods, a.only, a.force)
     path = write_report(out, md, a.size, a.methods, r["results"], r["timings"])
     print(f"report: {path} ({time.perf_counter() - t0:.0f} s)")
+    return 0
+
+
+def _family_main(a: argparse.Namespace) -> int:
+    """``--models``: the family table (one row per model) instead of the per-method report."""
+    from pipelines.evaluation import family
+
+    out = (a.out or ROOT / "out" / f"models_{a.size}").resolve()
+    md = (a.md or out / "family.md").resolve()
+    C.set_single_thread()
+    t0 = time.perf_counter()
+    baselines = a.methods if a.methods is not None else list(family.BASELINES)
+    s = family.run(out, a.size, a.models, baselines, a.force)
+    cmd = f"python -m pipelines.evaluation.report --size {a.size} --models {','.join(a.models)}"
+    if a.methods is not None:
+        cmd += f" --methods {','.join(a.methods)}"
+    if a.out is not None:
+        cmd += f" --out {os.path.relpath(out, ROOT)}"
+    if a.md is not None:
+        cmd += f" --md {os.path.relpath(md, ROOT)}"
+    family.write_markdown(s, md, cmd, out / "family")
+    print(f"model table: {md} ({time.perf_counter() - t0:.0f} s)")
     return 0
 
 

@@ -185,7 +185,7 @@ def run(out_dir: Path, size: str, methods: Sequence[str] | None = None, force: b
         per[case] = {
             name: C.unit(
                 out / f"{case}_{name}.json",
-                {**cfg, "case": case, "motion": case_motion, "method": name},
+                {**cfg, "case": case, "motion": case_motion, "method": name, **C.method_identity(name)},
                 force,
                 lambda c=case, n=name, f=fn: _unit(c, n, f, cfg, out),
                 out / "panels",

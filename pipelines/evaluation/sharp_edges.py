@@ -214,7 +214,13 @@ def run(out_dir: Path, size: str, methods: Sequence[str] | None = None, force: b
     per = {
         name: C.unit(
             out / f"{name}.json",
-            {**cfg, "edge_width_dx": EDGE_WIDTH_DX, "measured_on": "largest piece", "method": name},
+            {
+                **cfg,
+                "edge_width_dx": EDGE_WIDTH_DX,
+                "measured_on": "largest piece",
+                "method": name,
+                **C.method_identity(name),
+            },
             force,
             lambda n=name, f=fn: _unit(n, f, cfg, out),
             out / "panels",
