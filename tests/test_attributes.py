@@ -22,7 +22,7 @@ def _lattice(n: int, a: float) -> np.ndarray:
 
 
 @pytest.fixture
-def cloud() -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+def attribute_scene() -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Random particles, densities and query points (some far from every particle)."""
     rng = np.random.default_rng(3)
     positions = rng.uniform(0.0, 1.0, (1500, 3))
@@ -46,8 +46,8 @@ def test_cubic_spline_is_normalised_continuous_and_compact():
 
 # --------------------------------------------------------------------------- fast vs reference
 @pytest.mark.parametrize("with_density", [False, True])
-def test_kdtree_matches_brute_force(cloud, with_density):
-    positions, densities, points = cloud
+def test_kdtree_matches_brute_force(attribute_scene, with_density):
+    positions, densities, points = attribute_scene
     rng = np.random.default_rng(5)
     rho = densities if with_density else None
     for values in (rng.normal(size=1500), rng.normal(size=(1500, 3)) * 10 + 4, rng.integers(0, 99, 1500)):
@@ -57,20 +57,20 @@ def test_kdtree_matches_brute_force(cloud, with_density):
         np.testing.assert_allclose(fast, slow, rtol=1e-12, atol=1e-12)
 
 
-def test_kdtree_batches_agree_with_one_batch(cloud, monkeypatch):
+def test_kdtree_batches_agree_with_one_batch(attribute_scene, monkeypatch):
     import o3d_fluidsurf.formats.attributes as attributes
 
-    positions, _, points = cloud
+    positions, _, points = attribute_scene
     values = np.random.default_rng(2).normal(size=(1500, 3))
     whole = interpolate(positions, values, points, 0.1)
     monkeypatch.setattr(attributes, "_BATCH_POINTS", 37)
     np.testing.assert_allclose(interpolate(positions, values, points, 0.1), whole, rtol=1e-13, atol=1e-14)
 
 
-def test_matches_pysplashsurf_first_order_corrected_sph(cloud):
+def test_matches_pysplashsurf_first_order_corrected_sph(attribute_scene):
     """With densities our weights are splashsurf's Shepard-corrected SPH interpolation."""
     pysplashsurf = pytest.importorskip("pysplashsurf")
-    positions, densities, points = cloud
+    positions, densities, points = attribute_scene
     values = np.random.default_rng(8).normal(size=1500)
     interp = pysplashsurf.SphInterpolator(positions, densities, 0.01, 0.15)
     theirs = interp.interpolate_quantity(values, points, first_order_correction=True)
@@ -145,8 +145,8 @@ def test_empty_point_set():
     assert interpolate(np.zeros((3, 3)), np.ones(3), np.zeros((0, 3)), 1.0, method="brute").shape == (0,)
 
 
-def test_interpolate_attributes_many_at_once(cloud):
-    positions, densities, points = cloud
+def test_interpolate_attributes_many_at_once(attribute_scene):
+    positions, densities, points = attribute_scene
     rng = np.random.default_rng(4)
     data = ParticleData(
         positions, {"velocity": rng.normal(size=(1500, 3)), "density": densities, "id": np.arange(1500)}

@@ -39,18 +39,18 @@ def jittered_ball(radius: float, dp: float, centre=CENTRE, seed: int = 0) -> np.
 
 
 @pytest.fixture(scope="module")
-def ball() -> np.ndarray:
+def ball_points() -> np.ndarray:
     return jittered_ball(RADIUS, DP)
 
 
 @pytest.fixture(scope="module")
-def surfaces(ball):
+def surfaces(ball_points):
     return {}
 
 
-def _surface(surfaces, ball, name):
+def _surface(surfaces, ball_points, name):
     if name not in surfaces:
-        surfaces[name] = METHODS[name](ball, voxel_size=H, particle_spacing=DP)
+        surfaces[name] = METHODS[name](ball_points, voxel_size=H, particle_spacing=DP)
     return surfaces[name]
 
 
@@ -61,8 +61,8 @@ def _random_nodes(n: int, lo: float, hi: float, seed: int = 1) -> np.ndarray:
 
 # ------------------------------------------------------------------ spheres
 @pytest.mark.parametrize("name", [_param(n) for n in BASELINES])
-def test_sphere_inside_outside_and_mesh(name, ball, surfaces):
-    s = _surface(surfaces, ball, name)
+def test_sphere_inside_outside_and_mesh(name, ball_points, surfaces):
+    s = _surface(surfaces, ball_points, name)
     assert s.voxel_size == H
     assert s.band == pytest.approx(8 * H)
     assert np.all(s.origin_index % 8 == 0)
@@ -80,23 +80,23 @@ def test_sphere_inside_outside_and_mesh(name, ball, surfaces):
     assert r.std() < 0.3 * DP, (name, r.std() / DP)
 
 
-def test_inputs_are_checked(ball):
+def test_inputs_are_checked(ball_points):
     with pytest.raises(InputError):
-        METHODS["zhu_bridson"](ball, voxel_size=-1.0, particle_spacing=DP)
+        METHODS["zhu_bridson"](ball_points, voxel_size=-1.0, particle_spacing=DP)
     with pytest.raises(InputError):
-        METHODS["yu_turk"](ball, voxel_size=H, particle_spacing=0.0)
+        METHODS["yu_turk"](ball_points, voxel_size=H, particle_spacing=0.0)
     with pytest.raises(InputError):
-        METHODS["pahi"](ball, voxel_size=H, particle_spacing=DP, band=0.5)
+        METHODS["pahi"](ball_points, voxel_size=H, particle_spacing=DP, band=0.5)
     with pytest.raises(InputError):
         METHODS["zhu_bridson"](np.zeros((3, 2)), voxel_size=H, particle_spacing=DP)
     with pytest.raises(TypeError):
-        METHODS["zhu_bridson"](ball, voxel_size=H, particle_spacing=DP, no_such_option=1)
+        METHODS["zhu_bridson"](ball_points, voxel_size=H, particle_spacing=DP, no_such_option=1)
 
 
-def test_translation_by_whole_blocks_translates_phi(ball):
+def test_translation_by_whole_blocks_translates_phi(ball_points):
     shift = np.array([3, -2, 5]) * 8 * H
-    a = METHODS["zhu_bridson"](ball, voxel_size=H, particle_spacing=DP)
-    b = METHODS["zhu_bridson"](ball + shift, voxel_size=H, particle_spacing=DP)
+    a = METHODS["zhu_bridson"](ball_points, voxel_size=H, particle_spacing=DP)
+    b = METHODS["zhu_bridson"](ball_points + shift, voxel_size=H, particle_spacing=DP)
     q = _random_nodes(500, -0.4, 0.4)
     np.testing.assert_allclose(b.sample(q + shift), a.sample(q), atol=1e-6 * H)
 
@@ -112,10 +112,10 @@ def _zb_reference(p, nodes, r, big_r, band):
     return np.clip(phi, -band, band)
 
 
-def test_zhu_bridson_matches_brute_force(ball, surfaces):
-    s = _surface(surfaces, ball, "zhu_bridson")
+def test_zhu_bridson_matches_brute_force(ball_points, surfaces):
+    s = _surface(surfaces, ball_points, "zhu_bridson")
     q = _random_nodes(400, -0.4, 0.4)
-    ref = _zb_reference(ball, q, DP, 2 * DP, s.band)
+    ref = _zb_reference(ball_points, q, DP, 2 * DP, s.band)
     np.testing.assert_allclose(s.sample(q), ref, atol=1e-6 * H)
     assert (ref < s.band).sum() > 100 and (ref == s.band).sum() > 20  # both kinds were tested
 
@@ -159,8 +159,10 @@ def _aniso_field_reference(ref, nodes):
 
 
 @pytest.mark.parametrize("name,power", [("yu_turk", 1.0), ("pahi", 0.5)])
-def test_anisotropic_matches_brute_force(name, power, ball, surfaces):
-    sub = ball[np.linalg.norm(ball - CENTRE - [RADIUS, 0, 0], axis=1) < 0.12]  # a cap: surface and interior
+def test_anisotropic_matches_brute_force(name, power, ball_points, surfaces):
+    sub = ball_points[
+        np.linalg.norm(ball_points - CENTRE - [RADIUS, 0, 0], axis=1) < 0.12
+    ]  # a cap: surface and interior
     hs = 1.25 * DP
     kp = kernel_matrices(sub, hs, variant=name)
     ref = _kernels_reference(sub, hs, power)
@@ -177,8 +179,8 @@ def test_anisotropic_matches_brute_force(name, power, ball, surfaces):
     assert (f > 0.5).sum() > 20 and (f < 0.5).sum() > 20
 
 
-def test_neighbor_pairs_kdtree_matches_brute(ball):
-    sub = ball[:400]
+def test_neighbor_pairs_kdtree_matches_brute(ball_points):
+    sub = ball_points[:400]
     a = neighbor_pairs(sub, 2.5 * DP)
     b = neighbor_pairs(sub, 2.5 * DP, method="brute")
     ka = np.sort(a[0] * 1000 + a[1])
@@ -252,13 +254,13 @@ def test_isolated_particles_get_isotropic_kernels():
 
 # -------------------------------------------------------------- splashsurf
 @needs_splashsurf
-def test_splashsurf_field_is_splashsurfs(ball, surfaces):
+def test_splashsurf_field_is_splashsurfs(ball_points, surfaces):
     import pysplashsurf as ps
 
-    s = _surface(surfaces, ball, "splashsurf")
+    s = _surface(surfaces, ball_points, "splashsurf")
     r = DP / 2
     rec = ps.reconstruct_surface(
-        ball,
+        ball_points,
         particle_radius=r,
         smoothing_length=2.0,
         cube_size=H / r,
@@ -269,23 +271,23 @@ def test_splashsurf_field_is_splashsurfs(ball, surfaces):
     v = np.asarray(rec.mesh.vertices)
     assert np.abs(s.sample(v)).max() < 1e-4 * H
     # and our compiled colour field is splashsurf's SPH interpolation at random nodes
-    interp = ps.SphInterpolator(ball, rec.particle_densities, (2 * r) ** 3 * 1000.0, 4 * r)
+    interp = ps.SphInterpolator(ball_points, rec.particle_densities, (2 * r) ** 3 * 1000.0, 4 * r)
     q = _random_nodes(400, -0.4, 0.4)
-    c = interp.interpolate_quantity(np.ones(len(ball)), q)
+    c = interp.interpolate_quantity(np.ones(len(ball_points)), q)
     want = np.clip(np.where(c > 0, (0.6 - c) * s.stats["scale"], s.band), -s.band, s.band)
     np.testing.assert_allclose(s.sample(q), want, atol=1e-5 * H)
 
 
 @needs_splashsurf
-def test_splashsurf_smoothed_is_the_distance_to_its_mesh(ball, surfaces):
+def test_splashsurf_smoothed_is_the_distance_to_its_mesh(ball_points, surfaces):
     import pysplashsurf as ps
 
     from o3d_fluidsurf.baselines.splashsurf import mesh_distance_reference
 
-    s = _surface(surfaces, ball, "splashsurf_smoothed")
+    s = _surface(surfaces, ball_points, "splashsurf_smoothed")
     r = DP / 2
     mesh, _ = ps.reconstruction_pipeline(
-        ball,
+        ball_points,
         particle_radius=r,
         smoothing_length=2.0,
         cube_size=H / r,
@@ -304,7 +306,7 @@ def test_splashsurf_smoothed_is_the_distance_to_its_mesh(ball, surfaces):
     np.testing.assert_allclose(got[near], ref[near], atol=1e-5 * H)
     assert np.all(np.sign(got) == np.sign(ref))
     # smoothing changed the surface (else this variant would measure nothing new)
-    raw = _surface(surfaces, ball, "splashsurf")
+    raw = _surface(surfaces, ball_points, "splashsurf")
     assert np.abs(raw.sample(v)).max() > 0.05 * H
 
 

@@ -311,7 +311,7 @@ def test_mesh_attribute_errors(mesh, tmp_path):
 
 # --------------------------------------------------------------------------- VDB extra grids
 @pytest.fixture
-def ball() -> FluidSurface:
+def ball_surface() -> FluidSurface:
     """An analytic ball of radius 0.6 as a narrow band (h = 0.05, band 0.2)."""
     x = np.arange(-20, 21) * 0.05
     X, Y, Z = np.meshgrid(x, x, x, indexing="ij")
@@ -324,16 +324,16 @@ def _swirl(p: np.ndarray) -> np.ndarray:
     return np.stack([-p[:, 1], p[:, 0], np.zeros(len(p))], axis=1)
 
 
-def test_extra_grids_next_to_the_level_set(ball, tmp_path):
+def test_extra_grids_next_to_the_level_set(ball_surface, tmp_path):
     from o3d_fluidsurf.formats.vdb import band_nodes, write_vdb
     from o3d_fluidsurf.formats.vdb_read import read_vdb, read_vdb_grid
 
     plain = tmp_path / "plain.vdb"
-    write_vdb(ball, plain)
+    write_vdb(ball_surface, plain)
     f = tmp_path / "extra.vdb"
-    nodes = band_nodes(ball)
+    nodes = band_nodes(ball_surface)
     speed = np.linalg.norm(nodes * 0.05, axis=1)
-    write_vdb(ball, f, extra_grids={"vel": _swirl, "speed": speed})
+    write_vdb(ball_surface, f, extra_grids={"vel": _swirl, "speed": speed})
 
     a, b = read_vdb(plain), read_vdb(f)  # the level set reads back as without extra grids
     np.testing.assert_array_equal(a.to_dense()[2], b.to_dense()[2])
@@ -352,7 +352,7 @@ def test_extra_grids_next_to_the_level_set(ball, tmp_path):
         read_vdb_grid(f, "density")
     # a fluid at rest: every band voxel active although all equal the background 0
     rest = tmp_path / "rest.vdb"
-    write_vdb(ball, rest, extra_grids={"vel": lambda p: np.zeros_like(p), "density": np.zeros(len(nodes))})
+    write_vdb(ball_surface, rest, extra_grids={"vel": lambda p: np.zeros_like(p), "density": np.zeros(len(nodes))})
     for grid in ("vel", "density"):
         ijk_r, v_r, _ = read_vdb_grid(rest, grid)
         np.testing.assert_array_equal(ijk_r, nodes[order])
@@ -364,11 +364,11 @@ def test_extra_grids_next_to_the_level_set(ball, tmp_path):
 
 
 @pytest.mark.skipif(VDB_PRINT is None, reason="vdb_print (libopenvdb-tools) is not installed")
-def test_vdb_print_lists_every_grid(ball, tmp_path):
+def test_vdb_print_lists_every_grid(ball_surface, tmp_path):
     from o3d_fluidsurf.formats.vdb import band_nodes, write_vdb
 
     f = tmp_path / "extra.vdb"
-    write_vdb(ball, f, extra_grids={"vel": _swirl, "density": lambda p: 1000.0 + p[:, 2]})
+    write_vdb(ball_surface, f, extra_grids={"vel": _swirl, "density": lambda p: 1000.0 + p[:, 2]})
     out = subprocess.run([VDB_PRINT, str(f)], capture_output=True, text=True, timeout=60, check=True).stdout
     rows = {line.split()[0]: line.split()[1] for line in out.splitlines() if line.strip()}
     assert rows == {"surface": "float", "vel": "vec3s", "density": "float"}
@@ -383,28 +383,28 @@ def test_vdb_print_lists_every_grid(ball, tmp_path):
     assert sections["vel"]["vector_type"] == "contravariant relative"
     assert sections["vel"]["class"] == sections["density"]["class"] == "unknown"
     assert sections["surface"]["class"] == "level set"
-    n_band = str(len(band_nodes(ball)))
+    n_band = str(len(band_nodes(ball_surface)))
     assert sections["vel"]["file_voxel_count"] == sections["density"]["file_voxel_count"] == n_band
 
 
-def test_extra_grid_errors(ball, tmp_path):
+def test_extra_grid_errors(ball_surface, tmp_path):
     from o3d_fluidsurf.formats.vdb import write_vdb
 
     f = tmp_path / "x.vdb"
     with pytest.raises(InputError, match=r"extra grid 'vel'.*shape"):
-        write_vdb(ball, f, extra_grids={"vel": np.zeros((3, 3))})
+        write_vdb(ball_surface, f, extra_grids={"vel": np.zeros((3, 3))})
     with pytest.raises(InputError, match="level set's name"):
-        write_vdb(ball, f, extra_grids={"surface": lambda p: p[:, 0]})
+        write_vdb(ball_surface, f, extra_grids={"surface": lambda p: p[:, 0]})
     with pytest.raises(InputError, match="finite"):
-        write_vdb(ball, f, extra_grids={"d": lambda p: np.full(len(p), np.nan)})
+        write_vdb(ball_surface, f, extra_grids={"d": lambda p: np.full(len(p), np.nan)})
     with pytest.raises(InputTypeError, match="mapping"):
-        write_vdb(ball, f, extra_grids=[("vel", _swirl)])  # type: ignore[arg-type]
+        write_vdb(ball_surface, f, extra_grids=[("vel", _swirl)])  # type: ignore[arg-type]
     assert os.listdir(tmp_path) == []
 
 
 # --------------------------------------------------------------------------- write_frame
 @pytest.fixture
-def ball_particles() -> ParticleData:
+def ball_data() -> ParticleData:
     """Particles filling the ball, with a swirling velocity, densities and ids."""
     g = np.arange(-12, 13) * 0.05
     p = np.stack(np.meshgrid(g, g, g, indexing="ij"), axis=-1).reshape(-1, 3)
@@ -412,44 +412,44 @@ def ball_particles() -> ParticleData:
     return ParticleData(p, {"velocity": _swirl(p), "density": 1000.0 + p[:, 2], "id": np.arange(len(p))})
 
 
-def test_write_frame_with_attributes(ball, ball_particles, tmp_path):
+def test_write_frame_with_attributes(ball_surface, ball_data, tmp_path):
     from o3d_fluidsurf.formats.vdb import band_nodes
     from o3d_fluidsurf.formats.vdb_read import read_vdb_grid
 
     vdb, ply = tmp_path / "f.vdb", tmp_path / "f.ply"
-    written = write_frame(ball, vdb_path=vdb, mesh_path=ply, particles=ball_particles, attributes=("v", "rho"))
+    written = write_frame(ball_surface, vdb_path=vdb, mesh_path=ply, particles=ball_data, attributes=("v", "rho"))
     assert written == [vdb, ply]
     assert sorted(os.listdir(tmp_path)) == ["f.ply", "f.vdb"]
     R = 3 * 0.1
     mesh_back = read_particle_data(ply)
-    want = interpolate(ball_particles.positions, ball_particles.attributes["velocity"], mesh_back.positions, R)
+    want = interpolate(ball_data.positions, ball_data.attributes["velocity"], mesh_back.positions, R)
     np.testing.assert_allclose(mesh_back.attributes["velocity"], want, rtol=1e-6, atol=1e-6)  # float32 in the file
     assert mesh_back.attributes["density"].shape == (len(mesh_back),)
 
-    nodes = band_nodes(ball)
+    nodes = band_nodes(ball_surface)
     ijk, vel, _ = read_vdb_grid(vdb, "vel")
     order = np.lexsort((nodes[:, 2], nodes[:, 1], nodes[:, 0]))
-    want = interpolate(ball_particles.positions, ball_particles.attributes["velocity"], nodes[order] * 0.05, R)
+    want = interpolate(ball_data.positions, ball_data.attributes["velocity"], nodes[order] * 0.05, R)
     np.testing.assert_array_equal(ijk, nodes[order])
     np.testing.assert_allclose(vel, want, rtol=1e-6, atol=1e-6)
     _, dens, _ = read_vdb_grid(vdb, "density")
     assert dens.shape == (len(nodes),)
 
 
-def test_write_frame_fails_early_and_leaves_nothing(ball, ball_particles, tmp_path, monkeypatch):
+def test_write_frame_fails_early_and_leaves_nothing(ball_surface, ball_data, tmp_path, monkeypatch):
     vdb, ply = tmp_path / "f.vdb", tmp_path / "f.ply"
     with pytest.raises(InputError, match=r"no particle attribute 'pressure'.*available: velocity, density, id"):
-        write_frame(ball, vdb_path=vdb, mesh_path=ply, particles=ball_particles, attributes=["pressure"])
+        write_frame(ball_surface, vdb_path=vdb, mesh_path=ply, particles=ball_data, attributes=["pressure"])
     with pytest.raises(InputError, match=r"\.obj keeps no per-vertex attributes"):
-        write_frame(ball, vdb_path=vdb, mesh_path=tmp_path / "f.obj", particles=ball_particles, attributes=["vel"])
+        write_frame(ball_surface, vdb_path=vdb, mesh_path=tmp_path / "f.obj", particles=ball_data, attributes=["vel"])
     with pytest.raises(InputError, match="'id' .*cannot be a VDB grid"):
-        write_frame(ball, vdb_path=vdb, particles=ball_particles, attributes=["id"])
+        write_frame(ball_surface, vdb_path=vdb, particles=ball_data, attributes=["id"])
     with pytest.raises(InputError, match="no particles given"):
-        write_frame(ball, vdb_path=vdb, attributes=["vel"])
+        write_frame(ball_surface, vdb_path=vdb, attributes=["vel"])
     with pytest.raises(InputTypeError, match="not a str"):
-        write_frame(ball, vdb_path=vdb, particles=ball_particles, attributes="vel")  # type: ignore[arg-type]
+        write_frame(ball_surface, vdb_path=vdb, particles=ball_data, attributes="vel")  # type: ignore[arg-type]
     # Integer attributes still go onto the mesh (nearest particle's id).
-    write_frame(ball, vdb_path=None, mesh_path=ply, particles=ball_particles, attributes=["id"])
+    write_frame(ball_surface, vdb_path=None, mesh_path=ply, particles=ball_data, attributes=["id"])
     assert read_particle_data(ply).attributes["id"].dtype == np.int64
     ply.unlink()
 
@@ -460,7 +460,7 @@ def test_write_frame_fails_early_and_leaves_nothing(ball, ball_particles, tmp_pa
 
     monkeypatch.setattr(outputs, "write_mesh", broken)
     with pytest.raises(OSError, match="disk full"):
-        write_frame(ball, vdb_path=vdb, mesh_path=ply, particles=ball_particles, attributes=["vel"])
+        write_frame(ball_surface, vdb_path=vdb, mesh_path=ply, particles=ball_data, attributes=["vel"])
     assert os.listdir(tmp_path) == []
 
 

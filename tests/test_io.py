@@ -25,7 +25,7 @@ BGEO_6859 = DATA / "dam_break_frame_9_6859_particles.bgeo"
 
 
 @pytest.fixture
-def cloud() -> np.ndarray:
+def cloud_points() -> np.ndarray:
     """``(57, 3) float64`` positions off the origin, with a negative axis."""
     rng = np.random.default_rng(7)
     return rng.uniform(-1.0, 1.0, (57, 3)) * [1.0, 2.0, 0.5] + [10.0, -3.0, 0.25]
@@ -85,8 +85,8 @@ def test_bgeo_uncompressed_and_gz_extension(tmp_path):
     np.testing.assert_array_equal(read_particles(gz), expected)
 
 
-def test_bgeo_written_with_all_attribute_kinds(tmp_path, cloud):
-    n = len(cloud)
+def test_bgeo_written_with_all_attribute_kinds(tmp_path, cloud_points):
+    n = len(cloud_points)
     ids = np.arange(n, dtype=">i4").reshape(n, 1)
     vel = np.linspace(-5, 5, n * 3, dtype=">f4").reshape(n, 3)
     names = np.zeros((n, 1), ">i4")
@@ -97,8 +97,8 @@ def test_bgeo_written_with_all_attribute_kinds(tmp_path, cloud):
         ("phase", 1, 4, index_default, names),
     ]
     path = tmp_path / "attrs.bgeo"
-    path.write_bytes(gzip.compress(_bgeo_bytes(cloud, attrs)))
-    np.testing.assert_array_equal(read_particles(path), cloud.astype(np.float32).astype(np.float64))
+    path.write_bytes(gzip.compress(_bgeo_bytes(cloud_points, attrs)))
+    np.testing.assert_array_equal(read_particles(path), cloud_points.astype(np.float32).astype(np.float64))
 
 
 @pytest.mark.parametrize(
@@ -111,9 +111,9 @@ def test_bgeo_written_with_all_attribute_kinds(tmp_path, cloud):
         (lambda b: b[:30], "truncated BGEO header"),
     ],
 )
-def test_bgeo_corrupt(tmp_path, cloud, mutate, message):
+def test_bgeo_corrupt(tmp_path, cloud_points, mutate, message):
     path = tmp_path / "bad.bgeo"
-    path.write_bytes(mutate(_bgeo_bytes(cloud)))
+    path.write_bytes(mutate(_bgeo_bytes(cloud_points)))
     with pytest.raises(ParticleFileError, match=message) as info:
         read_particles(path)
     assert str(path) in str(info.value)
@@ -147,11 +147,11 @@ def test_vtk_files(name, n):
 
 
 @pytest.mark.parametrize("ext", [".vtu", ".vtk"])
-def test_vtk_round_trip(tmp_path, cloud, ext):
+def test_vtk_round_trip(tmp_path, cloud_points, ext):
     path = tmp_path / f"cloud{ext}"
-    cells = [("vertex", np.arange(len(cloud)).reshape(-1, 1))]
-    meshio.write(path, meshio.Mesh(cloud, cells))
-    np.testing.assert_array_equal(read_particles(path), cloud)
+    cells = [("vertex", np.arange(len(cloud_points)).reshape(-1, 1))]
+    meshio.write(path, meshio.Mesh(cloud_points, cells))
+    np.testing.assert_array_equal(read_particles(path), cloud_points)
 
 
 @pytest.mark.parametrize("ext", [".vtk", ".vtu"])
@@ -171,11 +171,11 @@ def test_vtk_corrupt_raises_not_exits(tmp_path, capfd, ext):
 
 # --------------------------------------------------------------------------- PLY
 @pytest.mark.parametrize("ascii_", [False, True])
-def test_ply_round_trip(tmp_path, cloud, ascii_):
+def test_ply_round_trip(tmp_path, cloud_points, ascii_):
     path = tmp_path / "cloud.ply"
-    pcd = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(cloud))
+    pcd = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(cloud_points))
     assert o3d.io.write_point_cloud(str(path), pcd, write_ascii=ascii_)
-    np.testing.assert_allclose(read_particles(path), cloud, rtol=0, atol=1e-12 if not ascii_ else 1e-4)
+    np.testing.assert_allclose(read_particles(path), cloud_points, rtol=0, atol=1e-12 if not ascii_ else 1e-4)
 
 
 def test_ply_of_a_mesh_and_upper_case_extension(tmp_path):
@@ -185,14 +185,14 @@ def test_ply_of_a_mesh_and_upper_case_extension(tmp_path):
     np.testing.assert_allclose(read_particles(path), np.asarray(mesh.vertices), atol=1e-6)
 
 
-def test_ply_float32_vertices(tmp_path, cloud):
+def test_ply_float32_vertices(tmp_path, cloud_points):
     path = tmp_path / "f32.ply"
-    header = f"ply\nformat binary_little_endian 1.0\nelement vertex {len(cloud)}\n"
+    header = f"ply\nformat binary_little_endian 1.0\nelement vertex {len(cloud_points)}\n"
     header += "property float x\nproperty float y\nproperty float z\nproperty uchar red\nend_header\n"
-    rows = np.zeros(len(cloud), dtype=[("x", "<f4"), ("y", "<f4"), ("z", "<f4"), ("r", "u1")])
-    rows["x"], rows["y"], rows["z"] = cloud.T
+    rows = np.zeros(len(cloud_points), dtype=[("x", "<f4"), ("y", "<f4"), ("z", "<f4"), ("r", "u1")])
+    rows["x"], rows["y"], rows["z"] = cloud_points.T
     path.write_bytes(header.encode() + rows.tobytes())
-    np.testing.assert_array_equal(read_particles(path), cloud.astype(np.float32).astype(np.float64))
+    np.testing.assert_array_equal(read_particles(path), cloud_points.astype(np.float32).astype(np.float64))
 
 
 @pytest.mark.parametrize(
@@ -216,10 +216,12 @@ def test_ply_bad_header(tmp_path, content, message):
 
 
 @pytest.mark.parametrize("ascii_", [False, True])
-def test_ply_truncated_body_is_an_error(tmp_path, cloud, capfd, ascii_):
+def test_ply_truncated_body_is_an_error(tmp_path, cloud_points, capfd, ascii_):
     """Open3D returns a zero-padded cloud for a truncated PLY; we must refuse it."""
     whole = tmp_path / "whole.ply"
-    o3d.io.write_point_cloud(str(whole), o3d.geometry.PointCloud(o3d.utility.Vector3dVector(cloud)), write_ascii=ascii_)
+    o3d.io.write_point_cloud(
+        str(whole), o3d.geometry.PointCloud(o3d.utility.Vector3dVector(cloud_points)), write_ascii=ascii_
+    )
     cut = tmp_path / "cut.ply"
     cut.write_bytes(whole.read_bytes()[: whole.stat().st_size * 2 // 3])
     with pytest.raises(ParticleFileError, match="corrupt or truncated PLY"):
@@ -238,16 +240,16 @@ def test_xyz_text_with_comments_tabs_crlf_and_extra_columns(tmp_path):
     np.testing.assert_array_equal(read_particles(path), [[1.5, -2, 0.3], [4, 5, 6], [-7.25, 8, 9]])
 
 
-def test_xyz_text_round_trip(tmp_path, cloud):
+def test_xyz_text_round_trip(tmp_path, cloud_points):
     path = tmp_path / "cloud.xyz"
-    np.savetxt(path, cloud, fmt="%.17g")
-    np.testing.assert_array_equal(read_particles(path), cloud)
+    np.savetxt(path, cloud_points, fmt="%.17g")
+    np.testing.assert_array_equal(read_particles(path), cloud_points)
 
 
-def test_xyz_binary_round_trip(tmp_path, cloud):
+def test_xyz_binary_round_trip(tmp_path, cloud_points):
     path = tmp_path / "cloud.xyz"
-    cloud.astype("<f4").tofile(path)
-    np.testing.assert_array_equal(read_particles(path), cloud.astype(np.float32).astype(np.float64))
+    cloud_points.astype("<f4").tofile(path)
+    np.testing.assert_array_equal(read_particles(path), cloud_points.astype(np.float32).astype(np.float64))
 
 
 def test_xyz_binary_vs_text_ambiguity(tmp_path):
@@ -281,26 +283,26 @@ def test_xyz_bad(tmp_path, content, message):
 
 # --------------------------------------------------------------------------- NPY / NPZ
 @pytest.mark.parametrize("dtype", [np.float64, np.float32, np.int32])
-def test_npy_round_trip(tmp_path, cloud, dtype):
+def test_npy_round_trip(tmp_path, cloud_points, dtype):
     path = tmp_path / "cloud.npy"
-    np.save(path, cloud.astype(dtype))
+    np.save(path, cloud_points.astype(dtype))
     positions = read_particles(path)
     assert positions.dtype == np.float64
-    np.testing.assert_array_equal(positions, cloud.astype(dtype).astype(np.float64))
+    np.testing.assert_array_equal(positions, cloud_points.astype(dtype).astype(np.float64))
 
 
-def test_npz_key_priority(tmp_path, cloud):
+def test_npz_key_priority(tmp_path, cloud_points):
     both = tmp_path / "both.npz"
-    np.savez(both, points=cloud * 2, positions=cloud, velocity=cloud * 0)
-    np.testing.assert_array_equal(read_particles(both), cloud)
+    np.savez(both, points=cloud_points * 2, positions=cloud_points, velocity=cloud_points * 0)
+    np.testing.assert_array_equal(read_particles(both), cloud_points)
     points = tmp_path / "points.npz"
-    np.savez_compressed(points, points=cloud, velocity=cloud * 0)
-    np.testing.assert_array_equal(read_particles(points), cloud)
+    np.savez_compressed(points, points=cloud_points, velocity=cloud_points * 0)
+    np.testing.assert_array_equal(read_particles(points), cloud_points)
     single = tmp_path / "single.npz"
-    np.savez(single, cloud)  # stored as arr_0
-    np.testing.assert_array_equal(read_particles(single), cloud)
+    np.savez(single, cloud_points)  # stored as arr_0
+    np.testing.assert_array_equal(read_particles(single), cloud_points)
     ambiguous = tmp_path / "ambiguous.npz"
-    np.savez(ambiguous, a=cloud, b=cloud)
+    np.savez(ambiguous, a=cloud_points, b=cloud_points)
     with pytest.raises(ParticleFileError, match="'a', 'b'"):
         read_particles(ambiguous)
 

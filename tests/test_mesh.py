@@ -40,7 +40,7 @@ def sphere_phi(centre, radius):
     return phi
 
 
-def sphere_surface(centre, radius=R, h=H, **kw) -> FluidSurface:
+def make_sphere_surface(centre, radius=R, h=H, **kw) -> FluidSurface:
     c = np.asarray(centre, dtype=np.float64)
     band = kw.get("band_h", 4.0) * h
     return sdf_surface(sphere_phi(c, radius), c - radius - band, c + radius + band, h, **kw)
@@ -74,13 +74,13 @@ CENTRE = np.array([0.513, 0.487, 0.502])
 
 
 @pytest.fixture(scope="module")
-def sphere() -> FluidSurface:
-    return sphere_surface(CENTRE)
+def sphere_surface() -> FluidSurface:
+    return make_sphere_surface(CENTRE)
 
 
 # -------------------------------------------------------------------------- acceptance
-def test_sphere_mesh_is_closed_accurate_and_outward(sphere: FluidSurface) -> None:
-    mesh = sphere.to_mesh()
+def test_sphere_mesh_is_closed_accurate_and_outward(sphere_surface: FluidSurface) -> None:
+    mesh = sphere_surface.to_mesh()
     assert isinstance(mesh, o3d.geometry.TriangleMesh)
     assert_closed_manifold(mesh)
     err = radial_error(mesh, CENTRE, R)
@@ -91,25 +91,25 @@ def test_sphere_mesh_is_closed_accurate_and_outward(sphere: FluidSurface) -> Non
     assert np.asarray(mesh.vertices).dtype == np.float64
 
 
-def test_clean_false_is_also_closed(sphere: FluidSurface) -> None:
-    raw = sphere.to_mesh(clean=False)
-    cleaned = sphere.to_mesh(clean=True)
+def test_clean_false_is_also_closed(sphere_surface: FluidSurface) -> None:
+    raw = sphere_surface.to_mesh(clean=False)
+    cleaned = sphere_surface.to_mesh(clean=True)
     assert_closed_manifold(raw)
     assert len(raw.vertices) == len(cleaned.vertices)
     assert len(raw.triangles) == len(cleaned.triangles)
 
 
-def test_iso_offsets_the_surface(sphere: FluidSurface) -> None:
-    mesh = sphere.to_mesh(iso=H)
+def test_iso_offsets_the_surface(sphere_surface: FluidSurface) -> None:
+    mesh = sphere_surface.to_mesh(iso=H)
     assert_closed_manifold(mesh)
     assert radial_error(mesh, CENTRE, R + H).max() < 0.01 * H
-    inner = sphere.to_mesh(iso=-1.5 * H)
+    inner = sphere_surface.to_mesh(iso=-1.5 * H)
     assert radial_error(inner, CENTRE, R - 1.5 * H).max() < 0.01 * H
 
 
 def test_far_from_origin_meshes_in_place() -> None:
     centre = np.array([1.0e5, -1.0e5 + 0.0113, 2.5e4 + 0.007])
-    s = sphere_surface(centre, radius=0.15)
+    s = make_sphere_surface(centre, radius=0.15)
     assert np.abs(s.origin_index).max() > 4_000_000
     mesh = s.to_mesh()
     assert_closed_manifold(mesh)
@@ -131,13 +131,15 @@ def test_two_spheres_give_two_components() -> None:
     assert_closed_manifold(mesh, euler=4)
 
 
-def test_block_layout_does_not_change_the_mesh(sphere: FluidSurface) -> None:
+def test_block_layout_does_not_change_the_mesh(sphere_surface: FluidSurface) -> None:
     """Seams fall elsewhere when the same field is stored from another block origin."""
-    origin, h, values = sphere.to_dense()
-    padded = np.pad(values, ((3, 0), (5, 0), (1, 0)), constant_values=sphere.band)
-    other = FluidSurface.from_dense(padded, origin=origin - np.array([3, 5, 1]) * h, voxel_size=h, band=sphere.band)
-    assert np.any((other.origin_index - sphere.origin_index) % 8 != 0)
-    va, fa = marching_cubes_band(sphere)
+    origin, h, values = sphere_surface.to_dense()
+    padded = np.pad(values, ((3, 0), (5, 0), (1, 0)), constant_values=sphere_surface.band)
+    other = FluidSurface.from_dense(
+        padded, origin=origin - np.array([3, 5, 1]) * h, voxel_size=h, band=sphere_surface.band
+    )
+    assert np.any((other.origin_index - sphere_surface.origin_index) % 8 != 0)
+    va, fa = marching_cubes_band(sphere_surface)
     vb, fb = marching_cubes_band(other)
     assert va.shape == vb.shape and fa.shape == fb.shape
     order_a = np.lexsort(va.T)
@@ -156,7 +158,7 @@ def test_block_layout_does_not_change_the_mesh(sphere: FluidSurface) -> None:
 def test_band_cut_by_the_stored_region_still_closes() -> None:
     """Inside values at the edge of the stored blocks: the fill (+band) closes the surface,
     including cells whose lowest corner lies in an absent block."""
-    full = sphere_surface(CENTRE)
+    full = make_sphere_surface(CENTRE)
     origin, h, values = full.to_dense()
     k = values.shape[0] // 2
     cut = values[k:, :, :]  # the lower x face of the stored region cuts through the sphere
@@ -197,7 +199,7 @@ def test_clamped_jumps_stay_manifold(seed: int) -> None:
 def test_random_spheres_are_closed(offset, radius_h) -> None:
     h = 0.05
     centre = np.array([1.0, 2.0, -1.0]) + np.asarray(offset) * h
-    s = sphere_surface(centre, radius=radius_h * h, h=h)
+    s = make_sphere_surface(centre, radius=radius_h * h, h=h)
     mesh = s.to_mesh()
     assert_closed_manifold(mesh)
     # Interpolation error bound h²/(8(r − h)) plus a little.
@@ -206,12 +208,12 @@ def test_random_spheres_are_closed(offset, radius_h) -> None:
 
 
 # ------------------------------------------------------------------------- edge cases
-def test_iso_outside_the_band_is_refused(sphere: FluidSurface) -> None:
-    for iso in (sphere.band, -sphere.band, 2 * sphere.band, float("nan"), float("inf")):
+def test_iso_outside_the_band_is_refused(sphere_surface: FluidSurface) -> None:
+    for iso in (sphere_surface.band, -sphere_surface.band, 2 * sphere_surface.band, float("nan"), float("inf")):
         with pytest.raises(MeshError, match="band"):
-            sphere.to_mesh(iso=iso)
+            sphere_surface.to_mesh(iso=iso)
     with pytest.raises(InputError):
-        sphere.to_mesh(iso="0")  # type: ignore[arg-type]
+        sphere_surface.to_mesh(iso="0")  # type: ignore[arg-type]
     from o3d_fluidsurf.formats.meshing import extract_mesh
 
     with pytest.raises(InputTypeError):
@@ -289,8 +291,8 @@ def random_surface(kind: str, seed: int) -> FluidSurface:
 
 
 SURFACES = {
-    "sphere": lambda: sphere_surface(CENTRE),
-    "sphere off the block grid": lambda: sphere_surface(CENTRE + np.array([0.0113, -0.0271, 0.0049]), radius=0.13),
+    "sphere": lambda: make_sphere_surface(CENTRE),
+    "sphere off the block grid": lambda: make_sphere_surface(CENTRE + np.array([0.0113, -0.0271, 0.0049]), radius=0.13),
     "torus": lambda: sdf_surface(torus_phi([0.3, 0.31, 0.29], 0.2, 0.07), [0.0, 0.0, 0.1], [0.6, 0.6, 0.5], H),
     "touching spheres": lambda: sdf_surface(
         two_balls_phi(np.array([0.2, 0.2, 0.2]), 0.1, np.array([0.2 + 0.18, 0.2, 0.2]), 0.08),
@@ -299,7 +301,7 @@ SURFACES = {
         H,
     ),
     "box with nodes on iso": lambda: sdf_surface(box_phi, [0.0, 0.0, 0.0], [1.0, 1.0, 1.0], 0.1),
-    "far from origin": lambda: sphere_surface(np.array([1.0e5, -1.0e5 + 0.0113, 2.5e4 + 0.007]), radius=0.15),
+    "far from origin": lambda: make_sphere_surface(np.array([1.0e5, -1.0e5 + 0.0113, 2.5e4 + 0.007]), radius=0.15),
     "jumps 0": lambda: random_surface("jumps", 0),
     "jumps 1": lambda: random_surface("jumps", 1),
     "uniform": lambda: random_surface("uniform", 2),
@@ -472,13 +474,13 @@ def test_fast_torus_and_touching_spheres_are_closed_manifolds() -> None:
     assert len(touching.cluster_connected_triangles()[1]) == 2
 
 
-def test_unknown_method_is_refused(sphere: FluidSurface) -> None:
+def test_unknown_method_is_refused(sphere_surface: FluidSurface) -> None:
     with pytest.raises(InputError, match="method"):
-        marching_cubes_band(sphere, method="skimage")
+        marching_cubes_band(sphere_surface, method="skimage")
     from o3d_fluidsurf.formats.meshing import extract_mesh
 
     with pytest.raises(InputError, match="method"):
-        extract_mesh(sphere, method="")
+        extract_mesh(sphere_surface, method="")
 
 
 def test_other_block_sizes_and_dtypes_mesh_the_same() -> None:

@@ -21,14 +21,14 @@ DX = 0.05
 
 
 @pytest.fixture(scope="module")
-def ball():
+def ball_points():
     return ball_particles(2500, 0.3, seed=1)  # ≈ 2 ppc at Δx = 0.05
 
 
-def test_accepts_open3d_clouds_and_arrays(ball, random_model):
-    legacy = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(ball))
-    tensor = o3d.t.geometry.PointCloud(o3d.core.Tensor(ball.astype(np.float32)))
-    a = fs.reconstruct(ball, DX, model=random_model)
+def test_accepts_open3d_clouds_and_arrays(ball_points, random_model):
+    legacy = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(ball_points))
+    tensor = o3d.t.geometry.PointCloud(o3d.core.Tensor(ball_points.astype(np.float32)))
+    a = fs.reconstruct(ball_points, DX, model=random_model)
     b = fs.reconstruct(legacy, DX, model=random_model)
     c = fs.reconstruct(tensor, DX, model=random_model)
     np.testing.assert_array_equal(a.grid.data, b.grid.data)
@@ -55,12 +55,12 @@ def test_bad_points_fail_early(points, exc, match, random_model):
 
 
 @pytest.mark.parametrize("vs", [0.0, -1.0, float("nan"), float("inf"), "0.1", True])
-def test_bad_voxel_size(vs, ball, random_model):
+def test_bad_voxel_size(vs, ball_points, random_model):
     with pytest.raises((InputError, InputTypeError), match="voxel_size"):
-        fs.reconstruct(ball, vs, model=random_model)
+        fs.reconstruct(ball_points, vs, model=random_model)
 
 
-def test_bad_params_and_threads(ball, random_model):
+def test_bad_params_and_threads(ball_points, random_model):
     with pytest.raises(InputError, match="band"):
         fs.ReconstructionParams(band=0.5)
     with pytest.raises(InputError, match="tile_nodes"):
@@ -68,11 +68,11 @@ def test_bad_params_and_threads(ball, random_model):
     with pytest.raises(InputError, match="prune"):
         fs.ReconstructionParams(prune="sometimes")  # type: ignore[arg-type]
     with pytest.raises(InputTypeError, match="params"):
-        fs.reconstruct(ball, DX, params={"band": 3}, model=random_model)  # type: ignore[arg-type]
+        fs.reconstruct(ball_points, DX, params={"band": 3}, model=random_model)  # type: ignore[arg-type]
     with pytest.raises(InputTypeError, match="threads"):
-        fs.reconstruct(ball, DX, model=random_model, threads=0)
+        fs.reconstruct(ball_points, DX, model=random_model, threads=0)
     with pytest.raises(InputError, match="device"):
-        fs.reconstruct(ball, DX, model=random_model, device="tpu")  # type: ignore[arg-type]
+        fs.reconstruct(ball_points, DX, model=random_model, device="tpu")  # type: ignore[arg-type]
 
 
 def test_memory_budget_refused_up_front(random_model):
@@ -94,7 +94,7 @@ def test_suggest_voxel_size_gives_two_particles_per_cell():
     assert 27000 * fs.suggest_voxel_size(lattice, ppc=4.0) ** 3 == pytest.approx(4.0, rel=0.2)
 
 
-def test_translation_by_whole_cells_translates_sample_exactly(ball, random_model):
+def test_translation_by_whole_cells_translates_sample_exactly(ball_points, random_model):
     # Δx a power of two and a whole-cell shift: every coordinate stays exactly representable
     dx = 2.0**-4
     p = ball_particles(900, 0.5, seed=3)
@@ -108,10 +108,10 @@ def test_translation_by_whole_cells_translates_sample_exactly(ball, random_model
     np.testing.assert_array_equal(a.sample(q), b.sample(q + shift))
 
 
-def test_far_from_origin_gives_the_same_surface(ball, random_model):
+def test_far_from_origin_gives_the_same_surface(ball_points, random_model):
     far = np.array([1e5, -1e5, 1e5])
-    a = fs.reconstruct(ball, DX, model=random_model)
-    b = fs.reconstruct(ball + far, DX, model=random_model)
+    a = fs.reconstruct(ball_points, DX, model=random_model)
+    b = fs.reconstruct(ball_points + far, DX, model=random_model)
     q = np.random.default_rng(5).uniform(-0.4, 0.4, (3000, 3))
     # positions are only known to ~1e-11 at 1e5 m, so this is as exact as float64 allows
     np.testing.assert_allclose(a.sample(q), b.sample(q + far), atol=1e-6 * DX)
@@ -119,23 +119,23 @@ def test_far_from_origin_gives_the_same_surface(ball, random_model):
     assert np.all(lo > far - 0.5) and np.all(hi < far + 0.5)
 
 
-def test_threads_and_progress_do_not_change_values(ball, random_model, capsys):
-    a = fs.reconstruct(ball, DX, model=random_model, threads=1)
-    b = fs.reconstruct(ball, DX, model=random_model, threads=2, progress=True)
+def test_threads_and_progress_do_not_change_values(ball_points, random_model, capsys):
+    a = fs.reconstruct(ball_points, DX, model=random_model, threads=1)
+    b = fs.reconstruct(ball_points, DX, model=random_model, threads=2, progress=True)
     np.testing.assert_allclose(a.grid.data, b.grid.data, atol=1e-6 * DX)
     assert "reconstruct" in capsys.readouterr().err
 
 
-def test_neighbour_methods_agree(ball, random_model):
-    a = fs.reconstruct(ball, DX, model=random_model)
-    b = fs.reconstruct(ball, DX, model=random_model, params=fs.ReconstructionParams(neighbor_method="scipy"))
+def test_neighbour_methods_agree(ball_points, random_model):
+    a = fs.reconstruct(ball_points, DX, model=random_model)
+    b = fs.reconstruct(ball_points, DX, model=random_model, params=fs.ReconstructionParams(neighbor_method="scipy"))
     np.testing.assert_allclose(a.grid.data, b.grid.data, atol=1e-5 * DX)
 
 
-def test_result_object(ball, random_model):
-    s = fs.reconstruct(ball, DX, model=random_model)
+def test_result_object(ball_points, random_model):
+    s = fs.reconstruct(ball_points, DX, model=random_model)
     st = s.stats
-    assert st["particles"] == len(ball) and st["feature_voxel_size"] == DX
+    assert st["particles"] == len(ball_points) and st["feature_voxel_size"] == DX
     assert set(st["timings_s"]) >= {"pruning", "neighbours", "features", "inference", "assemble"}
     assert np.all(np.abs(s.grid.data) <= s.band + 1e-7)
     far = s.sample(np.array([[5.0, 5.0, 5.0]]))
@@ -147,10 +147,10 @@ def test_result_object(ball, random_model):
     np.testing.assert_allclose(s.sample(origin + idx * h), values[tuple(idx.T)], atol=1e-6)
 
 
-def test_no_doubling_gives_dx_spacing(ball, random_model):
-    s = fs.reconstruct(ball, DX, model=random_model, params=fs.ReconstructionParams(doubling=False))
+def test_no_doubling_gives_dx_spacing(ball_points, random_model):
+    s = fs.reconstruct(ball_points, DX, model=random_model, params=fs.ReconstructionParams(doubling=False))
     assert s.voxel_size == pytest.approx(DX)
-    d = fs.reconstruct(ball, DX, model=random_model)
+    d = fs.reconstruct(ball_points, DX, model=random_model)
     # the base stagger of the doubled grid is the undoubled grid
     nodes = np.random.default_rng(6).integers(-6, 6, (500, 3)) * DX
     np.testing.assert_allclose(s.sample(nodes), d.sample(nodes), atol=1e-6 * DX)

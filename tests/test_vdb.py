@@ -22,7 +22,7 @@ import o3d_fluidsurf.formats.vdb_read as vdb_read_mod
 VDB_PRINT = "/usr/bin/vdb_print"
 
 
-def sphere_surface(
+def make_sphere_surface(
     centre: tuple[float, float, float],
     radius: float,
     h: float,
@@ -66,36 +66,36 @@ def assert_same_field(a: FluidSurface, b: FluidSurface, seed: int = 0) -> None:
 
 
 @pytest.fixture(scope="module")
-def sphere() -> FluidSurface:
+def sphere_surface() -> FluidSurface:
     # Radius 0.3, h = 0.02, band 4h; the centre is off-grid on purpose.
-    return sphere_surface((0.513, 0.487, 0.502), 0.3, 0.02, stats={"feature_voxel_size": 0.04})
+    return make_sphere_surface((0.513, 0.487, 0.502), 0.3, 0.02, stats={"feature_voxel_size": 0.04})
 
 
 # ------------------------------------------------------------------------- round trips
-def test_sphere_round_trips_unchanged(sphere: FluidSurface, tmp_path: Path) -> None:
+def test_sphere_round_trips_unchanged(sphere_surface: FluidSurface, tmp_path: Path) -> None:
     path = tmp_path / "sphere.vdb"
-    sphere.to_vdb(path)
+    sphere_surface.to_vdb(path)
     back = FluidSurface.from_vdb(path)
-    assert_same_field(sphere, back)
+    assert_same_field(sphere_surface, back)
     assert back.stats["vdb_grid"] == "surface"
     assert back.stats["feature_voxel_size"] == pytest.approx(0.04)
     # Inside is -band, far outside +band, and the band itself is the exact SDF.
-    assert back.sample([[0.513, 0.487, 0.502]])[0] == pytest.approx(-sphere.band)
-    assert back.sample([[5.0, 5.0, 5.0]])[0] == pytest.approx(sphere.band)
+    assert back.sample([[0.513, 0.487, 0.502]])[0] == pytest.approx(-sphere_surface.band)
+    assert back.sample([[5.0, 5.0, 5.0]])[0] == pytest.approx(sphere_surface.band)
 
 
-def test_file_layout_follows_the_spec(sphere: FluidSurface, tmp_path: Path) -> None:
+def test_file_layout_follows_the_spec(sphere_surface: FluidSurface, tmp_path: Path) -> None:
     path = tmp_path / "sphere.vdb"
-    sphere.to_vdb(path)
+    sphere_surface.to_vdb(path)
     grid = vdb.read(str(path), "surface")
-    h, band = sphere.voxel_size, sphere.band
+    h, band = sphere_surface.voxel_size, sphere_surface.band
     assert grid.gridClass == vdb.GridClass.LEVEL_SET
     assert grid.background == pytest.approx(band, rel=1e-7)
     assert grid.transform.voxelSize() == pytest.approx((h, h, h), rel=1e-12)
     # Voxel ijk is node N at N·h: no half-voxel shift.
     assert grid.transform.indexToWorld((10, -3, 7)) == pytest.approx((10 * h, -3 * h, 7 * h), abs=1e-12)
-    nodes = all_nodes(sphere)
-    want = values_at_global(sphere, nodes)
+    nodes = all_nodes(sphere_surface)
+    want = values_at_global(sphere_surface, nodes)
     acc = grid.getConstAccessor()
     pick = np.random.default_rng(1).choice(len(nodes), 500, replace=False)
     got = np.array([acc.getValue(tuple(int(x) for x in nodes[k])) for k in pick])
@@ -112,9 +112,9 @@ def test_file_layout_follows_the_spec(sphere: FluidSurface, tmp_path: Path) -> N
 
 
 @pytest.mark.skipif(not os.path.exists(VDB_PRINT), reason="vdb_print (openvdb-tools) not installed")
-def test_vdb_print_lists_a_level_set(sphere: FluidSurface, tmp_path: Path) -> None:
+def test_vdb_print_lists_a_level_set(sphere_surface: FluidSurface, tmp_path: Path) -> None:
     path = tmp_path / "sphere.vdb"
-    sphere.to_vdb(path)
+    sphere_surface.to_vdb(path)
     run = subprocess.run([VDB_PRINT, "-l", str(path)], capture_output=True, text=True, timeout=60)
     assert run.returncode == 0, run.stderr
     out = run.stdout
@@ -122,14 +122,14 @@ def test_vdb_print_lists_a_level_set(sphere: FluidSurface, tmp_path: Path) -> No
     assert re.search(r"^\s*class:\s*level set\s*$", out, re.M), out
     vs = re.search(r"^\s*voxel size:\s*([0-9.eE+-]+)\s*$", out, re.M)
     assert vs is not None, out
-    assert float(vs.group(1)) == pytest.approx(sphere.voxel_size, rel=1e-5)
+    assert float(vs.group(1)) == pytest.approx(sphere_surface.voxel_size, rel=1e-5)
     bg = re.search(r"Background value:\s*([0-9.eE+-]+)", out)
-    assert bg is not None and float(bg.group(1)) == pytest.approx(sphere.band, rel=1e-5)
+    assert bg is not None and float(bg.group(1)) == pytest.approx(sphere_surface.band, rel=1e-5)
     assert re.search(r"Type:\s*Tree_float_5_4_3", out)
 
 
 def test_far_from_origin_round_trip(tmp_path: Path) -> None:
-    s = sphere_surface((1.0e5, -1.0e5 + 0.011, 2.0e4), 0.1, 0.02)
+    s = make_sphere_surface((1.0e5, -1.0e5 + 0.011, 2.0e4), 0.1, 0.02)
     assert abs(int(s.origin_index[0])) > 4_000_000
     path = tmp_path / "far.vdb"
     s.to_vdb(path)
@@ -142,9 +142,9 @@ def test_round_trip_across_root_nodes(tmp_path: Path) -> None:
     """Leaves in several of OpenVDB's 4096³ root children, in no lexicographic order."""
     # Straddles x = 0 and y = 0 but not z = 0 (so the lexicographically first root child
     # is not the lowest on every axis) ...
-    a = sphere_surface((0.0, 0.25, 0.25), 0.2, 0.02)
+    a = make_sphere_surface((0.0, 0.25, 0.25), 0.2, 0.02)
     # ... and a second body 8000 voxels away, at negative y.
-    b = sphere_surface((3.0, -160.0, 0.1), 0.1, 0.02)
+    b = make_sphere_surface((3.0, -160.0, 0.1), 0.1, 0.02)
     nodes = np.concatenate([all_nodes(a), all_nodes(b)])
     vals = np.concatenate([values_at_global(a, all_nodes(a)), values_at_global(b, all_nodes(b))])
     keep = vals < a.band
@@ -160,7 +160,7 @@ def test_round_trip_across_root_nodes(tmp_path: Path) -> None:
 
 def test_truncated_band_round_trips(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
     """A field that jumps from inside to +band (not a proper band) still reads back exactly."""
-    full = sphere_surface((0.5, 0.5, 0.5), 0.3, 0.02)
+    full = make_sphere_surface((0.5, 0.5, 0.5), 0.3, 0.02)
     origin, h, values = full.to_dense()
     cut = values[:, :, values.shape[2] // 2 :]  # inside values reach the array's edge
     s = FluidSurface.from_dense(
@@ -200,7 +200,7 @@ def test_grouped_copies_write_what_one_copy_per_leaf_writes(
     """Blocks go into OpenVDB several leaves per copyFromArray call. Grouped (staged all at
     once or one group at a time) the file holds the same voxels, active the same way, as
     with one leaf per call (group 1, the obviously-correct form), with no repair needed."""
-    s = sphere_surface((0.213, -0.187, 0.402), 0.33, 0.02, lo_pad=5)  # origin not a multiple of 8
+    s = make_sphere_surface((0.213, -0.187, 0.402), 0.33, 0.02, lo_pad=5)  # origin not a multiple of 8
     assert (s.origin_index % 8).any()
     nodes = vdb_mod.band_nodes(s)
     speed = np.linalg.norm(nodes * 0.02, axis=1)
@@ -260,20 +260,20 @@ def test_empty_surface_round_trips(tmp_path: Path) -> None:
     assert back.sample([[0.1, 0.1, 0.1]])[0] == pytest.approx(0.1)
 
 
-def test_custom_grid_name(sphere: FluidSurface, tmp_path: Path) -> None:
+def test_custom_grid_name(sphere_surface: FluidSurface, tmp_path: Path) -> None:
     path = tmp_path / "named.vdb"
-    sphere.to_vdb(path, name="fluid_sdf")
+    sphere_surface.to_vdb(path, name="fluid_sdf")
     assert FluidSurface.from_vdb(path, name="fluid_sdf").stats["vdb_grid"] == "fluid_sdf"
     assert FluidSurface.from_vdb(path).stats["vdb_grid"] == "fluid_sdf"
     with pytest.raises(VDBError, match="no grid named 'surface'"):
         FluidSurface.from_vdb(path, name="surface")
     with pytest.raises(InputError):
-        sphere.to_vdb(path, name="")
+        sphere_surface.to_vdb(path, name="")
 
 
 # ----------------------------------------------------------------------- atomic writes
 def test_failed_write_leaves_no_file_and_keeps_the_old_one(
-    sphere: FluidSurface, tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+    sphere_surface: FluidSurface, tmp_path: Path, monkeypatch: pytest.MonkeyPatch
 ) -> None:
     target = tmp_path / "out.vdb"
     target.write_bytes(b"previous content")
@@ -284,40 +284,40 @@ def test_failed_write_leaves_no_file_and_keeps_the_old_one(
 
     monkeypatch.setattr(vdb_mod, "_write_file", broken)
     with pytest.raises(VDBError, match="disk full"):
-        sphere.to_vdb(target)
+        sphere_surface.to_vdb(target)
     assert sorted(os.listdir(tmp_path)) == ["out.vdb"]
     assert target.read_bytes() == b"previous content"
 
     fresh = tmp_path / "new.vdb"
     with pytest.raises(VDBError):
-        sphere.to_vdb(fresh)
+        sphere_surface.to_vdb(fresh)
     assert sorted(os.listdir(tmp_path)) == ["out.vdb"]
 
 
-def test_write_replaces_an_existing_file(sphere: FluidSurface, tmp_path: Path) -> None:
+def test_write_replaces_an_existing_file(sphere_surface: FluidSurface, tmp_path: Path) -> None:
     target = tmp_path / "out.vdb"
     target.write_bytes(b"old")
-    sphere.to_vdb(target)
+    sphere_surface.to_vdb(target)
     assert sorted(os.listdir(tmp_path)) == ["out.vdb"]
-    assert_same_field(sphere, FluidSurface.from_vdb(target))
+    assert_same_field(sphere_surface, FluidSurface.from_vdb(target))
 
 
-def test_write_into_missing_directory(sphere: FluidSurface, tmp_path: Path) -> None:
+def test_write_into_missing_directory(sphere_surface: FluidSurface, tmp_path: Path) -> None:
     with pytest.raises(VDBError, match="does not exist"):
-        sphere.to_vdb(tmp_path / "nope" / "out.vdb")
+        sphere_surface.to_vdb(tmp_path / "nope" / "out.vdb")
     with pytest.raises(VDBError, match="directory"):
-        sphere.to_vdb(tmp_path)
+        sphere_surface.to_vdb(tmp_path)
     assert os.listdir(tmp_path) == []
 
 
 # ------------------------------------------------------------------------------ errors
-def test_missing_bindings_say_how_to_install(sphere: FluidSurface, tmp_path: Path, monkeypatch) -> None:
+def test_missing_bindings_say_how_to_install(sphere_surface: FluidSurface, tmp_path: Path, monkeypatch) -> None:
     path = tmp_path / "s.vdb"
-    sphere.to_vdb(path)
+    sphere_surface.to_vdb(path)
     monkeypatch.setitem(sys.modules, "openvdb", None)  # import raises ImportError
     monkeypatch.setitem(sys.modules, "pyopenvdb", None)
     with pytest.raises(VDBError, match="apt-get install python3-openvdb"):
-        sphere.to_vdb(tmp_path / "t.vdb")
+        sphere_surface.to_vdb(tmp_path / "t.vdb")
     with pytest.raises(VDBError, match="openvdb"):
         FluidSurface.from_vdb(path)
     assert sorted(os.listdir(tmp_path)) == ["s.vdb"]
@@ -444,7 +444,7 @@ def test_memory_budget_is_enforced(tmp_path: Path) -> None:
 
 def test_reads_openvdb_without_our_metadata_after_rewrite(tmp_path: Path) -> None:
     """Our own file, stripped of our metadata by re-saving through pyopenvdb, reads the same."""
-    s = sphere_surface((0.2, 0.3, 0.25), 0.12, 0.01)
+    s = make_sphere_surface((0.2, 0.3, 0.25), 0.12, 0.01)
     p = tmp_path / "a.vdb"
     s.to_vdb(p)
     g = vdb.read(str(p), "surface")
