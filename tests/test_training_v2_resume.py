@@ -19,8 +19,17 @@ from training.train import main, train
 
 ROOT = Path(__file__).resolve().parents[1]
 TINY_V2 = ROOT / "data_specs" / "tiny_v2.yaml"
-KW = dict(batch=32, lr=3e-3, channels=(4, 8, 8, 16), hidden=(16, 8), generate_missing=False, progress=False, threads=1,
-          schedule="cosine", warmup=3)
+KW = dict(
+    batch=32,
+    lr=3e-3,
+    channels=(4, 8, 8, 16),
+    hidden=(16, 8),
+    generate_missing=False,
+    progress=False,
+    threads=1,
+    schedule="cosine",
+    warmup=3,
+)
 
 
 @pytest.fixture(scope="module")
@@ -38,7 +47,10 @@ def _same_weights(a: Path, b: Path) -> bool:
 def test_stop_inside_an_epoch_and_resume_equals_uninterrupted(data, tmp_path):
     straight = train(str(TINY_V2), data_root=str(data), out=str(tmp_path / "a"), epochs=2, save_every=4, **KW)
     # 512 samples / 32 = 16 steps an epoch: stop at step 11 (inside epoch 1, 3 steps after a save)
-    assert train(str(TINY_V2), data_root=str(data), out=str(tmp_path / "b"), epochs=2, save_every=4, stop_after=11, **KW) is None
+    assert (
+        train(str(TINY_V2), data_root=str(data), out=str(tmp_path / "b"), epochs=2, save_every=4, stop_after=11, **KW)
+        is None
+    )
     assert not (tmp_path / "b" / "model.pt").exists()
     resumed = train(str(TINY_V2), data_root=str(data), out=str(tmp_path / "b"), epochs=2, save_every=4, **KW)
     assert _same_weights(straight, resumed)
@@ -57,13 +69,41 @@ def test_resume_refuses_a_different_recipe(data, tmp_path):
 
 
 def test_sigkill_then_resume_equals_uninterrupted(data, tmp_path):
-    args = ["--spec", str(TINY_V2), "--data", str(data), "--epochs", "3", "--batch", "32", "--lr", "3e-3",
-            "--schedule", "cosine", "--warmup", "3", "--channels", "16,32,32,64", "--hidden", "64,32", "--threads", "1",
-            "--save-every", "2", "--no-generate", "--no-progress"]
+    args = [
+        "--spec",
+        str(TINY_V2),
+        "--data",
+        str(data),
+        "--epochs",
+        "3",
+        "--batch",
+        "32",
+        "--lr",
+        "3e-3",
+        "--schedule",
+        "cosine",
+        "--warmup",
+        "3",
+        "--channels",
+        "16,32,32,64",
+        "--hidden",
+        "64,32",
+        "--threads",
+        "1",
+        "--save-every",
+        "2",
+        "--no-generate",
+        "--no-progress",
+    ]
     env = dict(os.environ, PYTHONPATH=os.pathsep.join(p for p in sys.path if p), OMP_NUM_THREADS="1")
     run = tmp_path / "killed"
-    proc = subprocess.Popen([sys.executable, "-m", "training.train", *args, "--out", str(run)], cwd=ROOT, env=env,
-                            stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    proc = subprocess.Popen(
+        [sys.executable, "-m", "training.train", *args, "--out", str(run)],
+        cwd=ROOT,
+        env=env,
+        stdout=subprocess.DEVNULL,
+        stderr=subprocess.DEVNULL,
+    )
     state = run / "state.pt"
     deadline = time.monotonic() + 60
     try:
@@ -85,8 +125,33 @@ def test_sigkill_then_resume_equals_uninterrupted(data, tmp_path):
 @pytest.mark.parametrize("channels,hidden", [("8,16,16,32", "32,16"), ("12,24,24,48", "48,24")])
 def test_model_family_widths_from_the_cli(data, tmp_path, channels, hidden):
     out = tmp_path / "m"
-    assert main(["--spec", str(TINY_V2), "--data", str(data), "--out", str(out), "--epochs", "1", "--max-steps", "2",
-                 "--channels", channels, "--hidden", hidden, "--threads", "1", "--no-generate", "--no-progress"]) == 0
+    assert (
+        main(
+            [
+                "--spec",
+                str(TINY_V2),
+                "--data",
+                str(data),
+                "--out",
+                str(out),
+                "--epochs",
+                "1",
+                "--max-steps",
+                "2",
+                "--channels",
+                channels,
+                "--hidden",
+                hidden,
+                "--threads",
+                "1",
+                "--no-generate",
+                "--no-progress",
+            ]
+        )
+        == 0
+    )
     model, meta = load_checkpoint(out / "model.pt")
-    assert model.channels == tuple(int(c) for c in channels.split(",")) and meta["hidden"] == [int(h) for h in hidden.split(",")]
+    assert model.channels == tuple(int(c) for c in channels.split(",")) and meta["hidden"] == [
+        int(h) for h in hidden.split(",")
+    ]
     assert meta["spec"] == "tiny_v2" and meta["spec_sha256"] == load_spec(TINY_V2).digest

@@ -16,8 +16,8 @@ from o3d_fluidsurf.structures.blocks import BlockGrid
 from o3d_fluidsurf.surface import FluidSurface
 
 vdb = pytest.importorskip("pyopenvdb", reason="OpenVDB Python bindings (python3-openvdb) not installed")
-import o3d_fluidsurf.formats.vdb as vdb_mod
-import o3d_fluidsurf.formats.vdb_read as vdb_read_mod
+import o3d_fluidsurf.formats.vdb as vdb_mod  # noqa: E402  (after the skip: needs the bindings)
+import o3d_fluidsurf.formats.vdb_read as vdb_read_mod  # noqa: E402
 
 VDB_PRINT = "/usr/bin/vdb_print"
 

@@ -36,19 +36,38 @@ def main(argv: list[str] | None = None) -> int:
     a = ap.parse_args(argv)
     results = []
     for i, (name, kw) in enumerate(VARIANTS.items()):
-        path = train(a.spec, out=str(a.out / f"v{i}"), epochs=a.epochs, lr=a.lr, schedule="cosine", warmup=200,
-                     train_limit=a.train_limit, generate_missing=False, progress=False, **kw)
+        path = train(
+            a.spec,
+            out=str(a.out / f"v{i}"),
+            epochs=a.epochs,
+            lr=a.lr,
+            schedule="cosine",
+            warmup=200,
+            train_limit=a.train_limit,
+            generate_missing=False,
+            progress=False,
+            **kw,
+        )
         model, meta = load_checkpoint(path)
         spheres = sphere_table(model, 99, (2, 4))
-        results.append({"variant": name, "val_data": meta["final"]["val_data"], "val_reg": meta["final"]["val_reg"],
-                        "spheres": spheres, "params": model.num_parameters()})
+        results.append(
+            {
+                "variant": name,
+                "val_data": meta["final"]["val_data"],
+                "val_reg": meta["final"]["val_reg"],
+                "spheres": spheres,
+                "params": model.num_parameters(),
+            }
+        )
         (a.out / "results.json").write_text(json.dumps(results, indent=1))
     print("| variant | params | val ‖Φ−Φᵗ‖² | val ΦᵀKΦ | sphere 2 ppc mean / RMS | sphere 4 ppc mean / RMS |")
     print("|---|---|---|---|---|---|")
     for r in results:
         s2, s4 = r["spheres"]
-        print(f"| {r['variant']} | {r['params']:,} | {r['val_data']:.4f} | {r['val_reg']:.4f} | "
-              f"{s2['mean']:+.3f} / {s2['rms']:.3f} | {s4['mean']:+.3f} / {s4['rms']:.3f} |")
+        print(
+            f"| {r['variant']} | {r['params']:,} | {r['val_data']:.4f} | {r['val_reg']:.4f} | "
+            f"{s2['mean']:+.3f} / {s2['rms']:.3f} | {s4['mean']:+.3f} / {s4['rms']:.3f} |"
+        )
     return 0
 
 

@@ -55,15 +55,29 @@ V2_STRATEGIES = ("deformed", "thin", "sparse")
 #: Defaults of the v2 strategies' parameters (a spec overrides any of them).
 V2_DEFAULTS: dict[str, dict[str, Any]] = {
     "deformed": {"bodies": {"regular": 0.6, "thin_sheet": 0.4}},
-    "thin": {"kinds": {"sheet": 0.5, "filament": 0.5}, "sheet_delta": [0.5, 1.0], "filament_radius": [0.25, 1.0],
-             "filament_spacing": [0.5, 1.0], "filament_centrelines": {"torus": 0.5, "capped_cylinder": 0.5},
-             "deformed": 0.5},
-    "sparse": {"kinds": {"pair": 0.4, "line": 0.3, "cluster": 0.3}, "spacing": [1.0, 5.0], "count": [3, 8],
-               "jitter": 0.1},
+    "thin": {
+        "kinds": {"sheet": 0.5, "filament": 0.5},
+        "sheet_delta": [0.5, 1.0],
+        "filament_radius": [0.25, 1.0],
+        "filament_spacing": [0.5, 1.0],
+        "filament_centrelines": {"torus": 0.5, "capped_cylinder": 0.5},
+        "deformed": 0.5,
+    },
+    "sparse": {
+        "kinds": {"pair": 0.4, "line": 0.3, "cluster": 0.3},
+        "spacing": [1.0, 5.0],
+        "count": [3, 8],
+        "jitter": 0.1,
+    },
 }
-DEFORMATION_DEFAULTS: dict[str, Any] = {"maps": {"affine": 0.4, "flow": 0.6}, "affine_stretch": [1.0, 4.0],
-                                        "flow_modes": [2, 4], "flow_wavelength": [16.0, 48.0],
-                                        "flow_time": [0.2, 1.4], "mesh_edge": 0.25}
+DEFORMATION_DEFAULTS: dict[str, Any] = {
+    "maps": {"affine": 0.4, "flow": 0.6},
+    "affine_stretch": [1.0, 4.0],
+    "flow_modes": [2, 4],
+    "flow_wavelength": [16.0, 48.0],
+    "flow_time": [0.2, 1.4],
+    "mesh_edge": 0.25,
+}
 #: Deformed regular bodies: particles deeper than this (Δx, after the map) are dropped,
 #: as ``max_depth`` does for undeformed bodies (sampling.py).
 MAX_DEPTH = 16.0
@@ -136,7 +150,10 @@ def load_spec(path: str | os.PathLike[str]) -> DatasetSpec:
         samples_per_body=int(d["samples_per_body"]),
         shapes=tuple(d["shapes"]),
         strategies=strategies,
-        isolated={"fraction": float(d["isolated"].get("fraction", 0.0)), "count": tuple(d["isolated"].get("count", (1, 4)))},
+        isolated={
+            "fraction": float(d["isolated"].get("fraction", 0.0)),
+            "count": tuple(d["isolated"].get("count", (1, 4))),
+        },
         thin_sheet_delta=tuple(float(x) for x in d.get("thin_sheet_delta", (1.0, 3.0))),
         digest=hashlib.sha256(raw).hexdigest(),
         deformation=deformation,
@@ -181,7 +198,9 @@ def _body(spec: DatasetSpec, rng: np.random.Generator):
     return particles, body.sdf, valid, f"{kind}/{strategy}/{ppc:g}"
 
 
-def _deform(spec: DatasetSpec, rng: np.random.Generator, base, particles: np.ndarray, gap: float, max_depth: float | None):
+def _deform(
+    spec: DatasetSpec, rng: np.random.Generator, base, particles: np.ndarray, gap: float, max_depth: float | None
+):
     """Push a base body and its particles through a random volume-preserving map.
 
     The particles are mapped forward, not resampled: the anisotropic arrangement a flow
@@ -227,7 +246,9 @@ def _body_v2(spec: DatasetSpec, rng: np.random.Generator):
     st = spec.strategies[strategy]
     if strategy == "sparse":
         kind = _pick(rng, st["kinds"])
-        particles, body = sparse.sample_sparse(rng, kind, tuple(st["spacing"]), tuple(st["count"]), jitter=float(st["jitter"]))
+        particles, body = sparse.sample_sparse(
+            rng, kind, tuple(st["spacing"]), tuple(st["count"]), jitter=float(st["jitter"])
+        )
         return particles, body, None, f"sparse/{kind}"
     ppc = _pick(rng, st["ppc"])
     if strategy == "thin":
@@ -238,7 +259,9 @@ def _body_v2(spec: DatasetSpec, rng: np.random.Generator):
             tag = f"{shape_kind}/thin-sheet"
         elif kind == "filament":
             line = _pick(rng, st["filament_centrelines"])
-            particles, body, gap = thin.sample_filament(rng, ppc, tuple(st["filament_radius"]), tuple(st["filament_spacing"]), line)
+            particles, body, gap = thin.sample_filament(
+                rng, ppc, tuple(st["filament_radius"]), tuple(st["filament_spacing"]), line
+            )
             tag = f"{line}/filament"
         else:
             raise ValueError(f"unknown thin kind {kind!r} (sheet, filament)")
@@ -376,7 +399,9 @@ def _write_shard(job: tuple[str, str, str, int]) -> str:
     return "written"
 
 
-def generate(spec_path: str | os.PathLike[str], root: str | os.PathLike[str] = "datasets", jobs: int = 2, progress: bool = True) -> Path:
+def generate(
+    spec_path: str | os.PathLike[str], root: str | os.PathLike[str] = "datasets", jobs: int = 2, progress: bool = True
+) -> Path:
     """Generate every missing shard of a spec (resumable), in ``jobs`` processes."""
     import multiprocessing as mp
 
@@ -407,7 +432,9 @@ def load_split(root: str | os.PathLike[str], spec: DatasetSpec, split: str) -> t
     paths = [shard_path(Path(root), spec, split, i) for i in range(spec.shards(split))]
     missing = [str(p) for p in paths if not p.exists()]
     if missing:
-        raise FileNotFoundError(f"{len(missing)} shard(s) missing, e.g. {missing[0]}: run python -m training.dataset --spec ...")
+        raise FileNotFoundError(
+            f"{len(missing)} shard(s) missing, e.g. {missing[0]}: run python -m training.dataset --spec ..."
+        )
     f, t = [], []
     for p in paths:
         with np.load(p) as z:
@@ -427,12 +454,14 @@ def benchmark(spec_path: str | os.PathLike[str], samples: int = 1000, seed: int 
     spec = load_spec(spec_path)
     for i in range(sampling.TILE_COUNT):
         sampling.periodic_tile(i)
-    runs = {name: replace(spec, strategies={name: st}, isolated={**spec.isolated, "fraction": 0.0})
-            for name, st in spec.strategies.items()}
+    runs = {
+        name: replace(spec, strategies={name: st}, isolated={**spec.isolated, "fraction": 0.0})
+        for name, st in spec.strategies.items()
+    }
     if spec.isolated["fraction"] > 0.0:
         runs["isolated"] = replace(spec, isolated={**spec.isolated, "fraction": 1.0})
     out = {}
-    for name, sub in runs.items():  # warm-up: compiled kernels and imports are not timed
+    for _name, sub in runs.items():  # warm-up: compiled kernels and imports are not timed
         generate_shard(replace(sub, samples={"train": 48, "val": 48}, shard_size=48, seed=seed + 1), "train", 0)
     for name, sub in runs.items():
         sub = replace(sub, samples={"train": samples, "val": samples}, shard_size=samples)
@@ -448,8 +477,13 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--spec", required=True)
     ap.add_argument("--out", default="datasets")
     ap.add_argument("--jobs", type=int, default=2)
-    ap.add_argument("--benchmark", type=int, default=None, metavar="N",
-                    help="time N samples of each strategy (nothing is written) and print JSON")
+    ap.add_argument(
+        "--benchmark",
+        type=int,
+        default=None,
+        metavar="N",
+        help="time N samples of each strategy (nothing is written) and print JSON",
+    )
     args = ap.parse_args(argv)
     if args.benchmark:
         print(json.dumps(benchmark(args.spec, args.benchmark), indent=1))

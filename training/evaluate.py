@@ -74,7 +74,9 @@ def other_shapes(model, seed: int) -> list[dict]:
             if v is not None:
                 radial = np.linalg.norm(v[:, :2], axis=1)
                 rim = (np.abs(radial - 0.15) < 2 * DX) & (np.abs(np.abs(v[:, 2]) - 0.15) < 2 * DX)
-                row["rim_max_out"] = float((shape.sdf(np.asarray(mesh.vertices)[rim]) / DX).max()) if rim.any() else float("nan")
+                row["rim_max_out"] = (
+                    float((shape.sdf(np.asarray(mesh.vertices)[rim]) / DX).max()) if rim.any() else float("nan")
+                )
         rows.append(row)
     return rows
 
@@ -84,6 +86,7 @@ def isolated(model) -> dict[str, float]:
     m = one.to_mesh()
     v = np.asarray(m.vertices)
     r = np.linalg.norm(v - np.array([0.1, 0.2, 0.3]), axis=1) / DX if len(v) else np.array([np.nan])
+
     def components(gap: float) -> int:
         pts = np.array([[0.0, 0.0, 0.0], [gap * DX, 0.0, 0.0]])
         mesh = _reconstruct(pts, model).to_mesh()
@@ -91,6 +94,7 @@ def isolated(model) -> dict[str, float]:
             return 0
         labels, _, _ = mesh.cluster_connected_triangles()
         return int(len(set(np.asarray(labels).tolist())))
+
     return {
         "single_radius_mean": float(r.mean()),
         "single_radius_min": float(r.min()),
@@ -108,8 +112,11 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--json", type=Path, default=None)
     ap.add_argument("--quick", action="store_true", help="spheres at 2 and 4 ppc only")
     ap.add_argument("--precision", choices=("float32", "bfloat16"), default="float32")
-    ap.add_argument("--compare-precision", action="store_true",
-                    help="run everything in float32 and in bfloat16 and print the differences")
+    ap.add_argument(
+        "--compare-precision",
+        action="store_true",
+        help="run everything in float32 and in bfloat16 and print the differences",
+    )
     a = ap.parse_args(argv)
     model = fs.load_model(a.model)
     if a.compare_precision:
@@ -123,8 +130,10 @@ def main(argv: list[str] | None = None) -> int:
     }
     print(f"{'shape':<28}{'ppc':>4}{'particles':>10}{'mean/Δx':>9}{'rms/Δx':>8}{'max out':>8}{'closed':>7}")
     for r in res["spheres"] + res["shapes"]:
-        print(f"{r['shape']:<28}{r['ppc']:>4}{r['particles']:>10}{r['mean']:>9.3f}{r['rms']:>8.3f}{r['max_out']:>8.2f}{str(r.get('closed')):>7}"
-              + (f"   rim max out {r['rim_max_out']:.2f}Δx" if "rim_max_out" in r else ""))
+        print(
+            f"{r['shape']:<28}{r['ppc']:>4}{r['particles']:>10}{r['mean']:>9.3f}{r['rms']:>8.3f}{r['max_out']:>8.2f}{str(r.get('closed')):>7}"
+            + (f"   rim max out {r['rim_max_out']:.2f}Δx" if "rim_max_out" in r else "")
+        )
     print("isolated:", json.dumps(res["isolated"]))
     if a.json:
         a.json.write_text(json.dumps(res, indent=1))
@@ -140,24 +149,41 @@ def _compare_precision(model, a: argparse.Namespace) -> int:
         ppcs = (2, 4) if a.quick else (1, 2, 4, 8)
         runs[prec] = sphere_table(model, a.seed, ppcs) + ([] if a.quick else other_shapes(model, a.seed))
         runs[prec + "_isolated"] = isolated(model)
-    print(f"{'shape':<28}{'ppc':>4}{'mean f32':>10}{'mean bf16':>10}{'Δmean':>8}{'rms f32':>9}{'rms bf16':>9}{'Δrms':>8}")
+    print(
+        f"{'shape':<28}{'ppc':>4}{'mean f32':>10}{'mean bf16':>10}{'Δmean':>8}{'rms f32':>9}{'rms bf16':>9}{'Δrms':>8}"
+    )
     worst = 0.0
     rows = []
     for r32, r16 in zip(runs["float32"], runs["bfloat16"]):
         dm, dr = r16["mean"] - r32["mean"], r16["rms"] - r32["rms"]
         worst = max(worst, abs(dm), abs(dr))
-        rows.append({"shape": r32["shape"], "ppc": r32["ppc"], "mean_float32": r32["mean"], "mean_bfloat16": r16["mean"],
-                     "rms_float32": r32["rms"], "rms_bfloat16": r16["rms"], "closed_bfloat16": r16.get("closed")})
-        print(f"{r32['shape']:<28}{r32['ppc']:>4}{r32['mean']:>10.4f}{r16['mean']:>10.4f}{dm:>+8.4f}"
-              f"{r32['rms']:>9.4f}{r16['rms']:>9.4f}{dr:>+8.4f}")
+        rows.append(
+            {
+                "shape": r32["shape"],
+                "ppc": r32["ppc"],
+                "mean_float32": r32["mean"],
+                "mean_bfloat16": r16["mean"],
+                "rms_float32": r32["rms"],
+                "rms_bfloat16": r16["rms"],
+                "closed_bfloat16": r16.get("closed"),
+            }
+        )
+        print(
+            f"{r32['shape']:<28}{r32['ppc']:>4}{r32['mean']:>10.4f}{r16['mean']:>10.4f}{dm:>+8.4f}"
+            f"{r32['rms']:>9.4f}{r16['rms']:>9.4f}{dr:>+8.4f}"
+        )
     i32, i16 = runs["float32_isolated"], runs["bfloat16_isolated"]
     d_iso = i16["single_radius_mean"] - i32["single_radius_mean"]
     worst = max(worst, abs(d_iso))
-    print(f"isolated particle radius: {i32['single_radius_mean']:.4f} → {i16['single_radius_mean']:.4f} Δx ({d_iso:+.4f});"
-          f" components at 1.5Δx {i32['components_1.5dx']} → {i16['components_1.5dx']}, at 6Δx {i32['components_6dx']} → {i16['components_6dx']}")
+    print(
+        f"isolated particle radius: {i32['single_radius_mean']:.4f} → {i16['single_radius_mean']:.4f} Δx ({d_iso:+.4f});"
+        f" components at 1.5Δx {i32['components_1.5dx']} → {i16['components_1.5dx']}, at 6Δx {i32['components_6dx']} → {i16['components_6dx']}"
+    )
     print(f"largest change of a figure: {worst:.4f} Δx")
     if a.json:
-        a.json.write_text(json.dumps({"rows": rows, "isolated": {"float32": i32, "bfloat16": i16}, "largest_change": worst}, indent=1))
+        a.json.write_text(
+            json.dumps({"rows": rows, "isolated": {"float32": i32, "bfloat16": i16}, "largest_change": worst}, indent=1)
+        )
     return 0
 
 

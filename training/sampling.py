@@ -335,7 +335,9 @@ def _tiled_fill(lo: np.ndarray, hi: np.ndarray, r: float, rng: np.random.Generat
     n_lo = np.floor(u.min(axis=0) / period).astype(np.int64)
     n_hi = np.floor(u.max(axis=0) / period).astype(np.int64)
     parts = []
-    for n in np.stack(np.meshgrid(*(np.arange(a, b + 1) for a, b in zip(n_lo, n_hi)), indexing="ij"), -1).reshape(-1, 3):
+    for n in np.stack(np.meshgrid(*(np.arange(a, b + 1) for a, b in zip(n_lo, n_hi)), indexing="ij"), -1).reshape(
+        -1, 3
+    ):
         x = origin + (r * (tile + period * n)) @ rot.T
         parts.append(x[np.all((x >= lo) & (x <= hi), axis=1)])
     return np.concatenate(parts)
@@ -423,7 +425,7 @@ def sample_particles(
     amp = a * r
     limit = -g * dx
     # The tile has no boundary, so only the jitter needs room beyond the cut.
-    margin = (amp if method == "tiled" else _MARGIN_SEPARATIONS * r + amp)
+    margin = amp if method == "tiled" else _MARGIN_SEPARATIONS * r + amp
 
     lo, hi = shape.bounding_box()
     lo, hi = np.asarray(lo, dtype=np.float64), np.asarray(hi, dtype=np.float64)
@@ -501,7 +503,9 @@ def sample_isolated(
     side = ISOLATED_EXTENT_CELLS * dx if extent is None else _positive(extent, "extent")
     sep = float(min_separation) * dx
     if not sep >= 2.0 * dx:
-        raise ValueError(f"min_separation must be ≥ 2 (Δx units) so that the radius-Δx spheres are disjoint, got {min_separation!r}")
+        raise ValueError(
+            f"min_separation must be ≥ 2 (Δx units) so that the radius-Δx spheres are disjoint, got {min_separation!r}"
+        )
     pts = np.empty((0, 3), dtype=np.float64)
     # Dart throwing: plenty of room for "a few" particles; give up loudly if crowded.
     for _ in range(1000):
@@ -575,14 +579,18 @@ def calibrate_separation(
     slope = np.polyfit(np.log(seps), np.log(per_sep), 1)[0]
     return Calibration(
         density=float(products_a.mean()),
-        density_stderr=float(products_a.std(ddof=1) / math.sqrt(products_a.size)) if products_a.size > 1 else float("nan"),
+        density_stderr=float(products_a.std(ddof=1) / math.sqrt(products_a.size))
+        if products_a.size > 1
+        else float("nan"),
         exponent=float(-slope),
         separations=seps,
         densities=np.asarray(per_sep),
     )
 
 
-def benchmark_poisson(n_target: int = 50_000, *, with_scipy: bool = True, seed: int = 0) -> dict[str, tuple[int, float]]:
+def benchmark_poisson(
+    n_target: int = 50_000, *, with_scipy: bool = True, seed: int = 0
+) -> dict[str, tuple[int, float]]:
     """Time :func:`poisson_disk` (and scipy's ``qmc.PoissonDisk``) on ≈``n_target`` points.
 
     Returns ``{"own": (points, seconds), "scipy": (points, seconds)}``.
@@ -596,14 +604,18 @@ def benchmark_poisson(n_target: int = 50_000, *, with_scipy: bool = True, seed: 
         from scipy.stats import qmc
 
         t = time.perf_counter()
-        engine = qmc.PoissonDisk(3, radius=1.0, rng=np.random.default_rng(seed), l_bounds=[0.0] * 3, u_bounds=[side] * 3)
+        engine = qmc.PoissonDisk(
+            3, radius=1.0, rng=np.random.default_rng(seed), l_bounds=[0.0] * 3, u_bounds=[side] * 3
+        )
         q = engine.fill_space()
         out["scipy"] = (q.shape[0], time.perf_counter() - t)
     return out
 
 
 def main(argv: list[str] | None = None) -> int:
-    ap = argparse.ArgumentParser(prog="python -m training.sampling", description="Calibrate or time the Poisson-disk sampler.")
+    ap = argparse.ArgumentParser(
+        prog="python -m training.sampling", description="Calibrate or time the Poisson-disk sampler."
+    )
     ap.add_argument("what", choices=("calibrate", "benchmark"))
     ap.add_argument("--points", type=int, default=50_000, help="benchmark size")
     ap.add_argument("--no-scipy", action="store_true", help="benchmark only our sampler")

@@ -420,7 +420,9 @@ class Inverted(Shape):
         self.box_lo = _as_vector(box_lo, "box_lo")
         self.box_hi = _as_vector(box_hi, "box_hi")
         if not np.all(self.box_hi > self.box_lo):
-            raise ValueError(f"box_hi must exceed box_lo on every axis, got {self.box_lo.tolist()} … {self.box_hi.tolist()}")
+            raise ValueError(
+                f"box_hi must exceed box_lo on every axis, got {self.box_lo.tolist()} … {self.box_hi.tolist()}"
+            )
 
     @classmethod
     def around(cls, shape: Shape, margin: float) -> Inverted:
@@ -623,12 +625,16 @@ def random_shape(
     lo, hi = pr["minor"]
     hi = min(hi, major - _TORUS_MIN_HOLE)
     if hi < lo:
-        raise ValueError(f"torus major {major:g}Δx leaves no room for minor ≥ {lo:g}Δx and a hole ≥ {_TORUS_MIN_HOLE}Δx")
+        raise ValueError(
+            f"torus major {major:g}Δx leaves no room for minor ≥ {lo:g}Δx and a hole ≥ {_TORUS_MIN_HOLE}Δx"
+        )
     minor = _draw(rng, "minor", lo, hi)
     return Torus(centre, rot, major * dx, minor * dx)
 
 
-def random_shell_delta(rng: np.random.Generator, dx: float, delta_range: tuple[float, float] = SHELL_DELTA_RANGE) -> float:
+def random_shell_delta(
+    rng: np.random.Generator, dx: float, delta_range: tuple[float, float] = SHELL_DELTA_RANGE
+) -> float:
     """Thin-sheet thickness δ, uniform in ``delta_range`` (multiples of Δx), in world units."""
     lo, hi = (float(x) for x in delta_range)
     if not (0.0 < lo <= hi and math.isfinite(hi)):

@@ -89,7 +89,9 @@ def sample_filament(
     if centreline == "torus":
         major = max(size, 4.0 * r)
         n = max(3, round(2.0 * math.pi * major / s))
-        t = (np.arange(n) + rng.uniform(-SPACING_JITTER, SPACING_JITTER, n)) * (2.0 * math.pi / n) + rng.uniform(0, 2 * math.pi)
+        t = (np.arange(n) + rng.uniform(-SPACING_JITTER, SPACING_JITTER, n)) * (2.0 * math.pi / n) + rng.uniform(
+            0, 2 * math.pi
+        )
         radial = np.stack([np.cos(t), np.sin(t), np.zeros(n)], -1)
         offs = _disk(rng, n, core)  # (a, b): along the radial direction and along z
         local = radial * (major + offs[:, :1]) + np.array([0.0, 0.0, 1.0]) * offs[:, 1:]

@@ -123,7 +123,9 @@ def train(
     val_x, val_y = load_split(data_root, spec, "val")
     if train_limit is not None:  # ablations: the first samples of the same data
         train_x, train_y = train_x[:train_limit], train_y[:train_limit]
-    dev = torch.device("cuda" if device == "auto" and torch.cuda.is_available() else ("cpu" if device == "auto" else device))
+    dev = torch.device(
+        "cuda" if device == "auto" and torch.cuda.is_available() else ("cpu" if device == "auto" else device)
+    )
     if threads:
         torch.set_num_threads(threads)
     torch.manual_seed(seed)
@@ -140,14 +142,25 @@ def train(
     epoch_rng: str | None = None
     # what a resumed run must share with the run that saved the state (more epochs or
     # another learning rate are allowed: that is continuing a run deliberately)
-    recipe = json.dumps({"spec_sha256": spec.digest, "channels": list(channels), "hidden": list(hidden), "batch": batch,
-                         "seed": seed, "train_samples": int(len(train_x))}, sort_keys=True)
+    recipe = json.dumps(
+        {
+            "spec_sha256": spec.digest,
+            "channels": list(channels),
+            "hidden": list(hidden),
+            "batch": batch,
+            "seed": seed,
+            "train_samples": int(len(train_x)),
+        },
+        sort_keys=True,
+    )
     if state_path.exists():
         state = torch.load(state_path, map_location=dev, weights_only=True)
         saved = state.get("recipe")
         if saved is not None and saved != recipe:
-            raise ValueError(f"{state_path} was saved by a different run ({saved}); this run is {recipe}. "
-                             f"Use another --out directory, or delete {state_path} to start afresh.")
+            raise ValueError(
+                f"{state_path} was saved by a different run ({saved}); this run is {recipe}. "
+                f"Use another --out directory, or delete {state_path} to start afresh."
+            )
         net.load_state_dict(state["model"])
         opt.load_state_dict(state["optim"])
         start_epoch, step, wall = int(state["epoch"]), int(state["step"]), float(state["wall_s"])
@@ -162,12 +175,28 @@ def train(
             torch.set_rng_state(state["torch_rng"].cpu())
         print(f"resuming {out_dir} at epoch {start_epoch}, step {step}", file=sys.stderr)
 
-    def save_state(epoch_done: int, in_epoch: int, ep_rng: str | None, sd: float, sr: float, nn: int, wall_s: float) -> None:
+    def save_state(
+        epoch_done: int, in_epoch: int, ep_rng: str | None, sd: float, sr: float, nn: int, wall_s: float
+    ) -> None:
         with atomic_output(state_path) as tmp:
-            torch.save({"model": net.state_dict(), "optim": opt.state_dict(), "epoch": epoch_done, "step": step,
-                        "wall_s": wall_s, "rng": json.dumps(rng.bit_generator.state), "in_epoch": in_epoch,
-                        "epoch_rng": ep_rng or "", "sum_d": sd, "sum_r": sr, "n": nn,
-                        "torch_rng": torch.get_rng_state(), "recipe": recipe}, tmp)
+            torch.save(
+                {
+                    "model": net.state_dict(),
+                    "optim": opt.state_dict(),
+                    "epoch": epoch_done,
+                    "step": step,
+                    "wall_s": wall_s,
+                    "rng": json.dumps(rng.bit_generator.state),
+                    "in_epoch": in_epoch,
+                    "epoch_rng": ep_rng or "",
+                    "sum_d": sd,
+                    "sum_r": sr,
+                    "n": nn,
+                    "torch_rng": torch.get_rng_state(),
+                    "recipe": recipe,
+                },
+                tmp,
+            )
 
     for epoch in range(start_epoch, epochs):
         if step >= total and epoch_rng is None:  # (a run stopped inside its last epoch still logs it)
@@ -210,8 +239,16 @@ def train(
                 return None
         wall += time.perf_counter() - t0
         vd, vr = _evaluate(net, loss_fn, val_x, val_y, dev)
-        rec = {"epoch": epoch + 1, "step": step, "train_data": sum_d / max(n, 1), "train_reg": sum_r / max(n, 1),
-               "val_data": vd, "val_reg": vr, "lr": opt.param_groups[0]["lr"], "wall_s": wall}
+        rec = {
+            "epoch": epoch + 1,
+            "step": step,
+            "train_data": sum_d / max(n, 1),
+            "train_reg": sum_r / max(n, 1),
+            "val_data": vd,
+            "val_reg": vr,
+            "lr": opt.param_groups[0]["lr"],
+            "wall_s": wall,
+        }
         history.append(rec)
         print(json.dumps(rec), file=sys.stderr)
         with atomic_output(out_dir / "history.json") as tmp:
@@ -266,10 +303,27 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--save-every", type=int, default=200, help="save a resumable state every N steps (and each epoch)")
     ap.add_argument("--no-generate", action="store_true", help="fail if shards are missing instead of generating them")
     a = ap.parse_args(argv)
-    path = train(a.spec, data_root=a.data, out=a.out, epochs=a.epochs, batch=a.batch, lr=a.lr, schedule=a.schedule,
-                 warmup=a.warmup, lam=a.lam, channels=a.channels, hidden=a.hidden, seed=a.seed, device=a.device,
-                 threads=a.threads, max_steps=a.max_steps, train_limit=a.train_limit, progress=not a.no_progress,
-                 save_every=a.save_every, generate_missing=not a.no_generate)
+    path = train(
+        a.spec,
+        data_root=a.data,
+        out=a.out,
+        epochs=a.epochs,
+        batch=a.batch,
+        lr=a.lr,
+        schedule=a.schedule,
+        warmup=a.warmup,
+        lam=a.lam,
+        channels=a.channels,
+        hidden=a.hidden,
+        seed=a.seed,
+        device=a.device,
+        threads=a.threads,
+        max_steps=a.max_steps,
+        train_limit=a.train_limit,
+        progress=not a.no_progress,
+        save_every=a.save_every,
+        generate_missing=not a.no_generate,
+    )
     print(path)
     return 0
 
