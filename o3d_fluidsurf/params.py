@@ -70,6 +70,18 @@ class ReconstructionParams:
         CLI's ``--particle-aabb-min/-max``). A particle on the box's boundary is kept.
         The box must have a positive extent on every axis. None: keep every particle
         (a non-finite one is then an error).
+    band_skipping : bool
+        With doubling, infer the coarse stagger first and skip the other seven
+        staggers' nodes whose every coarse corner lies beyond ``band + L·d``
+        (:mod:`o3d_fluidsurf.engine.band_skip`): they get ``±band``, as full inference
+        would clamp them. In-band values and meshes agree with ``False`` (full
+        inference, bit for bit the previous behaviour) to within 10⁻⁵·Δx
+        (``docs/performance.md``, "Band skipping"). It saves work only where the
+        network's values pass the band, i.e. with ``band`` below about 3.
+    band_skip_lipschitz : float, dimensionless
+        The bound ``L`` on ``|φ(p) − φ(q)| / |p − q|`` the skipping assumes: the
+        largest measured over neighbouring nodes on the test scenes and real frames,
+        times a safety factor. Smaller skips more and relies more on the fallback check.
     """
 
     band: float = 4.0
@@ -84,6 +96,8 @@ class ReconstructionParams:
     precision: Precision = "auto"
     memory_budget_bytes: int = DEFAULT_MEMORY_BUDGET_BYTES
     particle_aabb: tuple[tuple[float, float, float], tuple[float, float, float]] | None = None
+    band_skipping: bool = True
+    band_skip_lipschitz: float = 2.25
 
     def __post_init__(self) -> None:
         if self.particle_aabb is not None:
@@ -95,7 +109,7 @@ class ReconstructionParams:
             lo, hi = self.particle_aabb
             box = check_aabb(lo, hi, name="ReconstructionParams.particle_aabb")
             object.__setattr__(self, "particle_aabb", box)
-        for name in ("band", "prune_inside_fraction"):
+        for name in ("band", "prune_inside_fraction", "band_skip_lipschitz"):
             value = getattr(self, name)
             if isinstance(value, bool) or not isinstance(value, (int, float)):
                 raise InputTypeError(f"ReconstructionParams.{name} must be a number, got {type(value).__name__}")
@@ -133,8 +147,9 @@ class ReconstructionParams:
         for name, allowed in choices.items():
             if getattr(self, name) not in allowed:
                 raise InputError(f"ReconstructionParams.{name} must be one of {allowed}, got {getattr(self, name)!r}")
-        if not isinstance(self.doubling, bool):
-            raise InputTypeError(f"ReconstructionParams.doubling must be a bool, got {self.doubling!r}")
+        for name in ("doubling", "band_skipping"):
+            if not isinstance(getattr(self, name), bool):
+                raise InputTypeError(f"ReconstructionParams.{name} must be a bool, got {getattr(self, name)!r}")
 
     def as_dict(self) -> dict[str, object]:
         """The fields as a dict (``particle_aabb`` as nested lists, JSON-ready)."""

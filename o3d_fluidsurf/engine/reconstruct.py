@@ -8,13 +8,13 @@ import os
 import time
 from collections.abc import Callable
 from concurrent.futures import ThreadPoolExecutor
-from typing import Any
+from typing import Any, NamedTuple
 
 import numpy as np
 import torch
 
 from o3d_fluidsurf._types import Device
-from o3d_fluidsurf.engine import pruning
+from o3d_fluidsurf.engine import band_skip, pruning
 from o3d_fluidsurf.engine.assemble import assemble
 from o3d_fluidsurf.engine.features import (
     KERNEL_RADIUS,
@@ -144,6 +144,19 @@ def reconstruct(
             return surface
 
 
+#: At most this many rounds of the band skipping's fallback (each recomputes the suspects
+#: and checks their neighbours again).
+_FALLBACK_ROUNDS = 8
+
+
+class _Skipped(NamedTuple):
+    """Nodes the band skipping left out of the network (inside, outside) and recomputed by its fallback."""
+
+    inside: int
+    outside: int
+    fallback: int
+
+
 class _Reconstruction:
     """One run of the pipeline: the stage order and the per-stage timings."""
 
@@ -228,15 +241,15 @@ class _Reconstruction:
             staggers = list(itertools.product((0, 1), repeat=3)) if p.doubling else [(0, 0, 0)]
             # every stagger's jobs in one queue: no barrier between staggers (the jobs
             # of different staggers write different nodes), interleaved by stagger
-            per_stagger = [
-                self._stagger_tasks(feats, abc, tiles, labels, values, band, infer_any[:, abc[0], abc[1], abc[2]])
-                for abc in staggers
-            ]
-            tasks = [task for group in itertools.zip_longest(*per_stagger) for task in group if task is not None]
-            if self.pool is None:
-                counts = [task() for task in tasks]
+            skip = None
+            if p.doubling and p.band_skipping:
+                counts, skip = self._infer_band_skipping(feats, tiles, labels, values, band, infer_any)
             else:
-                counts = list(self.pool.map(lambda task: task(), tasks))
+                per_stagger = [
+                    self._stagger_tasks(feats, abc, tiles, labels, values, band, infer_any[:, abc[0], abc[1], abc[2]])
+                    for abc in staggers
+                ]
+                counts = self._run_tasks(per_stagger)
             inferred = sum(c.inferred for c in counts)
             computed = sum(c.computed for c in counts)
             flops = sum(c.flops for c in counts)
@@ -253,19 +266,94 @@ class _Reconstruction:
                 "nodes_inferred": int(inferred),
                 "nodes_computed": int(computed),
                 "network_flops": int(flops),
-                "nodes_pruned_inside": out.nodes_inside,
-                "nodes_pruned_outside": out.nodes_outside,
+                "nodes_pruned_inside": out.nodes_inside - (skip.inside if skip else 0),
+                "nodes_pruned_outside": out.nodes_outside - (skip.outside if skip else 0),
                 "blocks": out.blocks,
                 "timings_s": self.timings,  # the final tick still lands here
                 "params": p.as_dict(),
                 "precision": self.network.precision,
             }
+            if skip is not None:
+                stats["nodes_band_skipped"] = skip.inside + skip.outside
+                stats["nodes_band_fallback"] = skip.fallback
             surface = FluidSurface(out.grid, h, origin_index, band, stats)
             self._tick("assemble")
             return surface
         finally:
             if self.bar is not None:
                 self.bar.close()
+
+    def _run_tasks(self, per_stagger: list[list[Callable[[], JobCounts]]]) -> list[JobCounts]:
+        """Run the jobs of several staggers, interleaved by stagger (no barrier between them:
+        the jobs of different staggers write different nodes), on the pool when there is one."""
+        tasks = [task for group in itertools.zip_longest(*per_stagger) for task in group if task is not None]
+        if self.pool is None:
+            return [task() for task in tasks]
+        return list(self.pool.map(lambda task: task(), tasks))
+
+    def _infer_band_skipping(self, feats, tiles, labels, values, band, infer_any) -> tuple[list[JobCounts], _Skipped]:
+        """The inference stage with band skipping (:mod:`o3d_fluidsurf.engine.band_skip`).
+
+        Stagger (0, 0, 0) first, clamped to a wider band so that its values tell how far
+        beyond the band they are; then the other seven staggers without the nodes whose
+        coarse corners are all beyond ``band + L·d``; then the coarse values are clamped to
+        the band (the same values as clamping them at once); last, the fallback: skipped
+        nodes that an inferred neighbour's value puts possibly inside the band are
+        recomputed, until none is left.
+        """
+        p, dx = self.params, self.dx
+        lip = p.band_skip_lipschitz
+        wide = np.float32(band + lip * dx)  # ≥ every stagger's threshold
+        coarse = (0, 0, 0)
+        counts = self._run_tasks(
+            [self._stagger_tasks(feats, coarse, tiles, labels, values, float(wide), infer_any[:, 0, 0, 0])]
+        )
+        halo = band_skip.coarse_halo(tiles, values, labels)
+        skipped = np.zeros(labels.shape, np.bool_)
+        inside = outside = 0
+        others: list[tuple[int, int, int]] = [(a, b, c) for a, b, c in itertools.product((0, 1), repeat=3)][1:]
+        for abc in others:
+            out_, in_ = band_skip.skip_stagger(halo, abc, labels, values, band, band_skip.threshold(abc, band, lip, dx))
+            a, b, c = abc
+            skipped[:, a::2, b::2, c::2] = out_ | in_
+            outside += int(out_.sum())
+            inside += int(in_.sum())
+        del halo
+        need = stagger_flags(labels, pruning.INFER)
+        counts += self._run_tasks(
+            [
+                self._stagger_tasks(feats, abc, tiles, labels, values, band, need[:, abc[0], abc[1], abc[2]])
+                for abc in others
+            ]
+        )
+        cv = values[:, ::2, ::2, ::2]
+        np.clip(cv, np.float32(-band), np.float32(band), out=cv)
+        fallback = 0
+        limit = float(np.float32(band) - np.float32(lip * 0.5 * dx))
+        for _ in range(_FALLBACK_ROUNDS):
+            redo = band_skip.suspects(values, labels, skipped, limit)
+            n_redo = int(redo.sum())
+            if n_redo == 0:
+                break
+            fallback += n_redo
+            n_out = int((redo & (labels == pruning.OUTSIDE)).sum())
+            outside -= n_out
+            inside -= n_redo - n_out
+            fb_labels = np.where(redo, np.int8(pruning.INFER), np.int8(pruning.OUTSIDE))
+            fb_values = np.full(values.shape, np.float32(band))
+            fb_need = stagger_flags(fb_labels, pruning.INFER)
+            counts += self._run_tasks(
+                [
+                    self._stagger_tasks(
+                        feats, abc, tiles, fb_labels, fb_values, band, fb_need[:, abc[0], abc[1], abc[2]]
+                    )
+                    for abc in others
+                ]
+            )
+            labels[redo] = fb_labels[redo]
+            values[redo] = fb_values[redo]
+            skipped &= ~redo
+        return counts, _Skipped(inside, outside, fallback)
 
     def _check_budget(self, estimate: int, what: str) -> None:
         p = self.params
