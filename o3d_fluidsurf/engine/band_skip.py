@@ -92,9 +92,14 @@ def suspects(values: np.ndarray, labels: np.ndarray, skipped: np.ndarray, limit:
     """Skipped nodes (``skipped`` (T, E, E, E) bool) with an inferred face neighbour in the tile
     (Δx/2 away, any stagger) whose φ, signed by the skipped node's side, is below ``limit``
     (world units: ``band − L·Δx/2``): the Lipschitz bound no longer places them outside the band."""
-    side = np.sign(values)
     flag = np.zeros(skipped.shape, np.bool_)
-    inferred = labels == INFER
+    rows = np.flatnonzero(skipped.reshape(len(skipped), -1).any(axis=1))  # only tiles with skipped nodes
+    if rows.size == 0:
+        return flag
+    values, skipped = values[rows], skipped[rows]
+    side = np.sign(values)
+    inferred = labels[rows] == INFER
+    sub = np.zeros(skipped.shape, np.bool_)
     e = values.shape[1]
     for axis in (1, 2, 3):
         for shift in (1, -1):
@@ -103,5 +108,6 @@ def suspects(values: np.ndarray, labels: np.ndarray, skipped: np.ndarray, limit:
             here[axis] = slice(0, e - 1) if shift == 1 else slice(1, e)
             there[axis] = slice(1, e) if shift == 1 else slice(0, e - 1)
             h, n = tuple(here), tuple(there)
-            flag[h] |= skipped[h] & inferred[n] & (side[h] * values[n] < np.float32(limit))
+            sub[h] |= skipped[h] & inferred[n] & (side[h] * values[n] < np.float32(limit))
+    flag[rows] = sub
     return flag
