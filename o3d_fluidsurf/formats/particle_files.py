@@ -446,14 +446,19 @@ def _read_npy(path: Path) -> np.ndarray:
     return obj
 
 
-def _read_npz(path: Path) -> np.ndarray:
+def _open_npz(path: Path) -> Any:
+    """The archive at ``path`` (an ``NpzFile``), or a ParticleFileError saying why not."""
     try:
         archive = np.load(path, allow_pickle=False)
     except (ValueError, EOFError, zipfile.BadZipFile) as exc:
         raise ParticleFileError(f"{path}: not a readable .npz archive ({first_line(exc)})") from None
     if not isinstance(archive, np.lib.npyio.NpzFile):
         raise ParticleFileError(f"{path}: holds a single .npy array, not an .npz archive; rename it to .npy")
-    with archive:
+    return archive
+
+
+def _read_npz(path: Path) -> np.ndarray:
+    with _open_npz(path) as archive:
         return _npz_array(path, archive, _npz_position_key(path, list(archive.files)))
 
 
@@ -486,13 +491,7 @@ def _npz_array(path: Path, archive: Any, key: str) -> np.ndarray:
 
 def _read_npz_data(path: Path) -> tuple[np.ndarray, dict[str, np.ndarray]]:
     """The positions array and every other array of the same length (1-D or 2-D)."""
-    try:
-        archive = np.load(path, allow_pickle=False)
-    except (ValueError, EOFError, zipfile.BadZipFile) as exc:
-        raise ParticleFileError(f"{path}: not a readable .npz archive ({first_line(exc)})") from None
-    if not isinstance(archive, np.lib.npyio.NpzFile):
-        raise ParticleFileError(f"{path}: holds a single .npy array, not an .npz archive; rename it to .npy")
-    with archive:
+    with _open_npz(path) as archive:
         keys = list(archive.files)
         key = _npz_position_key(path, keys)
         positions = _npz_array(path, archive, key)
