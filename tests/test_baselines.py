@@ -281,8 +281,7 @@ def test_splashsurf_field_is_splashsurfs(ball_points, surfaces):
 @needs_splashsurf
 def test_splashsurf_smoothed_is_the_distance_to_its_mesh(ball_points, surfaces):
     import pysplashsurf as ps
-
-    from o3d_fluidsurf.baselines.splashsurf import mesh_distance_reference
+    from references import mesh_distance_reference
 
     s = _surface(surfaces, ball_points, "splashsurf_smoothed")
     r = DP / 2

@@ -7,6 +7,7 @@ import open3d as o3d
 import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
+from references import same_mesh
 
 from o3d_fluidsurf.errors import InputError, InputTypeError, MeshError
 from o3d_fluidsurf.formats import meshing as mesh_mod
@@ -312,7 +313,7 @@ SURFACES = {
 def assert_same_mesh(va, fa, vb, fb, h) -> None:
     assert va.shape == vb.shape and fa.shape == fb.shape
     # Edge vertices are computed in float64 either way, only summed in another order.
-    assert mesh_mod._same_mesh(va, fa, vb, fb, atol=1e-9 * h)
+    assert same_mesh(va, fa, vb, fb, atol=1e-9 * h)
 
 
 @pytest.mark.parametrize("name", list(SURFACES))

@@ -53,7 +53,7 @@ from o3d_fluidsurf.structures.blocks import BLOCK
 from o3d_fluidsurf.structures.particles import check_voxel_size
 from o3d_fluidsurf.surface import FluidSurface
 
-__all__ = ["mesh_distance_reference", "splashsurf", "splashsurf_cubic", "splashsurf_smoothed"]
+__all__ = ["splashsurf", "splashsurf_cubic", "splashsurf_smoothed"]
 
 #: splashsurf's default (and our) rest density; it cancels in ``m / ρ``.
 _REST_DENSITY = 1000.0
@@ -378,15 +378,3 @@ def _triangle_distances_py(v, tris, reach, block_coords, lo, index, dist):  # pr
 _point_segment_d2 = njit(cache=True, nogil=True, inline="always")(_point_segment_d2)
 _point_triangle_d2 = njit(cache=True, nogil=True, inline="always")(_point_triangle_d2)
 _triangle_distances = njit(cache=True, nogil=True)(_triangle_distances_py)
-
-
-def mesh_distance_reference(vertices: np.ndarray, triangles: np.ndarray, points: np.ndarray) -> np.ndarray:
-    """Reference: Open3D's signed distance (negative inside) of world ``points (M, 3)``."""
-    import open3d as o3d
-
-    scene = o3d.t.geometry.RaycastingScene()
-    scene.add_triangles(
-        o3d.core.Tensor(np.ascontiguousarray(vertices, dtype=np.float32)),  # type: ignore[call-overload]
-        o3d.core.Tensor(np.ascontiguousarray(triangles, dtype=np.uint32)),  # type: ignore[call-overload]
-    )
-    return scene.compute_signed_distance(o3d.core.Tensor(points.astype(np.float32))).numpy().astype(np.float64)  # type: ignore[call-overload]

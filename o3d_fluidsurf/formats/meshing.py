@@ -478,33 +478,6 @@ def _clean_fast(
     return vertices, faces
 
 
-def _same_mesh(va: np.ndarray, fa: np.ndarray, vb: np.ndarray, fb: np.ndarray, atol: float) -> bool:
-    """Are two meshes the same up to vertex relabelling, triangle order and ``atol`` in positions?
-
-    Vertices are matched by sorting their positions, which is well defined when no two
-    vertices of a mesh lie within ``atol`` of each other (true for marching cubes); a
-    triangle is compared as the cyclic sequence of its vertices, so orientation counts.
-    """
-    if va.shape != vb.shape or fa.shape != fb.shape:
-        return False
-    oa, ob = np.lexsort(va.T[::-1]), np.lexsort(vb.T[::-1])
-    if not np.allclose(va[oa], vb[ob], rtol=0.0, atol=atol):
-        return False
-    rank_a = np.empty(len(va), np.int64)
-    rank_a[oa] = np.arange(len(va))
-    rank_b = np.empty(len(vb), np.int64)
-    rank_b[ob] = np.arange(len(vb))
-
-    def canonical(f: np.ndarray) -> np.ndarray:
-        # Rotate each triangle to start at its smallest index: equal up to rotation only.
-        r = np.argmin(f, axis=1)
-        idx = (r[:, None] + np.arange(3)[None]) % 3
-        c = np.take_along_axis(f, idx, axis=1)
-        return c[np.lexsort(c.T[::-1])]
-
-    return bool(np.array_equal(canonical(rank_a[fa]), canonical(rank_b[fb])))
-
-
 def extract_mesh(
     surface: "LevelSet", iso: float = 0.0, clean: bool = True, method: str = "fast"
 ) -> "o3d.geometry.TriangleMesh":
