@@ -572,7 +572,7 @@ def _cmd_sequence(args: argparse.Namespace) -> int:
     results: Generator[FrameResult, None, None] = (
         run_mod._run(plan, executor, own=True)
         if executor is not None
-        else (r for r in plan.items if isinstance(r, FrameResult))
+        else (r for r in plan.items if isinstance(r, frames_mod.FrameResult))
     )
     # closing(): an interrupt in this loop must stop the workers now, not at garbage collection
     with contextlib.closing(results), bar:

@@ -22,7 +22,7 @@ from typing import Any
 import numpy as np
 
 from o3d_fluidsurf.errors import InputError
-from o3d_fluidsurf.kernels.runtime import HAVE_NUMBA, njit, prange
+from o3d_fluidsurf.kernels.runtime import HAVE_NUMBA, njit, pack_key, prange
 from o3d_fluidsurf.structures.blocks import BLOCK, BlockGrid, pack_keys, unpack_keys
 from o3d_fluidsurf.structures.particles import as_positions, check_voxel_size
 from o3d_fluidsurf.surface import FluidSurface
@@ -120,7 +120,7 @@ def _neighbor_sums_py(x, sorted_keys, order, cell, radius, hs, out):  # pragma: 
         acc = np.zeros(13)
         for a in range(-1, 2):
             for b in range(-1, 2):
-                k0 = (((gx + a + _OFF) << (2 * _NB)) | ((gy + b + _OFF) << _NB)) | (gz - 1 + _OFF)
+                k0 = pack_key(gx + a, gy + b, gz - 1)
                 start = np.searchsorted(sorted_keys, k0)
                 end = np.searchsorted(sorted_keys, k0 + 3)
                 for s in range(start, end):
@@ -150,10 +150,6 @@ def _neighbor_sums_py(x, sorted_keys, order, cell, radius, hs, out):  # pragma: 
                         acc[11] += 0.25 * u2 * u2 * u2 - u1 * u1 * u1
         for c in range(12):
             out[i, c] = acc[c]
-
-
-_NB = 21
-_OFF = 1 << (_NB - 1)
 
 
 def neighbor_sums(points: np.ndarray, radius: float, hs: float) -> np.ndarray:

@@ -6,7 +6,7 @@ import math
 
 import numpy as np
 
-from o3d_fluidsurf.kernels.runtime import KEY_BITS, KEY_OFFSET, _serialised, _with_slp, njit, prange
+from o3d_fluidsurf.kernels.runtime import KEY_BITS, KEY_OFFSET, _serialised, _with_slp, njit, pack_key, prange
 
 
 def _splat_py(u, inv_rho, keys, data, radius, slab_starts, order):  # pragma: no cover - compiled below
@@ -42,9 +42,7 @@ def _splat_range_py(u, inv_rho, keys, data, radius, order, lo, hi):  # pragma: n
         for i in range(2):
             for j in range(2):
                 for k in range(2):
-                    key = (((b0x + i + KEY_OFFSET) << (2 * KEY_BITS)) | ((b0y + j + KEY_OFFSET) << KEY_BITS)) | (
-                        b0z + k + KEY_OFFSET
-                    )
+                    key = pack_key(b0x + i, b0y + j, b0z + k)
                     pos = np.searchsorted(keys, key)
                     if pos < nk and keys[pos] == key:
                         idx[i, j, k] = pos
@@ -87,7 +85,7 @@ def _touches_py(u, keys, lo_off, hi_off):  # pragma: no cover - compiled below
         for i in range(lo0, hi0 + 1):
             for j in range(lo1, hi1 + 1):
                 for k in range(lo2, hi2 + 1):
-                    key = (((i + KEY_OFFSET) << (2 * KEY_BITS)) | ((j + KEY_OFFSET) << KEY_BITS)) | (k + KEY_OFFSET)
+                    key = pack_key(i, j, k)
                     pos = np.searchsorted(keys, key)
                     if pos < nk and keys[pos] == key:
                         hit = True
@@ -131,9 +129,7 @@ def _density_py(xs, ys, zs, sorted_keys, queries, group_starts, radius, m, table
                     starts[r] = table[c0]
                     ends[r] = table[c0 + 2 * m + 1]
                 else:
-                    k0 = (((gx + i + KEY_OFFSET) << (2 * KEY_BITS)) | ((gy + j + KEY_OFFSET) << KEY_BITS)) | (
-                        gz - m + KEY_OFFSET
-                    )
+                    k0 = pack_key(gx + i, gy + j, gz - m)
                     starts[r] = np.searchsorted(sorted_keys, k0)
                     ends[r] = np.searchsorted(sorted_keys, k0 + 2 * m + 1)
                 r += 1
@@ -199,9 +195,7 @@ def _splat_fine_py(g, w, pkeys, pstarts, bkeys, radius):  # pragma: no cover - c
         for nx in range(-1, 2):
             for ny in range(-1, 2):
                 for nz in range(-1, 2):
-                    key = (((bx + nx + KEY_OFFSET) << (2 * KEY_BITS)) | ((by + ny + KEY_OFFSET) << KEY_BITS)) | (
-                        bz + nz + KEY_OFFSET
-                    )
+                    key = pack_key(bx + nx, by + ny, bz + nz)
                     pos = np.searchsorted(pkeys, key)
                     if pos >= npk or pkeys[pos] != key:
                         continue

@@ -4,7 +4,14 @@ from __future__ import annotations
 
 import numpy as np
 
-from o3d_fluidsurf.kernels.runtime import KEY_BITS, KEY_OFFSET, _serial_twin, _serialised, _with_slp, njit, prange
+from o3d_fluidsurf.kernels.runtime import (
+    _serial_twin,
+    _serialised,
+    _with_slp,
+    njit,
+    pack_key,
+    prange,
+)
 
 
 def _window_sums_py(box, w, o):  # pragma: no cover - compiled below
@@ -87,7 +94,7 @@ def _tile_labels_py(keys, data, lows, size, edge, threshold, margin):  # pragma:
         for bx in range(b0x, b1x + 1):
             for by in range(b0y, b1y + 1):
                 for bz in range(b0z, b1z + 1):
-                    key = (((bx + KEY_OFFSET) << (2 * KEY_BITS)) | ((by + KEY_OFFSET) << KEY_BITS)) | (bz + KEY_OFFSET)
+                    key = pack_key(bx, by, bz)
                     pos = np.searchsorted(keys, key)
                     if pos >= nk or keys[pos] != key:
                         continue
@@ -173,7 +180,7 @@ def _gather_boxes_py(keys, data, fill, lows, size):  # pragma: no cover - compil
                 for bz in range(lz >> 3, ((lz + size - 1) >> 3) + 1):
                     z0 = max(bz * 8, lz)
                     z1 = min(bz * 8 + 8, lz + size)
-                    key = (((bx + KEY_OFFSET) << (2 * KEY_BITS)) | ((by + KEY_OFFSET) << KEY_BITS)) | (bz + KEY_OFFSET)
+                    key = pack_key(bx, by, bz)
                     pos = np.searchsorted(keys, key)
                     hit = pos < nk and keys[pos] == key
                     for x in range(x0, x1):

@@ -67,10 +67,28 @@ def reference_kernels(reference: bool = True) -> Iterator[None]:
         _reference[0] = before
 
 
+#: Block keys pack three coordinates of ``KEY_BITS`` bits each, offset to be non-negative
+#: (``structures.blocks.pack_keys``; the kernels use :func:`pack_key`).
 KEY_BITS = 21
-
-
 KEY_OFFSET = 1 << (KEY_BITS - 1)
+
+
+def _pack_key_py(x, y, z):  # pragma: no cover - compiled below
+    """The block key of coordinates ``(x, y, z)``, as ``structures.blocks.pack_keys`` packs them."""
+    return (((x + KEY_OFFSET) << (2 * KEY_BITS)) | ((y + KEY_OFFSET) << KEY_BITS)) | (z + KEY_OFFSET)
+
+
+#: Inlined into the kernels that look blocks up by key.
+pack_key = njit(inline="always")(_pack_key_py)
+
+#: Variables that cap the OpenMP, BLAS and numba thread pools of a process.
+THREAD_VARS = ("OMP_NUM_THREADS", "MKL_NUM_THREADS", "OPENBLAS_NUM_THREADS", "NUMBA_NUM_THREADS")
+
+
+def thread_env(threads: int) -> dict[str, str]:
+    """The environment variables that cap a new process's thread pools at ``threads``
+    (Open3D and pymeshlab use OpenMP)."""
+    return {v: str(int(threads)) for v in THREAD_VARS}
 
 
 _LAUNCH = threading.Lock()

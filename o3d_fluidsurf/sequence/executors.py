@@ -19,6 +19,7 @@ from o3d_fluidsurf._types import Device
 from o3d_fluidsurf.errors import InputError, InputTypeError
 from o3d_fluidsurf.formats.mesh_options import MeshOptions
 from o3d_fluidsurf.formats.particle_files import read_particle_data, read_particles
+from o3d_fluidsurf.kernels.runtime import thread_env
 from o3d_fluidsurf.params import ReconstructionParams
 from o3d_fluidsurf.sequence.frames import Frame, FrameResult
 
@@ -105,18 +106,11 @@ _MODELS: dict[str, FluidSDFNet] = {}
 _WORKER_THREADS: int | None = None
 
 
-def _thread_env(threads: int) -> dict[str, str]:
-    """Environment capping the OpenMP/BLAS/numba pools of a worker (Open3D and pymeshlab use OpenMP)."""
-    return {
-        v: str(threads) for v in ("OMP_NUM_THREADS", "MKL_NUM_THREADS", "OPENBLAS_NUM_THREADS", "NUMBA_NUM_THREADS")
-    }
-
-
 def _worker_init(threads: int) -> None:
     """Initializer of spawned worker processes: cap every thread pool before it starts."""
     global _WORKER_THREADS
     _WORKER_THREADS = threads
-    os.environ.update(_thread_env(threads))
+    os.environ.update(thread_env(threads))
     if "numba" in sys.modules:
         # Importing this initializer imported numba with the default thread count. numba
         # rereads NUMBA_* at its next compile and refuses a new thread count once its
@@ -341,7 +335,7 @@ class _DaskExecutor(FrameExecutor):
                     host="127.0.0.1",
                     dashboard_address=None,
                     silence_logs=logging.ERROR,
-                    env=_thread_env(self.threads),
+                    env=thread_env(self.threads),
                 )
             self.client = distributed.Client(self.cluster)
             self.workers = n_local

@@ -60,6 +60,9 @@ from typing import Any
 
 import numpy as np
 
+from o3d_fluidsurf.kernels.runtime import THREAD_VARS as LIBRARY_THREAD_VARS
+from o3d_fluidsurf.kernels.runtime import thread_env
+
 ROOT = Path(__file__).resolve().parents[2]
 _COMMAND = "python -m pipelines.benchmarks.benchmark"
 
@@ -108,7 +111,7 @@ def doc_markers(section: str = "") -> tuple[str, str]:
 DOC_SIZES = (100_000, 300_000, 1_000_000, 3_000_000)
 #: Ours' stages in pipeline order; unknown stage names a newer pipeline reports are kept after them.
 STAGES = ("pruning", "neighbours", "features", "inference", "assemble", "mesh")
-THREAD_VARS = ("OMP_NUM_THREADS", "MKL_NUM_THREADS", "OPENBLAS_NUM_THREADS", "NUMBA_NUM_THREADS", "RAYON_NUM_THREADS")
+THREAD_VARS = (*LIBRARY_THREAD_VARS, "RAYON_NUM_THREADS")  # splashsurf runs on rayon
 SMOOTHING_LENGTH = 2.0  # splashsurf's, in particle radii
 GB = 1e9
 
@@ -448,10 +451,7 @@ def _worker_main(kind: str, spec_path: str, out_path: str) -> int:
 
 
 def _thread_env(threads: int) -> dict[str, str]:
-    env = dict(os.environ)
-    for var in THREAD_VARS:
-        env[var] = str(threads)
-    return env
+    return {**os.environ, **thread_env(threads), "RAYON_NUM_THREADS": str(int(threads))}
 
 
 def run_worker(kind: str, spec: Mapping[str, Any], workdir: Path, timeout: float | None = None) -> dict[str, Any]:
