@@ -99,3 +99,33 @@ def test_bad_points_for_crop():
         crop_to_aabb(np.zeros((4, 2)), *BOX)
     with pytest.raises(InputTypeError, match="real numbers"):
         crop_to_aabb(np.array([["a", "b", "c"]]), *BOX)
+
+
+def test_a_sequence_given_a_domain_treats_every_frame_alike(tmp_path, frame, random_model, capsys):
+    # two frames, one with a stray particle: with the domain both reconstruct, and the
+    # stray frame's level set equals the clean one's; the log line names the drop
+    from o3d_fluidsurf.cli import main
+    from o3d_fluidsurf.formats.vdb_read import read_vdb
+
+    pytest.importorskip("pyopenvdb", reason="OpenVDB bindings (python3-openvdb) not installed")
+    model = tmp_path / "m.pt"
+    fs.save_checkpoint(random_model, model)
+    np.save(tmp_path / "f_1.npy", frame)
+    np.save(tmp_path / "f_2.npy", np.vstack([frame, [[1e6, 1e6, 1e6]]]))
+    argv = ["sequence", str(tmp_path / "f_{}.npy"), "-o", str(tmp_path / "s_{}.vdb"), "--voxel-size", str(DX)]
+    argv += ["--model", str(model), "--no-progress", "--particle-aabb-min", "-0.6", "-0.6", "-0.6"]
+    argv += ["--particle-aabb-max", "0.6", "0.6", "0.6"]
+    assert main(argv) == 0
+    out = capsys.readouterr().out
+    assert "1 outside --particle-aabb dropped" in out and "0 outside --particle-aabb dropped" in out
+    a, b = read_vdb(tmp_path / "s_1.vdb"), read_vdb(tmp_path / "s_2.vdb")
+    np.testing.assert_array_equal(a.grid.keys, b.grid.keys)
+    assert a.grid.data.tobytes() == b.grid.data.tobytes()
+
+
+def test_sequence_bar_shows_done_skipped_failed_and_time_per_frame():
+    from o3d_fluidsurf.cli import _bar_postfix
+
+    assert _bar_postfix({"done": 0, "skipped": 2, "failed": 0}, 0.0) == "0 done, 2 skipped, - s/frame"
+    text = _bar_postfix({"done": 4, "skipped": 1, "failed": 2}, 10.0)
+    assert text == "4 done, 1 skipped, 2 failed, 2.5 s/frame"
