@@ -5,6 +5,7 @@ from __future__ import annotations
 import copy
 import importlib.util
 import json
+import sys
 from pathlib import Path
 
 import numpy as np
@@ -506,3 +507,80 @@ def test_bench_mesh_times_both_methods_through_the_public_api():
     assert set(fast) == set(ref) == {"marching cubes + weld", "clean-up + Open3D", "total"}
     assert len(ff) > 0 and bench_mesh.same_mesh(vr, fr, vf, ff, atol=1e-9 * surface.voxel_size)
     assert not bench_mesh.same_mesh(vr, fr[::-1, ::-1], vf, ff, atol=1e-9 * surface.voxel_size)  # orientation counts
+
+
+# --------------------------------------------------------------------------- --cli: the command lines' wall time
+
+HAVE_CLIS = B.cli_executable("o3d-fluidsurf") is not None and B.cli_executable("pysplashsurf") is not None
+
+
+def test_xyz_f32_is_read_back_by_our_reader(tmp_path):
+    from o3d_fluidsurf.formats.particle_files import read_particles
+
+    pts, _ = dam_break_scene(500)
+    path = B.write_xyz_f32(pts, tmp_path / "p.xyz")
+    assert path.stat().st_size == 12 * len(pts)
+    np.testing.assert_array_equal(read_particles(path), pts.astype(np.float32).astype(np.float64))
+    with pytest.raises(ValueError):
+        B.write_xyz_f32(np.zeros((0, 3)), tmp_path / "q.xyz")
+
+
+def test_cli_commands_do_the_library_comparisons_job(tmp_path):
+    if not HAVE_CLIS:
+        pytest.skip("o3d-fluidsurf or pysplashsurf's CLI is not installed")
+    kw = B.splashsurf_parameters(SPACING, 0.0063)
+    cmds = B.cli_commands(tmp_path / "f.xyz", tmp_path, 0.0126, kw, 2)
+    ours, theirs = cmds["ours"], cmds["splashsurf"]
+    assert ours[1:3] == ["reconstruct", str(tmp_path / "f.xyz")] and theirs[1:3] == ours[1:3]
+    opt = lambda cmd, flag: cmd[cmd.index(flag) + 1]  # noqa: E731
+    assert opt(ours, "-o").endswith(".vdb") and opt(ours, "--mesh").endswith(".ply")
+    assert float(opt(ours, "--voxel-size")) == 0.0126 and opt(ours, "--threads") == "2"
+    assert opt(theirs, "-o").endswith(".ply") and opt(theirs, "-n") == "2"
+    assert float(opt(theirs, "-r")) == kw["particle_radius"] and float(opt(theirs, "-l")) == B.SMOOTHING_LENGTH
+    assert float(opt(theirs, "-c")) * kw["particle_radius"] == pytest.approx(0.0063)
+
+
+def test_run_cli_reports_a_failure_and_missing_outputs(tmp_path):
+    r = B.run_cli([sys.executable, "-c", "import sys; sys.exit(3)"], 1, [tmp_path / "x.ply"])
+    assert r["returncode"] == 3 and "exited with 3" in r["error"] and r["wall_s"] > 0
+    r = B.run_cli([sys.executable, "-c", "pass"], 1, [tmp_path / "x.ply"])
+    assert r["returncode"] == 0 and "did not write" in r["error"]
+    r = B.run_cli([sys.executable, "-c", "import time; time.sleep(5)"], 1, [], timeout=0.2)
+    assert "ran over" in r["error"]
+
+
+def test_cli_mode_tiny_run(tmp_path, capsys):
+    """``--cli`` end to end at ~3 K particles: one ABBA pair of real command lines, each run's time and the ratio."""
+    if not HAVE_CLIS:
+        pytest.skip("o3d-fluidsurf or pysplashsurf's CLI is not installed")
+    out = tmp_path / "cli.json"
+    argv = ["--cli", "--particles", "3000", "--repeat", "2", "--threads", "1", "--warmup", "0", "--json", str(out)]
+    assert B.main(argv) == 0
+    printed = capsys.readouterr().out
+    assert "ratio ours / splashsurf (median)" in printed and "each run" in printed
+    r = json.loads(out.read_text())
+    assert r["mode"] == "cli" and r["machine"]["cores"] >= 1
+    (sc,) = r["cli_scenes"]
+    assert sc["particles"] == len(dam_break_scene(3000)[0]) and sc["input_bytes"] == 12 * sc["particles"]
+    assert sc["commands"]["ours"].startswith("o3d-fluidsurf reconstruct ")
+    assert sc["commands"]["splashsurf"].startswith("pysplashsurf reconstruct ")
+    for who in ("ours", "splashsurf"):
+        assert len(sc[who]) == 2
+        for row in sc[who]:
+            assert "error" not in row, row
+            assert row["wall_s"] > 0 and row["rss_peak_bytes"] > 0 and row["mesh_triangles"] > 500
+    assert set(sc["ours"][0]["output_bytes"]) == {"ours.vdb", "ours.ply"}
+    assert set(sc["splashsurf"][0]["output_bytes"]) == {"splashsurf.ply"}
+    s = sc["summary"]
+    assert s["ours_wall_s_runs"] == [row["wall_s"] for row in sc["ours"]]
+    assert s["ratio"] == pytest.approx(s["ours_wall_s"] / s["splashsurf_wall_s"])
+    assert len(s["ratio_per_repeat"]) == 2 and all(v > 0 for v in s["ratio_per_repeat"])
+    assert 0.5 < s["ours_mesh_triangles"] / s["splashsurf_mesh_triangles"] < 2.0
+    # the outputs are removed after each run: nothing of them is left behind
+    assert not list(tmp_path.glob("*.ply"))
+
+
+def test_cli_mode_rejects_frames(capsys):
+    with pytest.raises(SystemExit) as exc:
+        B.main(["--cli", "--frames"])
+    assert exc.value.code == 2

@@ -4,6 +4,8 @@
         [--precision auto] [--frames] [--json results.json]
     python -m pipelines.benchmarks.benchmark --write-doc results.json [results2.json ...]
     python -m pipelines.benchmarks.benchmark --network [--threads 2]   # the dense form alone, per precision
+    python -m pipelines.benchmarks.benchmark --cli --particles 1000000 [--repeat 3] [--json cli.json]
+        # the command lines' whole wall time: o3d-fluidsurf reconstruct against pysplashsurf reconstruct
 
 Each measurement runs in a fresh subprocess (``--worker ours|splashsurf|matmul|network``) that
 loads the particles from a ``.npy`` the parent wrote, warms up on a small scene (numba
@@ -22,6 +24,15 @@ What is compared (same particles, same output spacing ``h``):
   (compact support 4 radii), ``cube_size = h / particle_radius`` (absolute cube edge
   ``h``), iso threshold and everything else at their defaults, positions in float32 (as
   splashsurf's CLI reads them); threads through ``RAYON_NUM_THREADS``.
+
+``--cli`` times the command lines instead, each as a whole process (interpreter start-up,
+imports, reading the particles and writing the outputs included), on the dam break written
+as a binary float32 ``.xyz`` (which both read): ``o3d-fluidsurf reconstruct FRAME -o
+ours.vdb --mesh ours.ply --voxel-size Δx --threads N`` against ``pysplashsurf reconstruct
+FRAME -o splashsurf.ply -r R -l 2 -c C -n N`` with the keywords above
+(:func:`cli_commands`). One untimed run of each on the warm-up scene comes first (numba's
+on-disk cache, the page cache), then ``--repeat`` ABBA pairs; every run's wall time, the
+medians, the ratio of the medians and of each pair are printed and stored.
 
 Peak memory: the worker's RSS high-water mark during the measured run (Linux ``VmHWM``,
 reset to the current RSS through ``/proc/self/clear_refs`` just before the run, so the
@@ -69,16 +80,22 @@ _COMMAND = "python -m pipelines.benchmarks.benchmark"
 __all__ = [
     "dense_flops_per_node",
     "dense_layer_macs",
+    "cli_commands",
+    "format_cli_scene",
     "format_frames",
     "format_scene",
     "main",
     "matmul_rate",
     "nn_spacing",
+    "run_cli",
+    "run_cli_scene",
     "run_frames",
     "run_scene",
     "splashsurf_parameters",
     "summarise",
+    "summarise_cli",
     "write_doc",
+    "write_xyz_f32",
 ]
 
 #: Where the real frames are looked for, in order.
@@ -334,9 +351,14 @@ def _worker_splashsurf(spec: Mapping[str, Any]) -> dict[str, Any]:
 
     def one(points: np.ndarray, kw: Mapping[str, float]) -> dict[str, Any]:
         t0 = time.perf_counter()
-        mesh_with_data, _ = pysplashsurf.reconstruction_pipeline(points, **kw)
+        mesh_with_data, _ = pysplashsurf.reconstruction_pipeline(
+            points,
+            particle_radius=kw["particle_radius"],
+            smoothing_length=kw["smoothing_length"],
+            cube_size=kw["cube_size"],
+        )
         total = time.perf_counter() - t0
-        mesh = mesh_with_data.mesh
+        mesh: Any = mesh_with_data.mesh  # a triangle mesh: generate_quads is off
         return {"total_s": total, "mesh_vertices": len(mesh.vertices), "mesh_triangles": len(mesh.triangles)}
 
     def warm(points: np.ndarray, dx: float) -> dict[str, Any]:
@@ -1069,6 +1091,324 @@ def write_doc(
     return doc
 
 
+# --------------------------------------------------------------------------- the command lines
+
+
+#: What each CLI's mesh is written as, and its input (binary float32 x y z triples: both read it).
+CLI_MESH_SUFFIX = ".ply"
+CLI_INPUT_SUFFIX = ".xyz"
+
+
+def write_xyz_f32(points: np.ndarray, path: Path) -> Path:
+    """``points`` as binary little-endian float32 ``x y z`` triples (splashsurf's ``.xyz``; ours reads it too)."""
+    x = np.asarray(points)
+    if x.ndim != 2 or x.shape[1] != 3 or len(x) == 0:
+        raise ValueError(f"points must be (N >= 1, 3), got shape {x.shape}")
+    path.write_bytes(np.ascontiguousarray(x, dtype="<f4").tobytes())
+    return path
+
+
+def cli_executable(name: str) -> str | None:
+    """The console script ``name`` beside this interpreter (the venv's), else on ``PATH``; None if neither."""
+    import shutil
+
+    here = Path(sys.executable).parent / name
+    if here.is_file() and os.access(here, os.X_OK):
+        return str(here)
+    return shutil.which(name)
+
+
+def cli_commands(
+    xyz: Path, out_dir: Path, voxel_size: float, splashsurf: Mapping[str, float], threads: int
+) -> dict[str, list[str]]:
+    """The two command lines of the CLI comparison, doing the job of the library comparison.
+
+    ours: ``o3d-fluidsurf reconstruct XYZ -o ours.vdb --mesh ours.ply --voxel-size Δx
+    --threads N --no-progress`` (the VDB and the mesh written); splashsurf:
+    ``pysplashsurf reconstruct XYZ -o splashsurf.ply -r R -l 2 -c C -n N -q`` with
+    ``splashsurf``'s keywords (:func:`splashsurf_parameters`; surface threshold, float32 and
+    everything else at the CLI's defaults, which are the library's). Raises
+    BenchmarkError where an executable is missing.
+    """
+    ours, theirs = cli_executable("o3d-fluidsurf"), cli_executable("pysplashsurf")
+    if ours is None or theirs is None:
+        missing = [n for n, p in (("o3d-fluidsurf", ours), ("pysplashsurf", theirs)) if p is None]
+        raise BenchmarkError(f"not installed: {', '.join(missing)} (pip install -e '.[bench]')")
+    n = str(int(threads))
+    return {
+        "ours": [
+            ours,
+            "reconstruct",
+            str(xyz),
+            "-o",
+            str(out_dir / "ours.vdb"),
+            "--mesh",
+            str(out_dir / f"ours{CLI_MESH_SUFFIX}"),
+            "--voxel-size",
+            repr(float(voxel_size)),
+            "--threads",
+            n,
+            "--no-progress",
+        ],
+        "splashsurf": [
+            theirs,
+            "reconstruct",
+            str(xyz),
+            "-o",
+            str(out_dir / f"splashsurf{CLI_MESH_SUFFIX}"),
+            "-r",
+            repr(float(splashsurf["particle_radius"])),
+            "-l",
+            repr(float(splashsurf["smoothing_length"])),
+            "-c",
+            repr(float(splashsurf["cube_size"])),
+            "-n",
+            n,
+            "-q",
+        ],
+    }
+
+
+def ply_counts(path: Path) -> dict[str, int]:
+    """The element counts of a PLY file's header (``{"vertex": …, "face": …}``), from its first bytes only."""
+    counts: dict[str, int] = {}
+    with open(path, "rb") as f:
+        if f.readline().strip() != b"ply":
+            raise BenchmarkError(f"{path} is not a PLY file")
+        for _ in range(256):
+            line = f.readline()
+            if not line or line.strip() == b"end_header":
+                break
+            parts = line.split()
+            if len(parts) == 3 and parts[0] == b"element":
+                counts[parts[1].decode()] = int(parts[2])
+    return counts
+
+
+def run_cli(cmd: Sequence[str], threads: int, outputs: Sequence[Path], timeout: float | None = None) -> dict[str, Any]:
+    """Run one command line with the benchmark's thread variables; its whole wall time and what it wrote.
+
+    The row: ``wall_s`` (start of the process to its exit, interpreter start-up and
+    imports included), ``cpu_s`` (user + system of the child), ``rss_peak_bytes`` (the
+    child's own ``ru_maxrss`` from ``wait4``), ``returncode``, the bytes of each of
+    ``outputs`` (then deleted) and the mesh's vertex/face counts where it is a PLY.
+    A failed run has ``error`` (the last lines of its stderr) instead of outputs.
+    """
+    for p in outputs:
+        p.unlink(missing_ok=True)
+    with tempfile.TemporaryFile() as out, tempfile.TemporaryFile() as err:
+        t0 = time.perf_counter()
+        proc = subprocess.Popen(list(cmd), env=_thread_env(threads), cwd=ROOT, stdout=out, stderr=err)
+        try:
+            _, status, ru = os.wait4(proc.pid, 0) if timeout is None else _wait4_timeout(proc, timeout)
+        except subprocess.TimeoutExpired:
+            proc.kill()
+            proc.wait()
+            return {"error": f"{Path(cmd[0]).name} ran over {timeout} s"}
+        wall = time.perf_counter() - t0
+        proc.returncode = os.waitstatus_to_exitcode(status)
+        err.seek(0)
+        out.seek(0)
+        stderr = err.read().decode(errors="replace")
+        stdout = out.read().decode(errors="replace")
+    scale = 1 if sys.platform == "darwin" else 1024
+    row: dict[str, Any] = {
+        "wall_s": wall,
+        "cpu_s": ru.ru_utime + ru.ru_stime,
+        "rss_peak_bytes": int(ru.ru_maxrss * scale),
+        "returncode": proc.returncode,
+        "stdout_tail": "\n".join(stdout.strip().splitlines()[-3:]),
+    }
+    missing = [str(p) for p in outputs if not p.is_file()]
+    if proc.returncode != 0 or missing:
+        tail = "\n".join(stderr.strip().splitlines()[-3:])
+        row["error"] = f"{Path(cmd[0]).name} exited with {proc.returncode}" + (
+            f", did not write {', '.join(missing)}" if missing else ""
+        )
+        row["error"] += f": {tail}" if tail else ""
+        return row
+    row["output_bytes"] = {p.name: p.stat().st_size for p in outputs}
+    mesh = next((p for p in outputs if p.suffix == CLI_MESH_SUFFIX), None)
+    if mesh is not None:
+        c = ply_counts(mesh)
+        row.update(mesh_vertices=c.get("vertex"), mesh_triangles=c.get("face"))
+    for p in outputs:
+        p.unlink()
+    return row
+
+
+def _wait4_timeout(proc: subprocess.Popen[bytes], timeout: float) -> tuple[int, int, Any]:
+    """``os.wait4`` of ``proc`` polled until ``timeout`` seconds; TimeoutExpired past it."""
+    deadline = time.monotonic() + timeout
+    while True:
+        pid, status, ru = os.wait4(proc.pid, os.WNOHANG)
+        if pid:
+            return pid, status, ru
+        if time.monotonic() > deadline:
+            raise subprocess.TimeoutExpired(proc.args, timeout)
+        time.sleep(0.01)
+
+
+def _cli_outputs(cmds: Mapping[str, Sequence[str]]) -> dict[str, list[Path]]:
+    """The files each command line writes (the values after ``-o`` and ``--mesh``)."""
+    out: dict[str, list[Path]] = {}
+    for who, cmd in cmds.items():
+        out[who] = [Path(cmd[i + 1]) for i, arg in enumerate(cmd) if arg in ("-o", "--mesh")]
+    return out
+
+
+def _cli_display(cmd: Sequence[str], workdir: Path) -> list[str]:
+    """A command line as the doc shows it: the executable by name, files in ``workdir`` relative to it."""
+    prefix = str(workdir) + os.sep
+    return [Path(cmd[0]).name, *(c[len(prefix) :] if c.startswith(prefix) else c for c in cmd[1:])]
+
+
+def summarise_cli(entry: Mapping[str, Any]) -> dict[str, Any]:
+    """Medians and minima of the CLI runs, the ratio ours/splashsurf of the medians and of each ABBA pair."""
+    ours = [r for r in entry["ours"] if "error" not in r]
+    theirs = [r for r in entry["splashsurf"] if "error" not in r]
+    s: dict[str, Any] = {"repeats_ours": len(ours), "repeats_splashsurf": len(theirs)}
+    errors = [r["error"] for r in [*entry["ours"], *entry["splashsurf"]] if "error" in r]
+    if errors:
+        s["errors"] = errors
+    for who, rows in (("ours", ours), ("splashsurf", theirs)):
+        s[f"{who}_wall_s_runs"] = [r["wall_s"] for r in rows]
+        for key in ("wall_s", "cpu_s", "mesh_vertices", "mesh_triangles"):
+            s[f"{who}_{key}"] = _median(rows, key)
+        s[f"{who}_wall_min_s"] = min((r["wall_s"] for r in rows), default=None)
+        s[f"{who}_rss_peak_bytes"] = max((r["rss_peak_bytes"] for r in rows), default=None)
+        s[f"{who}_warmup_s"] = (entry.get("warmup") or {}).get(who, {}).get("wall_s")
+    ot, st = s["ours_wall_s"], s["splashsurf_wall_s"]
+    s["ratio"] = ot / st if ot is not None and st else None
+    om, sm = s["ours_wall_min_s"], s["splashsurf_wall_min_s"]
+    s["ratio_min"] = om / sm if om is not None and sm else None
+    # repeat k's two runs are adjacent in time (ABBA), so their ratio sees the same load
+    pairs = zip(entry["ours"], entry["splashsurf"], strict=False)
+    s["ratio_per_repeat"] = [None if "error" in a or "error" in b else a["wall_s"] / b["wall_s"] for a, b in pairs]
+    vdb = [r["output_bytes"].get("ours.vdb") for r in ours]
+    s["ours_vdb_bytes"] = vdb[0] if vdb else None
+    return s
+
+
+def run_cli_scene(n_particles: int, a: argparse.Namespace, workdir: Path, log: Any = print) -> dict[str, Any]:
+    """Both command lines on the synthetic dam break of about ``n_particles`` written as a
+    binary float32 ``.xyz``, ABBA ``a.repeat`` times after one untimed run of each on the
+    warm-up scene (``a.warmup`` particles: fills numba's on-disk cache and the page cache)."""
+    from pipelines.benchmarks.scenes import SPACING, dam_break_scene
+
+    points, dx = dam_break_scene(n_particles)
+    h = dx / 2.0
+    kw = splashsurf_parameters(SPACING, h)
+    xyz = write_xyz_f32(points, workdir / f"cli_scene_{n_particles}{CLI_INPUT_SUFFIX}")
+    out_dir = workdir / f"cli_out_{n_particles}"
+    out_dir.mkdir(exist_ok=True)
+    cmds = cli_commands(xyz, out_dir, dx, kw, a.threads)
+    outputs = _cli_outputs(cmds)
+    log(f"CLI, dam break {n_particles:,} → {len(points):,} particles in {xyz.name} ({xyz.stat().st_size:,} bytes)")
+    del points
+    entry: dict[str, Any] = {
+        "scene": "dam_break",
+        "particles_requested": n_particles,
+        "particles": int(xyz.stat().st_size // 12),
+        "voxel_size": dx,
+        "h": h,
+        "spacing": SPACING,
+        "splashsurf_params": kw,
+        "input_format": "binary little-endian float32 x y z (.xyz)",
+        "input_bytes": xyz.stat().st_size,
+        "commands": {who: shlex.join(_cli_display(cmd, workdir)) for who, cmd in cmds.items()},
+        "warmup": None,
+        "ours": [],
+        "splashsurf": [],
+    }
+    if a.warmup > 0:
+        wp, wdx = dam_break_scene(a.warmup)
+        wxyz = write_xyz_f32(wp, workdir / f"cli_warmup{CLI_INPUT_SUFFIX}")
+        wcmds = cli_commands(wxyz, out_dir, wdx, splashsurf_parameters(SPACING, wdx / 2.0), a.threads)
+        entry["warmup"] = {}
+        for who in ("ours", "splashsurf"):
+            r = run_cli(wcmds[who], a.threads, outputs[who])
+            entry["warmup"][who] = r
+            log(f"  warm-up {who}: {r['wall_s']:.2f} s" + (f" — {r['error']}" if "error" in r else ""))
+    for k in range(a.repeat):
+        for who in ("ours", "splashsurf") if k % 2 == 0 else ("splashsurf", "ours"):
+            r = run_cli(cmds[who], a.threads, outputs[who])
+            entry[who].append(r)
+            log(
+                f"  repeat {k + 1}/{a.repeat} {who}: {r['wall_s']:.2f} s wall, {r['cpu_s']:.1f} s CPU"
+                + (f" — {r['error']}" if "error" in r else "")
+            )
+    entry["summary"] = summarise_cli(entry)
+    return entry
+
+
+def format_cli_scene(entry: Mapping[str, Any]) -> str:
+    """The text table of one CLI comparison: every run's wall time, medians, minima, ratios, RSS, outputs."""
+    s = entry["summary"]
+    kw = entry["splashsurf_params"]
+
+    def row(label: str, fmt: Any, key: str) -> str:
+        return f"{label:<34}{fmt(s[f'ours_{key}']):>14}{fmt(s[f'splashsurf_{key}']):>14}"
+
+    def runs(who: str) -> str:
+        return ", ".join(_fmt_s(v) for v in s[f"{who}_wall_s_runs"]) or "—"
+
+    lines = [
+        (
+            f"CLI, dam break {entry['particles_requested']:,} requested: {entry['particles']:,} particles "
+            f"({entry['input_bytes'] / 1e6:.1f} MB .xyz f32), Δx = {entry['voxel_size']:.5f}, h = {entry['h']:.5f}; "
+            f"splashsurf radius {kw['particle_radius']:.5f}, cube {kw['cube_size']:.3f} r; "
+            f"{s['repeats_ours']} / {s['repeats_splashsurf']} runs, ABBA"
+        ),
+        f"  ours:       {entry['commands']['ours']}",
+        f"  splashsurf: {entry['commands']['splashsurf']}",
+        f"{'':<34}{'ours':>14}{'splashsurf':>14}",
+        f"{'wall s, each run (in run order)':<34}{runs('ours'):>14}{runs('splashsurf'):>14}",
+        row("wall s, median", _fmt_s, "wall_s"),
+        row("wall s, min", _fmt_s, "wall_min_s"),
+        f"{'ratio ours / splashsurf (median)':<34}{_fmt_x(s['ratio']):>14}",
+        f"{'  (min)':<34}{_fmt_x(s['ratio_min']):>14}",
+        f"{'  each ABBA pair':<34}{', '.join(_fmt_x(v) for v in s['ratio_per_repeat']):>14}",
+        row("CPU s (user + sys), median", _fmt_s, "cpu_s"),
+        row("peak RSS (whole process)", _fmt_b, "rss_peak_bytes"),
+        row("mesh vertices", _fmt_n, "mesh_vertices"),
+        row("mesh triangles", _fmt_n, "mesh_triangles"),
+        f"{'VDB bytes':<34}{_fmt_n(s['ours_vdb_bytes']):>14}",
+        row("warm-up run s (not timed)", _fmt_s, "warmup_s"),
+    ]
+    lines += [f"error: {e}" for e in s.get("errors", [])]
+    return "\n".join(line.rstrip() for line in lines)
+
+
+def _cli_main(a: argparse.Namespace, argv: Sequence[str]) -> int:
+    result: dict[str, Any] = {
+        "command": _COMMAND + " " + " ".join(argv),
+        "mode": "cli",
+        "machine": machine_info(a.threads),
+        "threads": a.threads,
+        "repeat": a.repeat,
+        "warmup_particles": a.warmup,
+        "cli_scenes": [],
+    }
+    with tempfile.TemporaryDirectory(prefix="o3dfs-bench-cli-") as d:
+        for n in a.particles:
+            entry = run_cli_scene(n, a, Path(d))
+            result["cli_scenes"].append(entry)
+            print("\n" + format_cli_scene(entry) + "\n")
+    try:
+        result["load_average_1min_at_end"] = os.getloadavg()[0]
+    except OSError:
+        result["load_average_1min_at_end"] = None
+    if a.json is not None:
+        from o3d_fluidsurf.formats.atomic import atomic_output
+
+        a.json.parent.mkdir(parents=True, exist_ok=True)
+        with atomic_output(a.json) as tmp:
+            tmp.write_text(json.dumps(result, indent=1))
+        print(f"\nwrote {a.json}")
+    return 0
+
+
 # --------------------------------------------------------------------------- command line
 
 
@@ -1109,6 +1449,12 @@ def _parser() -> argparse.ArgumentParser:
         "--network",
         action="store_true",
         help="only the dense form's FLOP rate per precision/layout against the matmul rates",
+    )
+    ap.add_argument(
+        "--cli",
+        action="store_true",
+        help="only the command lines' whole wall time: o3d-fluidsurf reconstruct (VDB and mesh written) against "
+        "pysplashsurf reconstruct (mesh written), ABBA, on the dam break written as a binary float32 .xyz",
     )
     ap.add_argument("--json", type=Path, default=None, help="write the results here")
     ap.add_argument(
@@ -1191,6 +1537,10 @@ def main(argv: Sequence[str] | None = None) -> int:
         a.particles = [] if a.frames else [1_000_000]
     if min(a.particles, default=100) < 100:
         ap.error("--particles must be at least 100")
+    if a.cli:
+        if a.frames or a.no_splashsurf:
+            ap.error("--cli compares both command lines on the synthetic scene: not with --frames or --no-splashsurf")
+        return _cli_main(a, argv)
     a.splashsurf_version = None if a.no_splashsurf else _have_splashsurf()
     if not a.no_splashsurf and a.splashsurf_version is None:
         print("pysplashsurf is not installed (pip install -e '.[bench]'): ours only", file=sys.stderr)
