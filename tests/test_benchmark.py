@@ -570,6 +570,9 @@ def test_cli_mode_tiny_run(tmp_path, capsys):
             assert "error" not in row, row
             assert row["wall_s"] > 0 and row["rss_peak_bytes"] > 0 and row["mesh_triangles"] > 500
     assert set(sc["ours"][0]["output_bytes"]) == {"ours.vdb", "ours.ply"}
+    # ours reports its own seconds (reading to writing), which the process's wall time contains
+    assert all(0 < row["self_reported_s"] < row["wall_s"] for row in sc["ours"])
+    assert sc["summary"]["ours_self_reported_s"] is not None
     assert set(sc["splashsurf"][0]["output_bytes"]) == {"splashsurf.ply"}
     s = sc["summary"]
     assert s["ours_wall_s_runs"] == [row["wall_s"] for row in sc["ours"]]

@@ -58,6 +58,7 @@ import json
 import math
 import os
 import platform
+import re
 import resource
 import shlex
 import statistics
@@ -1228,6 +1229,9 @@ def run_cli(cmd: Sequence[str], threads: int, outputs: Sequence[Path], timeout: 
         row["error"] += f": {tail}" if tail else ""
         return row
     row["output_bytes"] = {p.name: p.stat().st_size for p in outputs}
+    # o3d-fluidsurf's summary line ("… blocks, 12.34 s") gives its own seconds, reading to files written
+    own = re.search(r" blocks, ([0-9]+(?:\.[0-9]*)?) s$", stdout, flags=re.MULTILINE)
+    row["self_reported_s"] = float(own.group(1)) if own else None
     mesh = next((p for p in outputs if p.suffix == CLI_MESH_SUFFIX), None)
     if mesh is not None:
         c = ply_counts(mesh)
@@ -1285,6 +1289,8 @@ def summarise_cli(entry: Mapping[str, Any]) -> dict[str, Any]:
     # repeat k's two runs are adjacent in time (ABBA), so their ratio sees the same load
     pairs = zip(entry["ours"], entry["splashsurf"], strict=False)
     s["ratio_per_repeat"] = [None if "error" in a or "error" in b else a["wall_s"] / b["wall_s"] for a, b in pairs]
+    own = [r["self_reported_s"] for r in ours if r.get("self_reported_s") is not None]
+    s["ours_self_reported_s"] = statistics.median(own) if own else None
     vdb = [r["output_bytes"].get("ours.vdb") for r in ours]
     s["ours_vdb_bytes"] = vdb[0] if vdb else None
     return s
@@ -1353,6 +1359,8 @@ def format_cli_scene(entry: Mapping[str, Any]) -> str:
     def runs(who: str) -> str:
         return ", ".join(_fmt_s(v) for v in s[f"{who}_wall_s_runs"]) or "—"
 
+    own = s.get("ours_self_reported_s")
+
     lines = [
         (
             f"CLI, dam break {entry['particles_requested']:,} requested: {entry['particles']:,} particles "
@@ -1363,12 +1371,13 @@ def format_cli_scene(entry: Mapping[str, Any]) -> str:
         f"  ours:       {entry['commands']['ours']}",
         f"  splashsurf: {entry['commands']['splashsurf']}",
         f"{'':<34}{'ours':>14}{'splashsurf':>14}",
-        f"{'wall s, each run (in run order)':<34}{runs('ours'):>14}{runs('splashsurf'):>14}",
+        f"wall s, each run (in run order): ours {runs('ours')}; splashsurf {runs('splashsurf')}",
         row("wall s, median", _fmt_s, "wall_s"),
         row("wall s, min", _fmt_s, "wall_min_s"),
         f"{'ratio ours / splashsurf (median)':<34}{_fmt_x(s['ratio']):>14}",
         f"{'  (min)':<34}{_fmt_x(s['ratio_min']):>14}",
-        f"{'  each ABBA pair':<34}{', '.join(_fmt_x(v) for v in s['ratio_per_repeat']):>14}",
+        f"ratio of each ABBA pair: {', '.join(_fmt_x(v) for v in s['ratio_per_repeat'])}",
+        f"{'ours in-process s (its own report)':<34}{_fmt_s(own):>14}",
         row("CPU s (user + sys), median", _fmt_s, "cpu_s"),
         row("peak RSS (whole process)", _fmt_b, "rss_peak_bytes"),
         row("mesh vertices", _fmt_n, "mesh_vertices"),
