@@ -66,14 +66,34 @@ MODELS: dict[str, ModelEntry] = {
         description="the first shipped model: reference widths trained on data_specs/cpu_small.yaml "
         "(about 15 % of the paper's data; training/MODEL_CARD.md)",
     ),
+    "v2-reference": ModelEntry(
+        name="v2-reference",
+        file="v2-reference.pt",
+        channels=(16, 32, 32, 64),
+        hidden=(64, 32),
+        sha256="f400fa8213030a4debda6cc6a3a8fd4ae31723d683c88ce300da50e0fc8cf4d5",
+        description="v2 family, reference widths: data_specs/v2_small.yaml (deformed, thin and sparse "
+        "strategies added), 3,000 steps, cosine from 1e-3, seed 0 (training/MODEL_CARD.md)",
+    ),
+    "v2-half": ModelEntry(
+        name="v2-half",
+        file="v2-half.pt",
+        channels=(8, 16, 16, 32),
+        hidden=(32, 16),
+        sha256="beb7a3ed3eacf4e9d8af7d3299bebb7e7e9d1d918258377c432d184545aa6f90",
+        description="v2 family, half widths: data_specs/v2_small.yaml, 7,500 steps, cosine from 1e-3, "
+        "seed 0 (training/MODEL_CARD.md)",
+    ),
 }
 
-#: Role names → members. Until the v2 family (issue #16) is trained, shipped and has
-#: passed the gates of its table, there is one member: "reference" (the paper's widths)
-#: and "fast" (the fastest member that passes every gate) both resolve to v1.
+#: Role names → members. "reference" is the paper's widths trained on the v2 data,
+#: "fast" the cheapest member shipped. Neither is the default: in the family table
+#: (training/MODEL_CARD.md, "Model family") no v2 member passes every gate of issue #16,
+#: so the default stays v1 (DEFAULT) until one does. w12 (12-24-24-48 / 48-24) is not
+#: shipped yet.
 ALIASES: dict[str, str] = {
-    "reference": "v1",
-    "fast": "v1",
+    "reference": "v2-reference",
+    "fast": "v2-half",
 }
 
 #: The member ``model=None`` (and ``"default"``) means.
