@@ -587,3 +587,27 @@ def test_cli_mode_rejects_frames(capsys):
     with pytest.raises(SystemExit) as exc:
         B.main(["--cli", "--frames"])
     assert exc.value.code == 2
+
+
+def test_bench_vdb_splits_the_write_into_its_parts(tmp_path, capsys):
+    import o3d_fluidsurf as fs
+    from o3d_fluidsurf.formats import vdb as V
+    from pipelines.benchmarks import bench_vdb
+
+    try:
+        V.import_openvdb()
+    except fs.VDBError:
+        pytest.skip("no OpenVDB bindings")
+
+    pts, dx = dam_break_scene(2000)
+    surface = fs.reconstruct(pts, dx)
+    originals = {name: getattr(V, name) for name in bench_vdb.PARTS}
+    row = bench_vdb.time_write(surface, tmp_path / "a.vdb", repeat=2)
+    assert {name: getattr(V, name) for name in bench_vdb.PARTS} == originals  # the writer is restored
+    assert set(row) == {*bench_vdb.PARTS, "rest", "total"} and all(row[n] > 0 for n in bench_vdb.PARTS)
+    assert row["total"] == pytest.approx(sum(row[n] for n in (*bench_vdb.PARTS, "rest")))
+    assert (tmp_path / "a.vdb").stat().st_size > 0
+    with pytest.raises(ValueError):
+        bench_vdb.time_write(surface, tmp_path / "b.vdb", repeat=0)
+    assert bench_vdb.main(["--particles", "2000", "--repeat", "1"]) == 0
+    assert "_verify_and_fix" in capsys.readouterr().out
