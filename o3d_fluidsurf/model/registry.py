@@ -84,13 +84,21 @@ MODELS: dict[str, ModelEntry] = {
         description="v2 family, half widths: data_specs/v2_small.yaml, 7,500 steps, cosine from 1e-3, "
         "seed 0 (training/MODEL_CARD.md)",
     ),
+    "v2-w12": ModelEntry(
+        name="v2-w12",
+        file="v2-w12.pt",
+        channels=(12, 24, 24, 48),
+        hidden=(48, 24),
+        sha256="5243e3247c16685a1ca1c9c5d9c3ab175621a50671aae920c4c595bb1bfabbc4",
+        description="v2 family, three-quarter widths: data_specs/v2_small.yaml, 4,500 steps, cosine from "
+        "1e-3, seed 0 (training/MODEL_CARD.md)",
+    ),
 }
 
 #: Role names → members. "reference" is the paper's widths trained on the v2 data,
 #: "fast" the cheapest member shipped. Neither is the default: in the family table
 #: (training/MODEL_CARD.md, "Model family") no v2 member passes every gate of issue #16,
-#: so the default stays v1 (DEFAULT) until one does. w12 (12-24-24-48 / 48-24) is not
-#: shipped yet.
+#: so the default stays v1 (DEFAULT) until one does.
 ALIASES: dict[str, str] = {
     "reference": "v2-reference",
     "fast": "v2-half",
