@@ -720,8 +720,13 @@ def _closing(c: dict[str, Any], out: Path, md_dir: Path) -> list[str]:
         L.append("")
     models = DEFAULT_OUT["full"] / "models.md"  # the model family table (--models), kept across regenerations
     if models.is_file() and out.resolve() == DEFAULT_OUT["full"].resolve():
+        import re
+
+        # its links are relative to docs/results/: make them relative to this report
+        prefix = os.path.relpath(models.parent, md_dir)
+        text = re.sub(r"\]\((?![a-z]+:|/)([^)]+)\)", lambda m: f"]({prefix}/{m.group(1)})", models.read_text("utf-8"))
         L.append("## Model family (issue #16)\n")
-        L.append(models.read_text(encoding="utf-8").strip() + "\n")
+        L.append(text.strip() + "\n")
     note = DEFAULT_OUT["full"] / "note.md"
     if note.is_file() and out.resolve() == DEFAULT_OUT["full"].resolve():
         L.append(note.read_text(encoding="utf-8").strip() + "\n")
