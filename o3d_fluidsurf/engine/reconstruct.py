@@ -308,10 +308,23 @@ class _Reconstruction:
         counts = self._run_tasks(
             [self._stagger_tasks(feats, coarse, tiles, labels, values, float(wide), infer_any[:, 0, 0, 0])]
         )
+        others: list[tuple[int, int, int]] = [(a, b, c) for a, b, c in itertools.product((0, 1), repeat=3)][1:]
+        cv = values[:, ::2, ::2, ::2]
+        nearest = min(band_skip.threshold(abc, band, lip, dx) for abc in others)
+        if not (np.abs(cv) >= np.float32(nearest)).any():
+            # no coarse value reaches a threshold (the usual case at the default band):
+            # nothing can be skipped, so the other staggers run as without band skipping
+            np.clip(cv, np.float32(-band), np.float32(band), out=cv)
+            counts += self._run_tasks(
+                [
+                    self._stagger_tasks(feats, abc, tiles, labels, values, band, infer_any[:, abc[0], abc[1], abc[2]])
+                    for abc in others
+                ]
+            )
+            return counts, _Skipped(0, 0, 0)
         halo = band_skip.coarse_halo(tiles, values, labels)
         skipped = np.zeros(labels.shape, np.bool_)
         inside = outside = 0
-        others: list[tuple[int, int, int]] = [(a, b, c) for a, b, c in itertools.product((0, 1), repeat=3)][1:]
         for abc in others:
             out_, in_ = band_skip.skip_stagger(halo, abc, labels, values, band, band_skip.threshold(abc, band, lip, dx))
             a, b, c = abc
@@ -326,7 +339,6 @@ class _Reconstruction:
                 for abc in others
             ]
         )
-        cv = values[:, ::2, ::2, ::2]
         np.clip(cv, np.float32(-band), np.float32(band), out=cv)
         fallback = 0
         limit = float(np.float32(band) - np.float32(lip * 0.5 * dx))

@@ -13,6 +13,7 @@ from typing import Any
 import torch
 
 from o3d_fluidsurf.errors import ModelError
+from o3d_fluidsurf.model import registry
 from o3d_fluidsurf.model.network import FORMAT, FORMAT_VERSION, FluidSDFNet
 
 
@@ -94,8 +95,6 @@ def _shipped_model(path: str) -> FluidSDFNet:
 
 def default_model_path() -> Path:
     """Path of the default shipped model (``registry.DEFAULT``; it may be missing in a bare checkout)."""
-    from o3d_fluidsurf.model import registry
-
     return registry.weights_dir() / registry.MODELS[registry.DEFAULT].file
 
 
@@ -116,8 +115,6 @@ def load_model(model: "FluidSDFNet | str | os.PathLike[str] | None" = None) -> F
         do not match its widths; a shipped file that does not match its sha256. The
         message names the choices.
     """
-    from o3d_fluidsurf.model import registry
-
     if isinstance(model, FluidSDFNet):
         return model
     path, shipped = registry.resolve(model)  # names, None and paths; unknown → ModelError
