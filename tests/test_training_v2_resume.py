@@ -155,3 +155,48 @@ def test_model_family_widths_from_the_cli(data, tmp_path, channels, hidden):
         int(h) for h in hidden.split(",")
     ]
     assert meta["spec"] == "tiny_v2" and meta["spec_sha256"] == load_spec(TINY_V2).digest
+
+
+def test_init_starts_from_a_checkpoint_and_checks_widths(data, tmp_path):
+    first = train(str(TINY_V2), data_root=str(data), out=str(tmp_path / "a"), epochs=1, **KW)
+    # zero steps of fine-tuning (lr 0): the weights are exactly the starting checkpoint's
+    still = train(
+        str(TINY_V2),
+        data_root=str(data),
+        out=str(tmp_path / "b"),
+        epochs=1,
+        init=str(first),
+        **dict(KW, lr=0.0, warmup=0),
+    )
+    assert _same_weights(first, still)
+    meta = load_checkpoint(still)[1]
+    assert meta["init"] == "model.pt" and len(meta["init_sha256"]) == 64
+    # a real fine-tune moves away from it, and differs from a run from scratch
+    tuned = train(str(TINY_V2), data_root=str(data), out=str(tmp_path / "c"), epochs=1, init=str(first), **KW)
+    assert not _same_weights(first, tuned)
+    with pytest.raises(ValueError, match="widths"):
+        train(
+            str(TINY_V2),
+            data_root=str(data),
+            out=str(tmp_path / "d"),
+            epochs=1,
+            init=str(first),
+            **dict(KW, hidden=(8, 8)),
+        )
+
+
+def test_oversample_repeats_tagged_samples(data, tmp_path):
+    from training.dataset import load_tags
+
+    spec = load_spec(TINY_V2)
+    tags = load_tags(data, spec, "train")
+    prefix = sorted({t.split("/")[0] for t in tags})[0]
+    hits = int(sum(t.startswith(prefix) for t in tags))
+    assert 0 < hits < len(tags)
+    path = train(str(TINY_V2), data_root=str(data), out=str(tmp_path / "o"), epochs=1, oversample={prefix: 3}, **KW)
+    meta = load_checkpoint(path)[1]
+    # one epoch covers every sample once and the tagged ones twice more
+    assert meta["steps"] == (len(tags) + 2 * hits) // KW["batch"]
+    assert meta["oversample"] == [f"{prefix}=3"]
+    with pytest.raises(ValueError, match="no training sample"):
+        train(str(TINY_V2), data_root=str(data), out=str(tmp_path / "p"), epochs=1, oversample={"no-such-tag": 2}, **KW)

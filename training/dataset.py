@@ -443,6 +443,15 @@ def load_split(root: str | os.PathLike[str], spec: DatasetSpec, split: str) -> t
     return np.concatenate(f), np.concatenate(t)
 
 
+def load_tags(root: str | os.PathLike[str], spec: DatasetSpec, split: str) -> np.ndarray:
+    """The sample tags of a split, in :func:`load_split`'s order → ``(S,)`` str (``shape/strategy/…``)."""
+    out = []
+    for i in range(spec.shards(split)):
+        with np.load(shard_path(Path(root), spec, split, i)) as z:
+            out.append(z["tags"])
+    return np.concatenate(out)
+
+
 def benchmark(spec_path: str | os.PathLike[str], samples: int = 1000, seed: int = 12345) -> dict[str, float]:
     """Seconds per 1000 samples of each strategy of a spec (and of isolated particles), one process.
 

@@ -13,6 +13,7 @@ step, RNG), so rerunning the same command after a kill continues where it stoppe
 from __future__ import annotations
 
 import argparse
+import hashlib
 import json
 import math
 import os
@@ -24,8 +25,8 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from ._pkg import FluidSDFNet, atomic_output, save_checkpoint
-from .dataset import generate, load_spec, load_split
+from ._pkg import FluidSDFNet, atomic_output, load_checkpoint, save_checkpoint
+from .dataset import generate, load_spec, load_split, load_tags
 from .loss import SDFLoss
 
 __all__ = ["train", "lr_at", "main"]
@@ -103,6 +104,8 @@ def train(
     progress: bool = True,
     save_every: int = 200,
     stop_after: int | None = None,
+    init: str | None = None,
+    oversample: dict[str, int] | None = None,
 ) -> Path | None:
     """Train (or resume) a model; returns the path of the final ``model.pt``.
 
@@ -110,7 +113,11 @@ def train(
     sums) is saved atomically to ``state.pt`` every ``save_every`` steps and after each
     epoch; a run killed at any moment resumes from the last save and ends with the same
     weights as an uninterrupted one (CPU, fixed ``threads``). ``stop_after``: save and
-    return ``None`` once that many steps are done in all (a time-boxed stop).
+    return ``None`` once that many steps are done in all (a time-boxed stop). ``init``: a
+    checkpoint whose weights start the run (fine-tuning); its widths must equal
+    ``channels`` / ``hidden``. ``oversample``: ``{tag prefix: k}`` — samples whose tag
+    starts with the prefix (``sparse``, ``isolated``, ``torus/thin``…) appear k times in
+    each epoch's permutation.
     """
     from tqdm.auto import tqdm
 
@@ -123,6 +130,18 @@ def train(
     val_x, val_y = load_split(data_root, spec, "val")
     if train_limit is not None:  # ablations: the first samples of the same data
         train_x, train_y = train_x[:train_limit], train_y[:train_limit]
+    order = np.arange(len(train_x))  # the sample indices one epoch permutes
+    if oversample:
+        tags = load_tags(data_root, spec, "train")[: len(train_x)]
+        extra = []
+        for prefix, k in sorted(oversample.items()):
+            if k < 1:
+                raise ValueError(f"oversample {prefix!r}: the factor must be a whole number ≥ 1, got {k}")
+            hit = np.flatnonzero(np.char.startswith(tags.astype(str), prefix))
+            if len(hit) == 0:
+                raise ValueError(f"oversample {prefix!r}: no training sample has a tag starting with it")
+            extra += [hit] * (k - 1)
+        order = np.concatenate([order, *extra])
     dev = torch.device(
         "cuda" if device == "auto" and torch.cuda.is_available() else ("cpu" if device == "auto" else device)
     )
@@ -130,9 +149,20 @@ def train(
         torch.set_num_threads(threads)
     torch.manual_seed(seed)
     net = FluidSDFNet(channels, hidden).to(dev)
+    init_sha = ""
+    if init is not None:
+        start, _ = load_checkpoint(init)
+        if tuple(start.channels) != tuple(channels) or tuple(start.hidden) != tuple(hidden):
+            raise ValueError(
+                f"--init {init} has widths {list(start.channels)} / {list(start.hidden)}, "
+                f"this run {list(channels)} / {list(hidden)}: pass the same --channels and --hidden"
+            )
+        net.load_state_dict(start.state_dict())
+        net.train()
+        init_sha = hashlib.sha256(Path(init).read_bytes()).hexdigest()
     loss_fn = SDFLoss(lam).to(dev)
     opt = torch.optim.Adam(net.parameters(), lr=lr)
-    steps_per_epoch = len(train_x) // batch
+    steps_per_epoch = len(order) // batch
     total = steps_per_epoch * epochs if max_steps is None else min(max_steps, steps_per_epoch * epochs)
     state_path = out_dir / "state.pt"
     history: list[dict] = []
@@ -150,6 +180,8 @@ def train(
             "batch": batch,
             "seed": seed,
             "train_samples": int(len(train_x)),
+            **({"init_sha256": init_sha} if init_sha else {}),
+            **({"oversample": dict(sorted(oversample.items()))} if oversample else {}),
         },
         sort_keys=True,
     )
@@ -205,7 +237,7 @@ def train(
         if epoch_rng is not None:  # resumed mid-epoch: the same permutation as before the stop
             rng.bit_generator.state = json.loads(epoch_rng)
         ep_rng = json.dumps(rng.bit_generator.state)
-        perm = rng.permutation(len(train_x))
+        perm = order[rng.permutation(len(order))]
         sum_d, sum_r, n = sums
         first = start_i
         epoch_rng, start_i, sums = None, 0, (0.0, 0.0, 0)
@@ -273,12 +305,24 @@ def train(
         "wall_s": wall,
         "hardware": f"{platform.processor() or platform.machine()} ({os.cpu_count()} cpus), torch {torch.__version__}, {dev.type}",
         "final": {k: float(v) for k, v in final.items()},
+        **({"init": Path(init).name, "init_sha256": init_sha} if init is not None else {}),
+        **({"oversample": [f"{k}={v}" for k, v in sorted(oversample.items())]} if oversample else {}),
     }
     return save_checkpoint(net.cpu(), out_dir / "model.pt", meta)
 
 
 def _widths(text: str) -> tuple[int, ...]:
     return tuple(int(x) for x in text.split(","))
+
+
+def _oversample(text: str) -> dict[str, int]:
+    out = {}
+    for part in text.split(","):
+        prefix, _, k = part.partition("=")
+        if not prefix or not k.isdigit():
+            raise argparse.ArgumentTypeError(f"expected PREFIX=K (K a whole number), got {part!r}")
+        out[prefix] = int(k)
+    return out
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -301,6 +345,13 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--train-limit", type=int, default=None, help="use only the first N training samples")
     ap.add_argument("--no-progress", action="store_true")
     ap.add_argument("--save-every", type=int, default=200, help="save a resumable state every N steps (and each epoch)")
+    ap.add_argument("--init", default=None, help="start from this checkpoint's weights (fine-tuning; same widths)")
+    ap.add_argument(
+        "--oversample",
+        type=_oversample,
+        default=None,
+        help="PREFIX=K[,PREFIX=K]: samples whose tag starts with PREFIX appear K times an epoch",
+    )
     ap.add_argument("--no-generate", action="store_true", help="fail if shards are missing instead of generating them")
     a = ap.parse_args(argv)
     path = train(
@@ -323,6 +374,8 @@ def main(argv: list[str] | None = None) -> int:
         progress=not a.no_progress,
         save_every=a.save_every,
         generate_missing=not a.no_generate,
+        init=a.init,
+        oversample=a.oversample,
     )
     print(path)
     return 0

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import math
+import sys
 from collections.abc import Iterable, Mapping
 from dataclasses import dataclass
 from pathlib import Path
@@ -48,11 +49,10 @@ def as_positions(points: Any, *, name: str = "points") -> np.ndarray:
 
 
 def _to_array(points: Any, name: str) -> np.ndarray:
-    try:
-        import open3d as o3d
-    except ImportError:  # pragma: no cover - open3d is a hard dependency
-        o3d = None  # type: ignore[assignment]
-    if o3d is not None:
+    # An Open3D cloud exists only once open3d is imported: a caller passing numpy arrays
+    # (the CLI, file readers) does not pay open3d's ~1 s import here.
+    o3d = sys.modules.get("open3d")
+    if o3d is not None and hasattr(o3d, "geometry"):
         if isinstance(points, o3d.geometry.PointCloud):
             return np.asarray(points.points)
         if isinstance(points, o3d.t.geometry.PointCloud):
