@@ -105,7 +105,7 @@ def test_merge_distance_bisects_the_bracket(monkeypatch):
 
 
 # --------------------------------------------------------------------------- gates
-def _row(method, e=0.2, rms=0.1, jitter=0.01, radius=1.0, line=2.0, holes=0, sheet=0.0, model=True):
+def _row(method, e=0.2, rms=0.1, jitter=0.01, radius=1.0, line=2.0, holes=0, sheet=0.0, model=True, pieces=6):
     frames = {"0": e, "0.75": e, "1.5": e}
     r = {
         "method": method,
@@ -116,6 +116,7 @@ def _row(method, e=0.2, rms=0.1, jitter=0.01, radius=1.0, line=2.0, holes=0, she
         "merge_dx": {"line": line, "plane": 1.5},
         "merge_pm_dx": {"line": 0.05, "plane": 0.05},
         "merge_note": {},
+        "collision": {"pieces": pieces, "handles": 0},
     }
     for s in ("sphere", "bumpy"):
         r[f"E_{s}"] = {"0": e, "T/4": e, "T/2": e, "mean": e, "frames": frames}
@@ -129,8 +130,8 @@ def test_gates_pass_and_fail_on_the_issue_rules():
     rows = [
         _row("ours-v1", e=0.3, line=3.2),
         _row("ours-good", e=0.2, rms=0.104, jitter=0.0109, radius=0.9, line=2.2),
-        _row("ours-bad", e=0.35, rms=0.2, jitter=0.02, radius=0.7, line=2.6, holes=2, sheet=0.1),
-        _row("splashsurf", e=0.3, model=False),
+        _row("ours-bad", e=0.35, rms=0.2, jitter=0.02, radius=0.7, line=2.6, holes=2, sheet=0.1, pieces=1),
+        _row("splashsurf", e=0.3, model=False, pieces=6),
     ]
     g = F.gates(rows, ["ours-v1", "ours-good", "ours-bad"])
     assert F.passes_all(g["ours-good"]), g["ours-good"]
@@ -138,6 +139,16 @@ def test_gates_pass_and_fail_on_the_issue_rules():
     assert not any(v["pass"] for v in bad.values()), bad
     assert not F.passes_all(g["ours-v1"])  # v1 cannot beat 0.9 × itself, nor join at 3.2Δx
     assert g["ours-v1"]["sphere RMS 2 ppc <= +5 %"]["pass"]
+
+
+def test_collision_gate_counts_pieces_against_splashsurf():
+    gate = "collision frame: pieces >= splashsurf"
+    rows = [_row("ours-v1"), _row("ours-x", pieces=5), _row("splashsurf", model=False, pieces=6)]
+    assert F.gates(rows, ["ours-x"])["ours-x"][gate]["pass"] is False
+    rows[1] = _row("ours-x", pieces=7)
+    assert F.gates(rows, ["ours-x"])["ours-x"][gate]["pass"] is True
+    rows[1]["collision"] = {"pieces": None, "handles": None}  # the method failed on the frame
+    assert F.gates(rows, ["ours-x"])["ours-x"][gate]["pass"] is None
 
 
 def test_no_holes_gate_only_where_splashsurf_has_none():

@@ -18,7 +18,10 @@ becomes the method ``ours-<name>`` (:func:`common.register_models`) and is measu
   topology of the T/2 mesh (holes = handles, by the Euler characteristic), rigid-motion
   coherence, density-sweep roughness, merging (monotone, holes of the sheet);
 * the **merging distance**: the spacing at which the line (and the plane) of the merging
-  experiment becomes one component, bisected between the two frames that bracket it.
+  experiment becomes one component, bisected between the two frames that bracket it;
+* the **collision frame**: a SPlisHSPlasH double dam break at the collision
+  (``tests/data/double_dam_break_frame_26_4732_particles.vtk``), its mesh's connected
+  pieces (the spray's droplets) and handles, and a picture of every method side by side.
 
 ``gates`` applies issue #16's acceptance to every model against a reference model
 (``v1``) and splashsurf. Results are cached per unit like every experiment here.
@@ -161,6 +164,55 @@ def merge_distance(
 # --------------------------------------------------------------------------- run
 
 
+#: The double dam break at the collision, where splashsurf shows a spray of droplets.
+COLLISION_FRAME = "double_dam_break_frame_26_4732_particles.vtk"
+
+
+def _collision(method: Any, name: str, panels: Path) -> dict[str, Any]:
+    """One method on the collision frame → pieces and handles of its mesh, its picture."""
+    import o3d_fluidsurf as fs
+    from o3d_fluidsurf.formats.particle_files import read_particles
+
+    from . import real_frames as R
+
+    x = read_particles(R.frame_paths([COLLISION_FRAME])[0])
+    dx = fs.suggest_voxel_size(x, R.PPC)
+    run = C.run_method(method, x, dx / 2.0, C.nominal_spacing(dx, R.PPC))
+    if run.surface is None:
+        return {"pieces": None, "handles": None, "seconds": run.seconds, "error": run.error, "panel": None}
+    mesh = run.surface.to_mesh()
+    topo = C.mesh_topology(mesh)
+    pic = C.render_panel(
+        mesh, panels / f"collision_{name}.png", up="y", view=(25.0, -60.0), panel_px=420, max_triangles=80_000
+    )
+    print(f"  collision {name:20s} pieces={topo['pieces']} handles={topo['genus']} ({run.seconds:.1f}s)", flush=True)
+    return {
+        "pieces": topo["pieces"],
+        "handles": topo["genus"],
+        "seconds": run.seconds,
+        "error": run.error,
+        "panel": None if pic is None else pic.name,
+    }
+
+
+def _collision_picture(collision: dict[str, Any], methods: Sequence[str], fam: Path) -> Path | None:
+    cells = [
+        (
+            f"{m}: {collision[m]['pieces']} pieces",
+            (fam / "panels" / collision[m]["panel"]) if collision[m].get("panel") else None,
+        )
+        for m in methods
+    ]
+    if not cells:
+        return None
+    return C.compose_panels(
+        [cells[i : i + 3] for i in range(0, len(cells), 3)],
+        fam / "collision.png",
+        title=f"double dam break at the collision ({COLLISION_FRAME.split('.')[0]})",
+        panel_px=420,
+    )
+
+
 def run(
     out_dir: Path,
     size: str,
@@ -231,7 +283,20 @@ def run(
                 for case in M.CASES
             },
         )
+    (fam / "panels").mkdir(exist_ok=True)
+    collision = {
+        m: C.unit(
+            fam / f"collision_{m}.json",
+            {"frame": COLLISION_FRAME, "method": m, **C.method_identity(m)},
+            force,
+            lambda m=m: _collision(selected[m], m, fam / "panels"),
+            fam / "panels",
+        )
+        for m in methods
+    }
     rows = _rows(labels, methods, speed, accuracy, merge, experiments)
+    for row in rows:
+        row["collision"] = {k: collision[row["method"]].get(k) for k in ("pieces", "handles")}
     summary = {
         "config": cfg,
         "size": size,
@@ -241,10 +306,12 @@ def run(
         "speed": speed,
         "accuracy": accuracy,
         "merge": merge,
+        "collision": collision,
         "rows": rows,
         "gates": gates(rows, labels),
     }
     _sheet_picture(experiments["enright"], [*labels, *[b for b in ("splashsurf",) if b in methods]], fam)
+    _collision_picture(collision, methods, fam)
     C.write_json(fam / "summary.json", summary)
     C.write_csv(fam / "family.csv", [_flat(r) for r in rows])
     return summary
@@ -372,7 +439,8 @@ def gates(rows: Sequence[dict[str, Any]], labels: Sequence[str], reference: str 
     (handles of the T/2 mesh) where splashsurf has none. Against the reference model:
     sphere RMS at 2 ppc at most +5 %; rigid-motion jitter (both motions) at most +10 %;
     the isolated particle closed with a radius within 15 % of Δx; merging monotone, no
-    holes in the sheet. The line joins at 2.0 ± 0.3Δx. ``pass`` is None where a figure
+    holes in the sheet. The line joins at 2.0 ± 0.3Δx. On the collision frame the mesh has
+    at least as many pieces as splashsurf's (the droplets it keeps are kept). ``pass`` is None where a figure
     is missing (a method not run, a size without the figure).
     """
     by = {r["method"]: r for r in rows}
@@ -438,6 +506,12 @@ def gates(rows: Sequence[dict[str, Any]], labels: Sequence[str], reference: str 
             all(mono.values()) and holes is not None and holes == 0.0,
             ", ".join(f"{c} {'monotone' if v else 'not monotone'}" for c, v in mono.items())
             + f", sheet holes {_f(holes * 100 if holes is not None else None, '.1f')} %",
+        )
+        mine_c, theirs_c = (r.get("collision") or {}).get("pieces"), ((ss or {}).get("collision") or {}).get("pieces")
+        put(
+            "collision frame: pieces >= splashsurf",
+            None if mine_c is None or theirs_c is None else mine_c >= theirs_c,
+            f"{mine_c if mine_c is not None else '—'} vs {theirs_c if theirs_c is not None else '—'} pieces",
         )
         line = r["merge_dx"].get("line")
         put(
@@ -514,6 +588,7 @@ def write_markdown(summary: dict[str, Any], md: Path, command: str, fam_dir: Pat
         "merging monotone: line / plane",
         "sheet holes (%)",
         "joins at / Δx: line / plane",
+        "collision frame: pieces, handles",
     ]
     body = []
     for r in rows:
@@ -546,6 +621,9 @@ def write_markdown(summary: dict[str, Any], md: Path, command: str, fam_dir: Pat
                 )
                 for c in r["merge_dx"]
             ),
+            "—"
+            if not r.get("collision") or r["collision"]["pieces"] is None
+            else f"{r['collision']['pieces']}, {r['collision']['handles']}",
         ]
         body.append(cells)
     L.append("| " + " | ".join(header) + " |")
@@ -560,7 +638,9 @@ def write_markdown(summary: dict[str, Any], md: Path, command: str, fam_dir: Pat
         "distance (`training.evaluate`, Δx = 0.02). E: Enright error at the markers, calibrated offset (section 1 of "
         "`docs/results.md`); T/2 mesh: pieces of the mesh at the calibrated iso and handles (holes) from the Euler "
         "characteristic. Jitter: mean frame-to-frame RMS change of φ/‖∇φ‖ (rigid-motion experiment). Joins at: "
-        "spacing where the merging experiment's line or plane becomes one component, bisected between the frames.\n"
+        "spacing where the merging experiment's line or plane becomes one component, bisected between the frames. "
+        "Collision frame: connected pieces of the mesh of the SPlisHSPlasH double dam break at the collision (the "
+        "spray's droplets are pieces of their own) and handles; pictures below.\n"
     )
     if summary.get("gates"):
         L.append("**Issue #16's gates** (pass / FAIL, figures):\n")
@@ -581,6 +661,9 @@ def write_markdown(summary: dict[str, Any], md: Path, command: str, fam_dir: Pat
     pic = Path(fam_dir) / "sheet_T2.png"
     if pic.is_file():
         L.append(f"![T/2 sheets]({os.path.relpath(pic, md.parent)})\n")
+    pic = Path(fam_dir) / "collision.png"
+    if pic.is_file():
+        L.append(f"![double dam break at the collision]({os.path.relpath(pic, md.parent)})\n")
     text = "\n".join(L) + "\n"
     write_atomic(md, lambda tmp: Path(tmp).write_text(text, encoding="utf-8"))
     return text
