@@ -75,6 +75,15 @@ MODELS: dict[str, ModelEntry] = {
         description="v2 family, reference widths: data_specs/v2_small.yaml (deformed, thin and sparse "
         "strategies added), 3,000 steps, cosine from 1e-3, seed 0 (training/MODEL_CARD.md)",
     ),
+    "v2-ft": ModelEntry(
+        name="v2-ft",
+        file="v2-ft.pt",
+        channels=(16, 32, 32, 64),
+        hidden=(64, 32),
+        sha256="27da29e2ba66d4b0fa82710d760ee44c852860dcf3680ce63349bb2f7f1fd7fc",
+        description="v2 family, reference widths: v1 fine-tuned on data_specs/v2_small.yaml, 6,000 steps, "
+        "cosine from 3e-4, seed 1 (training/MODEL_CARD.md)",
+    ),
     "v2-half": ModelEntry(
         name="v2-half",
         file="v2-half.pt",
@@ -95,12 +104,12 @@ MODELS: dict[str, ModelEntry] = {
     ),
 }
 
-#: Role names → members. "reference" is the paper's widths trained on the v2 data,
-#: "fast" the cheapest member shipped. Neither is the default: in the family table
+#: Role names → members. "reference" is the paper's widths trained on the v2 data (the
+#: better of the two such members, v2-ft), "fast" the cheapest member shipped. Neither is the default: in the family table
 #: (training/MODEL_CARD.md, "Model family") no v2 member passes every gate of issue #16,
 #: so the default stays v1 (DEFAULT) until one does.
 ALIASES: dict[str, str] = {
-    "reference": "v2-reference",
+    "reference": "v2-ft",
     "fast": "v2-half",
 }
 
