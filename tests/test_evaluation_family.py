@@ -174,3 +174,10 @@ def test_family_tiny_end_to_end(tmp_path, random_model, clean_model_methods):
     # cached: a second run computes nothing and gives the same rows
     again = F.run(tmp_path / "out", "tiny", ["v1", str(path)], baselines=["zhu_bridson"], log=lambda _: None)
     assert C.jsonable(again["rows"]) == C.jsonable(s["rows"])
+
+
+def test_relink_keeps_targets_and_anchors(tmp_path):
+    src, dst = tmp_path / "docs" / "results" / "models_full", tmp_path / "training"
+    text = "![a](family/x.png) [b](../../../training/CARD.md#sec) [c](https://e.org/y) [d](#here)"
+    out = F._relink(text, src, dst)
+    assert out == "![a](../docs/results/models_full/family/x.png) [b](CARD.md#sec) [c](https://e.org/y) [d](#here)"

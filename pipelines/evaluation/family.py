@@ -669,6 +669,63 @@ def write_markdown(summary: dict[str, Any], md: Path, command: str, fam_dir: Pat
     return text
 
 
+#: Where the family tables are quoted, and the markers around them in the model card.
+MODEL_CARD = C.ROOT / "training" / "MODEL_CARD.md"
+CARD_MARKERS = ("<!-- family-tables:start -->", "<!-- family-tables:end -->")
+RESULTS_MD = C.ROOT / "docs" / "results.md"
+MODELS_MD = C.ROOT / "docs" / "results" / "models.md"
+MODELS_HEAD = (
+    "One row per model (issue #16), produced by the evaluation code with `--models`; the gates are issue #16's "
+    "acceptance, the choice of the default and the members' entries are in "
+    "[training/MODEL_CARD.md](../../training/MODEL_CARD.md#model-family-and-selection-issue-16)."
+)
+
+
+def _relink(text: str, src_dir: Path, dst_dir: Path) -> str:
+    """Markdown links of ``text`` (relative to ``src_dir``) made relative to ``dst_dir``."""
+    import re
+
+    def fix(m: "re.Match[str]") -> str:
+        return f"]({os.path.relpath((src_dir / m.group(1)).resolve(), dst_dir.resolve())}{m.group(2) or ''})"
+
+    return re.sub(r"\]\((?![a-z]+:|/|#)([^)#]+)(#[^)]*)?\)", fix, text)
+
+
+def sync_docs(sizes: Sequence[str] = ("full", "quick")) -> list[Path]:
+    """Copy the tables ``docs/results/models_<size>/family.md`` into ``docs/results/models.md``,
+    the "Model family" section of ``docs/results.md`` and the marked block of the model card."""
+    from o3d_fluidsurf.formats.atomic import write_atomic
+
+    res = MODELS_MD.parent
+    tables = [(res / f"models_{z}" / "family.md") for z in sizes]
+    missing = [str(t) for t in tables if not t.is_file()]
+    if missing:
+        raise InputError(f"no family table at {', '.join(missing)}: run the family for those sizes first")
+    body = "\n\n".join(_relink(t.read_text("utf-8").strip(), t.parent, res) for t in tables)
+    written = []
+
+    def put(path: Path, text: str) -> None:
+        write_atomic(path, lambda tmp: Path(tmp).write_text(text, encoding="utf-8"))
+        written.append(path)
+
+    put(MODELS_MD, MODELS_HEAD + "\n\n" + body + "\n")
+    results = RESULTS_MD.read_text("utf-8")
+    head = "## Model family (issue #16)\n"
+    if head in results:
+        start = results.index(head)
+        nxt = results.find("\n**Reading of this run**", start)
+        end = nxt + 1 if nxt >= 0 else len(results)
+        section = head + "\n" + _relink(MODELS_MD.read_text("utf-8").strip(), res, RESULTS_MD.parent) + "\n\n"
+        put(RESULTS_MD, results[:start] + section + results[end:])
+    card = MODEL_CARD.read_text("utf-8")
+    a, b = CARD_MARKERS
+    if a in card and b in card:
+        block = _relink(body, res, MODEL_CARD.parent).replace("\n### Model family table", "\n#### Model family table")
+        block = block.replace("### Model family table", "#### Model family table", 1)
+        put(MODEL_CARD, card[: card.index(a) + len(a)] + "\n" + block + "\n" + card[card.index(b) :])
+    return written
+
+
 def main(argv: list[str] | None = None) -> int:
     import argparse
 
@@ -679,6 +736,18 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--models", type=lambda s: [m for m in s.split(",") if m], required=True)
     ap.add_argument("--baselines", type=lambda s: [m for m in s.split(",") if m], default=list(BASELINES))
     ap.add_argument("--force", action="store_true")
+    ap.add_argument(
+        "--sync-docs",
+        action="store_true",
+        help="only copy docs/results/models_{full,quick}/family.md into docs/results/models.md, docs/results.md "
+        "and training/MODEL_CARD.md",
+    )
+    if argv is None:
+        argv = sys.argv[1:]
+    if "--sync-docs" in argv:
+        for p in sync_docs():
+            print(f"wrote {p}")
+        return 0
     a = ap.parse_args(argv)
     out = (a.out or C.ROOT / "out" / f"models_{a.size}").resolve()
     md = (a.md or out / "family.md").resolve()
