@@ -538,6 +538,9 @@ def test_cli_commands_do_the_library_comparisons_job(tmp_path):
     assert opt(theirs, "-o").endswith(".ply") and opt(theirs, "-n") == "2"
     assert float(opt(theirs, "-r")) == kw["particle_radius"] and float(opt(theirs, "-l")) == B.SMOOTHING_LENGTH
     assert float(opt(theirs, "-c")) * kw["particle_radius"] == pytest.approx(0.0063)
+    assert "--model" not in ours  # the default model unless one is asked for
+    fast = B.cli_commands(tmp_path / "f.xyz", tmp_path, 0.0126, kw, 2, model="fast")["ours"]
+    assert opt(fast, "--model") == "fast" and fast[: len(ours)] == ours
 
 
 def test_run_cli_reports_a_failure_and_missing_outputs(tmp_path):

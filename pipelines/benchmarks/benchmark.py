@@ -290,12 +290,12 @@ def _worker_ours(spec: Mapping[str, Any]) -> dict[str, Any]:
     threads = int(spec["threads"])
     torch.set_num_threads(threads)
     params = fs.ReconstructionParams(precision=spec["precision"])
-    model = fs.load_model()
+    model = fs.load_model(spec.get("model"))
     out: dict[str, Any] = {"cases": []}
 
     def one(points: np.ndarray, dx: float, vdb_dir: str) -> dict[str, Any]:
         t0 = time.perf_counter()
-        s = fs.reconstruct(points, dx, params=params, threads=threads)
+        s = fs.reconstruct(points, dx, params=params, threads=threads, model=spec.get("model"))
         t1 = time.perf_counter()
         mesh = s.to_mesh()
         t2 = time.perf_counter()
@@ -530,7 +530,7 @@ def _save_points(points: np.ndarray, workdir: Path, name: str) -> str:
 def _base_spec(a: argparse.Namespace, workdir: Path) -> dict[str, Any]:
     from pipelines.benchmarks.scenes import SPACING, dam_break_scene
 
-    spec: dict[str, Any] = {"threads": a.threads, "precision": a.precision, "warmup_points": None}
+    spec: dict[str, Any] = {"threads": a.threads, "precision": a.precision, "model": a.model, "warmup_points": None}
     if a.warmup > 0:
         wp, wdx = dam_break_scene(a.warmup)
         spec.update(warmup_points=_save_points(wp, workdir, "warmup"), warmup_voxel_size=wdx, warmup_spacing=SPACING)
@@ -1120,7 +1120,12 @@ def cli_executable(name: str) -> str | None:
 
 
 def cli_commands(
-    xyz: Path, out_dir: Path, voxel_size: float, splashsurf: Mapping[str, float], threads: int
+    xyz: Path,
+    out_dir: Path,
+    voxel_size: float,
+    splashsurf: Mapping[str, float],
+    threads: int,
+    model: str | None = None,
 ) -> dict[str, list[str]]:
     """The two command lines of the CLI comparison, doing the job of the library comparison.
 
@@ -1150,6 +1155,7 @@ def cli_commands(
             "--threads",
             n,
             "--no-progress",
+            *(["--model", str(model)] if model is not None else []),
         ],
         "splashsurf": [
             theirs,
@@ -1308,7 +1314,7 @@ def run_cli_scene(n_particles: int, a: argparse.Namespace, workdir: Path, log: A
     xyz = write_xyz_f32(points, workdir / f"cli_scene_{n_particles}{CLI_INPUT_SUFFIX}")
     out_dir = workdir / f"cli_out_{n_particles}"
     out_dir.mkdir(exist_ok=True)
-    cmds = cli_commands(xyz, out_dir, dx, kw, a.threads)
+    cmds = cli_commands(xyz, out_dir, dx, kw, a.threads, model=a.model)
     outputs = _cli_outputs(cmds)
     log(f"CLI, dam break {n_particles:,} → {len(points):,} particles in {xyz.name} ({xyz.stat().st_size:,} bytes)")
     del points
@@ -1330,7 +1336,7 @@ def run_cli_scene(n_particles: int, a: argparse.Namespace, workdir: Path, log: A
     if a.warmup > 0:
         wp, wdx = dam_break_scene(a.warmup)
         wxyz = write_xyz_f32(wp, workdir / f"cli_warmup{CLI_INPUT_SUFFIX}")
-        wcmds = cli_commands(wxyz, out_dir, wdx, splashsurf_parameters(SPACING, wdx / 2.0), a.threads)
+        wcmds = cli_commands(wxyz, out_dir, wdx, splashsurf_parameters(SPACING, wdx / 2.0), a.threads, model=a.model)
         entry["warmup"] = {}
         for who in ("ours", "splashsurf"):
             r = run_cli(wcmds[who], a.threads, outputs[who])
@@ -1443,6 +1449,7 @@ def _parser() -> argparse.ArgumentParser:
     ap.add_argument("--threads", type=_positive_int, default=os.cpu_count() or 1, help="threads for both methods")
     ap.add_argument("--repeat", type=_positive_int, default=3, help="A/B alternations")
     ap.add_argument("--precision", choices=("auto", "float32", "bfloat16"), default="auto")
+    ap.add_argument("--model", default=None, help="ours: a shipped model's name or a model file (default: the default)")
     ap.add_argument("--frames", action="store_true", help="also the real frames")
     ap.add_argument("--frames-dir", type=Path, default=None, help=f"default: {FRAME_DIRS[0]}")
     ap.add_argument(
@@ -1560,6 +1567,7 @@ def main(argv: Sequence[str] | None = None) -> int:
         "threads": a.threads,
         "repeat": a.repeat,
         "precision_requested": a.precision,
+        "model": a.model or "default",
         "warmup_particles": a.warmup,
         "scenes": [],
         "frames": [],
