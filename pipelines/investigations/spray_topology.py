@@ -1,0 +1,90 @@
+"""Spray on the benchmark's synthetic dam break: pieces, handles and area of each method's mesh.
+
+Issue #16 reports that ours joins a splash's droplets into one webbed membrane. On the
+dam break of ``pipelines/benchmarks/scenes.py`` (a block of fluid with a splash of
+loose particles), a webbed spray shows as few pieces, many handles (holes, from the
+Euler characteristic) and a large area; separate droplets as many small pieces.
+
+    python -m pipelines.investigations.spray_topology [--particles 200000] [--models v1,v2-ft] [--md out.md]
+"""
+
+from __future__ import annotations
+
+import argparse
+import sys
+import time
+from pathlib import Path
+
+BASELINES = ("splashsurf", "zhu_bridson")
+
+
+def measure(particles: int, models: list[str], baselines: list[str]) -> list[dict[str, object]]:
+    """One row per method: pieces, handles, area, volume, vertices, seconds."""
+    from pipelines.benchmarks.scenes import SPACING, dam_break_scene
+    from pipelines.evaluation import common as C
+
+    points, dx = dam_break_scene(particles)
+    labels = C.register_models(models)
+    methods = C.select_methods([*labels, *baselines])
+    rows = []
+    for name, fn in methods.items():
+        t0 = time.perf_counter()
+        run = C.run_method(fn, points, dx / 2.0, SPACING)
+        if run.surface is None:
+            rows.append({"method": name, "error": run.error})
+            continue
+        mesh = run.surface.to_mesh()
+        topo = C.mesh_topology(mesh)
+        rows.append(
+            {
+                "method": name,
+                "pieces": topo["pieces"],
+                "handles": topo["genus"],
+                "area": float(mesh.get_surface_area()),
+                "volume": C.mesh_volume(mesh),
+                "vertices": len(mesh.vertices),
+                "seconds": time.perf_counter() - t0,
+            }
+        )
+    return rows
+
+
+def markdown(rows: list[dict[str, object]], particles: int) -> str:
+    L = [f"Dam break of {particles:,} requested particles (`pipelines.benchmarks.scenes.dam_break_scene`), h = Δx/2:\n"]
+    L.append("| method | mesh pieces | handles | area | volume | vertices |")
+    L.append("|---|---|---|---|---|---|")
+    for r in rows:
+        if "error" in r:
+            L.append(f"| {r['method']} | failed: {r['error']} | | | | |")
+        else:
+            L.append(
+                f"| {r['method']} | {r['pieces']:,} | {r['handles']} | {r['area']:.3f} | {r['volume']:.4f} | "
+                f"{r['vertices']:,} |"
+            )
+    return "\n".join(L) + "\n"
+
+
+def main(argv: list[str] | None = None) -> int:
+    ap = argparse.ArgumentParser(description=(__doc__ or "").splitlines()[0])
+    ap.add_argument("--particles", type=int, default=200_000)
+    ap.add_argument("--models", default="v1,v2-ft,v2-half,v2-w12")
+    ap.add_argument("--baselines", default=",".join(BASELINES))
+    ap.add_argument("--md", type=Path, default=None, help="also write the table here")
+    a = ap.parse_args(argv)
+    from pipelines.evaluation import common as C
+
+    C.set_single_thread()
+    text = markdown(
+        measure(a.particles, [m for m in a.models.split(",") if m], [b for b in a.baselines.split(",") if b]),
+        a.particles,
+    )
+    print(text)
+    if a.md is not None:
+        from o3d_fluidsurf.formats.atomic import write_atomic
+
+        write_atomic(a.md, lambda tmp: Path(tmp).write_text(text, encoding="utf-8"))
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
