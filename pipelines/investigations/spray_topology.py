@@ -6,6 +6,7 @@ loose particles), a webbed spray shows as few pieces, many handles (holes, from 
 Euler characteristic) and a large area; separate droplets as many small pieces.
 
     python -m pipelines.investigations.spray_topology [--particles 200000] [--models v1,v2-ft] [--md out.md]
+        [--picture out.png]
 """
 
 from __future__ import annotations
@@ -18,8 +19,10 @@ from pathlib import Path
 BASELINES = ("splashsurf", "zhu_bridson")
 
 
-def measure(particles: int, models: list[str], baselines: list[str]) -> list[dict[str, object]]:
-    """One row per method: pieces, handles, area, volume, vertices, seconds."""
+def measure(
+    particles: int, models: list[str], baselines: list[str], picture: Path | None = None
+) -> list[dict[str, object]]:
+    """One row per method: pieces, handles, area, volume, vertices, seconds (and its picture in a grid)."""
     from pipelines.benchmarks.scenes import SPACING, dam_break_scene
     from pipelines.evaluation import common as C
 
@@ -27,6 +30,7 @@ def measure(particles: int, models: list[str], baselines: list[str]) -> list[dic
     labels = C.register_models(models)
     methods = C.select_methods([*labels, *baselines])
     rows = []
+    panels: list[tuple[str, Path | None]] = []
     for name, fn in methods.items():
         t0 = time.perf_counter()
         run = C.run_method(fn, points, dx / 2.0, SPACING)
@@ -35,6 +39,15 @@ def measure(particles: int, models: list[str], baselines: list[str]) -> list[dic
             continue
         mesh = run.surface.to_mesh()
         topo = C.mesh_topology(mesh)
+        if picture is not None:
+            pic = C.render_panel(
+                mesh,
+                picture.parent / f"{picture.stem}_{name}.png",
+                view=(20.0, -70.0),
+                panel_px=420,
+                max_triangles=150_000,
+            )
+            panels.append((f"{name}: {topo['pieces']} pieces, {topo['genus']} handles", pic))
         rows.append(
             {
                 "method": name,
@@ -46,6 +59,16 @@ def measure(particles: int, models: list[str], baselines: list[str]) -> list[dic
                 "seconds": time.perf_counter() - t0,
             }
         )
+    if picture is not None and panels:
+        C.compose_panels(
+            [panels[i : i + 4] for i in range(0, len(panels), 4)],
+            picture,
+            panel_px=420,
+            title=f"dam break, {len(points):,} particles",
+        )
+        for _, pic in panels:
+            if pic is not None:
+                pic.unlink(missing_ok=True)
     return rows
 
 
@@ -70,12 +93,15 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--models", default="v1,v2-ft,v2-half,v2-w12")
     ap.add_argument("--baselines", default=",".join(BASELINES))
     ap.add_argument("--md", type=Path, default=None, help="also write the table here")
+    ap.add_argument("--picture", type=Path, default=None, help="a picture of every method's mesh")
     a = ap.parse_args(argv)
     from pipelines.evaluation import common as C
 
     C.set_single_thread()
     text = markdown(
-        measure(a.particles, [m for m in a.models.split(",") if m], [b for b in a.baselines.split(",") if b]),
+        measure(
+            a.particles, [m for m in a.models.split(",") if m], [b for b in a.baselines.split(",") if b], a.picture
+        ),
         a.particles,
     )
     print(text)
