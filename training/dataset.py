@@ -427,16 +427,21 @@ def generate(
     return out
 
 
-def load_split(root: str | os.PathLike[str], spec: DatasetSpec, split: str) -> tuple[np.ndarray, np.ndarray]:
-    """All shards of a split → ``(features (S,10,10,10) float32, targets (S,27) float32)``."""
+def _split_paths(root: str | os.PathLike[str], spec: DatasetSpec, split: str) -> list[Path]:
+    """Every shard of a split, in order; FileNotFoundError if any is missing."""
     paths = [shard_path(Path(root), spec, split, i) for i in range(spec.shards(split))]
     missing = [str(p) for p in paths if not p.exists()]
     if missing:
         raise FileNotFoundError(
             f"{len(missing)} shard(s) missing, e.g. {missing[0]}: run python -m training.dataset --spec ..."
         )
+    return paths
+
+
+def load_split(root: str | os.PathLike[str], spec: DatasetSpec, split: str) -> tuple[np.ndarray, np.ndarray]:
+    """All shards of a split → ``(features (S,10,10,10) float32, targets (S,27) float32)``."""
     f, t = [], []
-    for p in paths:
+    for p in _split_paths(root, spec, split):
         with np.load(p) as z:
             f.append(z["features"])
             t.append(z["targets"])
@@ -446,8 +451,8 @@ def load_split(root: str | os.PathLike[str], spec: DatasetSpec, split: str) -> t
 def load_tags(root: str | os.PathLike[str], spec: DatasetSpec, split: str) -> np.ndarray:
     """The sample tags of a split, in :func:`load_split`'s order → ``(S,)`` str (``shape/strategy/…``)."""
     out = []
-    for i in range(spec.shards(split)):
-        with np.load(shard_path(Path(root), spec, split, i)) as z:
+    for p in _split_paths(root, spec, split):
+        with np.load(p) as z:
             out.append(z["tags"])
     return np.concatenate(out)
 

@@ -137,7 +137,7 @@ def train(
         for prefix, k in sorted(oversample.items()):
             if k < 1:
                 raise ValueError(f"oversample {prefix!r}: the factor must be a whole number ≥ 1, got {k}")
-            hit = np.flatnonzero(np.char.startswith(tags.astype(str), prefix))
+            hit = np.flatnonzero(np.char.startswith(tags, prefix))
             if len(hit) == 0:
                 raise ValueError(f"oversample {prefix!r}: no training sample has a tag starting with it")
             extra += [hit] * (k - 1)

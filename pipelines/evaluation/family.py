@@ -195,7 +195,7 @@ def _collision(method: Any, name: str, panels: Path) -> dict[str, Any]:
     }
 
 
-def _collision_picture(collision: dict[str, Any], methods: Sequence[str], fam: Path) -> Path | None:
+def _collision_picture(collision: dict[str, Any], methods: Sequence[str], fam: Path) -> Path:
     cells = [
         (
             f"{m}: {collision[m]['pieces']} pieces",
@@ -203,8 +203,6 @@ def _collision_picture(collision: dict[str, Any], methods: Sequence[str], fam: P
         )
         for m in methods
     ]
-    if not cells:
-        return None
     return C.compose_panels(
         [cells[i : i + 3] for i in range(0, len(cells), 3)],
         fam / "collision.png",
@@ -691,9 +689,19 @@ def _relink(text: str, src_dir: Path, dst_dir: Path) -> str:
     return re.sub(r"\]\((?![a-z]+:|/|#)([^)#]+)(#[^)]*)?\)", fix, text)
 
 
+def results_section(dst_dir: Path) -> str:
+    """The "Model family" section of a report in ``dst_dir``: ``docs/results/models.md`` relinked ("" if absent)."""
+    if not MODELS_MD.is_file():
+        return ""
+    text = _relink(MODELS_MD.read_text("utf-8").strip(), MODELS_MD.parent, dst_dir)
+    return "## Model family (issue #16)\n\n" + text + "\n"
+
+
 def sync_docs(sizes: Sequence[str] = ("full", "quick")) -> list[Path]:
     """Copy the tables ``docs/results/models_<size>/family.md`` into ``docs/results/models.md``,
     the "Model family" section of ``docs/results.md`` and the marked block of the model card."""
+    import re
+
     from o3d_fluidsurf.formats.atomic import write_atomic
 
     res = MODELS_MD.parent
@@ -715,13 +723,14 @@ def sync_docs(sizes: Sequence[str] = ("full", "quick")) -> list[Path]:
         start = results.index(head)
         nxt = results.find("\n**Reading of this run**", start)
         end = nxt + 1 if nxt >= 0 else len(results)
-        section = head + "\n" + _relink(MODELS_MD.read_text("utf-8").strip(), res, RESULTS_MD.parent) + "\n\n"
-        put(RESULTS_MD, results[:start] + section + results[end:])
+        put(RESULTS_MD, results[:start] + results_section(RESULTS_MD.parent) + "\n" + results[end:])
     card = MODEL_CARD.read_text("utf-8")
     a, b = CARD_MARKERS
     if a in card and b in card:
-        block = _relink(body, res, MODEL_CARD.parent).replace("\n### Model family table", "\n#### Model family table")
-        block = block.replace("### Model family table", "#### Model family table", 1)
+        # the card quotes the tables one heading level down
+        block = re.sub(
+            r"^### Model family table", "#### Model family table", _relink(body, res, MODEL_CARD.parent), flags=re.M
+        )
         put(MODEL_CARD, card[: card.index(a) + len(a)] + "\n" + block + "\n" + card[card.index(b) :])
     return written
 

@@ -718,15 +718,13 @@ def _closing(c: dict[str, Any], out: Path, md_dir: Path) -> list[str]:
         L.append("Where ours stands (computed from the tables above; lower is better for E, roughness and change):\n")
         L.extend(f"- {f}" for f in facts)
         L.append("")
-    models = DEFAULT_OUT["full"] / "models.md"  # the model family table (--models), kept across regenerations
-    if models.is_file() and out.resolve() == DEFAULT_OUT["full"].resolve():
-        import re
+    if out.resolve() == DEFAULT_OUT["full"].resolve():
+        from pipelines.evaluation import family
 
-        # its links are relative to docs/results/: make them relative to this report
-        prefix = os.path.relpath(models.parent, md_dir)
-        text = re.sub(r"\]\((?![a-z]+:|/)([^)]+)\)", lambda m: f"]({prefix}/{m.group(1)})", models.read_text("utf-8"))
-        L.append("## Model family (issue #16)\n")
-        L.append(text.strip() + "\n")
+        # the model family table (--models, docs/results/models.md), kept across regenerations
+        section = family.results_section(Path(md_dir))
+        if section:
+            L.append(section)
     note = DEFAULT_OUT["full"] / "note.md"
     if note.is_file() and out.resolve() == DEFAULT_OUT["full"].resolve():
         L.append(note.read_text(encoding="utf-8").strip() + "\n")
