@@ -13,7 +13,7 @@ env: $(STAMP)
 
 # compile the numba kernels into their on-disk cache (the set-up does it; rerun after editing a kernel)
 warmup: $(STAMP)
-	$(PY) -m o3d_fluidsurf.engine.warmup
+	.venv/bin/o3d-fluidsurf warmup
 
 demo: $(STAMP)
 	$(PY) -m pipelines.examples.demo --out out

@@ -30,10 +30,10 @@ from o3d_fluidsurf.errors import (
 if TYPE_CHECKING:  # pragma: no cover
     from o3d_fluidsurf.engine.reconstruct import reconstruct
     from o3d_fluidsurf.formats.frame import write_frame
-    from o3d_fluidsurf.formats.mesh_options import MeshCheck, MeshOptions, check_mesh
     from o3d_fluidsurf.formats.particle_files import read_particle_data, read_particles
     from o3d_fluidsurf.model.checkpoints import load_checkpoint, load_model, save_checkpoint
     from o3d_fluidsurf.model.network import FluidSDFNet
+    from o3d_fluidsurf.ops.mesh_options import MeshCheck, MeshOptions, check_mesh
     from o3d_fluidsurf.params import ReconstructionParams
     from o3d_fluidsurf.sequence.run import reconstruct_sequence
     from o3d_fluidsurf.structures.particles import ParticleData, suggest_voxel_size
@@ -47,9 +47,9 @@ _LAZY = {
     "ParticleData": "o3d_fluidsurf.structures.particles",
     "ReconstructionParams": "o3d_fluidsurf.params",
     "FluidSurface": "o3d_fluidsurf.surface",
-    "MeshOptions": "o3d_fluidsurf.formats.mesh_options",
-    "MeshCheck": "o3d_fluidsurf.formats.mesh_options",
-    "check_mesh": "o3d_fluidsurf.formats.mesh_options",
+    "MeshOptions": "o3d_fluidsurf.ops.mesh_options",
+    "MeshCheck": "o3d_fluidsurf.ops.mesh_options",
+    "check_mesh": "o3d_fluidsurf.ops.mesh_options",
     "read_particles": "o3d_fluidsurf.formats.particle_files",
     "read_particle_data": "o3d_fluidsurf.formats.particle_files",
     "write_frame": "o3d_fluidsurf.formats.frame",

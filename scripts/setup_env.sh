@@ -44,6 +44,6 @@ fi
 .venv/bin/python -c 'import o3d_fluidsurf, open3d, torch; print("setup: o3d_fluidsurf", o3d_fluidsurf.__version__, "torch", torch.__version__, "open3d", open3d.__version__)'
 # Compile every numba kernel once now (about a minute) so that the first reconstruct,
 # and every fresh process of this install, loads them from the cache instead
-# (o3d_fluidsurf/engine/warmup.py; rerun it after editing a kernel module).
-.venv/bin/python -m o3d_fluidsurf.engine.warmup || echo "setup: warning: the kernel warm-up failed; kernels compile on first use" >&2
+# (o3d-fluidsurf warmup, o3d_fluidsurf/cli/warmup.py; rerun it after editing a kernel module).
+.venv/bin/python -m o3d_fluidsurf warmup || echo "setup: warning: the kernel warm-up failed; kernels compile on first use" >&2
 touch .venv/.installed

@@ -2,10 +2,22 @@
 
 from __future__ import annotations
 
+import functools
+from typing import Any
+
 import numpy as np
 
 from o3d_fluidsurf.engine.features import poly6
 from o3d_fluidsurf.engine.pruning import WINDOW_FINE
+from pipelines.benchmarks.bench_mesh import same_mesh
+
+__all__ = [
+    "cell_features_reference",
+    "mesh_distance_reference",
+    "same_mesh",  # the mesh comparison bench_mesh.py checks its two paths with: one definition for both
+    "tanh32_array",
+    "window_counts_reference",
+]
 
 _HALF = WINDOW_FINE // 2
 
@@ -37,33 +49,6 @@ def window_counts_reference(fine_cells: np.ndarray, nodes: np.ndarray) -> np.nda
     return out
 
 
-def same_mesh(va: np.ndarray, fa: np.ndarray, vb: np.ndarray, fb: np.ndarray, atol: float) -> bool:
-    """Are two meshes the same up to vertex relabelling, triangle order and ``atol`` in positions?
-
-    Vertices are matched by sorting their positions, which is well defined when no two
-    vertices of a mesh lie within ``atol`` of each other (true for marching cubes); a
-    triangle is compared as the cyclic sequence of its vertices, so orientation counts.
-    """
-    if va.shape != vb.shape or fa.shape != fb.shape:
-        return False
-    oa, ob = np.lexsort(va.T[::-1]), np.lexsort(vb.T[::-1])
-    if not np.allclose(va[oa], vb[ob], rtol=0.0, atol=atol):
-        return False
-    rank_a = np.empty(len(va), np.int64)
-    rank_a[oa] = np.arange(len(va))
-    rank_b = np.empty(len(vb), np.int64)
-    rank_b[ob] = np.arange(len(vb))
-
-    def canonical(f: np.ndarray) -> np.ndarray:
-        # Rotate each triangle to start at its smallest index: equal up to rotation only.
-        r = np.argmin(f, axis=1)
-        idx = (r[:, None] + np.arange(3)[None]) % 3
-        c = np.take_along_axis(f, idx, axis=1)
-        return c[np.lexsort(c.T[::-1])]
-
-    return bool(np.array_equal(canonical(rank_a[fa]), canonical(rank_b[fb])))
-
-
 def mesh_distance_reference(vertices: np.ndarray, triangles: np.ndarray, points: np.ndarray) -> np.ndarray:
     """Reference: Open3D's signed distance (negative inside) of world ``points (M, 3)``."""
     import open3d as o3d
@@ -74,3 +59,24 @@ def mesh_distance_reference(vertices: np.ndarray, triangles: np.ndarray, points:
         o3d.core.Tensor(np.ascontiguousarray(triangles, dtype=np.uint32)),  # type: ignore[call-overload]
     )
     return scene.compute_signed_distance(o3d.core.Tensor(points.astype(np.float32))).numpy().astype(np.float64)  # type: ignore[call-overload]
+
+
+def tanh32_array(x: np.ndarray, out: np.ndarray) -> np.ndarray:
+    """The compiled heads' rational ``tanh`` (:func:`o3d_fluidsurf.kernels.network.tanh32`)
+    over ``x`` (N,) float32 into ``out`` (N,) float32; compiled here, since only the tests call it."""
+    return _tanh32_kernel()(x, out)
+
+
+@functools.cache
+def _tanh32_kernel() -> Any:
+    from numba import njit
+
+    from o3d_fluidsurf.kernels.network import tanh32
+
+    @njit(error_model="numpy", fastmath={"contract"})
+    def run(x, out):  # type: ignore[no-untyped-def]
+        for i in range(x.shape[0]):
+            out[i] = tanh32(x[i])
+        return out
+
+    return run

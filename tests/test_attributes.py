@@ -1,4 +1,4 @@
-"""Interpolation of per-particle attributes onto points (o3d_fluidsurf.formats.attributes)."""
+"""Interpolation of per-particle attributes onto points (o3d_fluidsurf.ops.attributes)."""
 
 from __future__ import annotations
 
@@ -10,7 +10,7 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 
 from o3d_fluidsurf.errors import InputError, InputTypeError
-from o3d_fluidsurf.formats.attributes import cubic_spline, default_radius, interpolate, interpolate_attributes
+from o3d_fluidsurf.ops.attributes import cubic_spline, default_radius, interpolate, interpolate_attributes
 from o3d_fluidsurf.structures.particles import ATTRIBUTE_ALIASES, ParticleData, resolve_attribute
 from o3d_fluidsurf.surface import FluidSurface
 
@@ -58,7 +58,7 @@ def test_kdtree_matches_brute_force(attribute_scene, with_density):
 
 
 def test_kdtree_batches_agree_with_one_batch(attribute_scene, monkeypatch):
-    import o3d_fluidsurf.formats.attributes as attributes
+    import o3d_fluidsurf.ops.attributes as attributes
 
     positions, _, points = attribute_scene
     values = np.random.default_rng(2).normal(size=(1500, 3))

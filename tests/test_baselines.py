@@ -253,20 +253,23 @@ def test_isolated_particles_get_isotropic_kernels():
 
 
 # -------------------------------------------------------------- splashsurf
+#: pysplashsurf's parameters of the splashsurf baselines at this test's scale: particle radius
+#: DP/2, kernel 2 radii, marching-cubes cell H, iso 0.6.
+_SPLASHSURF_SETTINGS = {
+    "particle_radius": DP / 2,
+    "smoothing_length": 2.0,
+    "cube_size": H / (DP / 2),
+    "iso_surface_threshold": 0.6,
+}
+
+
 @needs_splashsurf
 def test_splashsurf_field_is_splashsurfs(ball_points, surfaces):
     import pysplashsurf as ps
 
     s = _surface(surfaces, ball_points, "splashsurf")
     r = DP / 2
-    rec = ps.reconstruct_surface(
-        ball_points,
-        particle_radius=r,
-        smoothing_length=2.0,
-        cube_size=H / r,
-        iso_surface_threshold=0.6,
-        global_neighborhood_list=True,
-    )
+    rec = ps.reconstruct_surface(ball_points, **_SPLASHSURF_SETTINGS, global_neighborhood_list=True)
     # splashsurf's own marching-cubes vertices lie on our zero level (same grid, same field)
     v = np.asarray(rec.mesh.vertices)
     assert np.abs(s.sample(v)).max() < 1e-4 * H
@@ -284,13 +287,9 @@ def test_splashsurf_smoothed_is_the_distance_to_its_mesh(ball_points, surfaces):
     from references import mesh_distance_reference
 
     s = _surface(surfaces, ball_points, "splashsurf_smoothed")
-    r = DP / 2
     mesh, _ = ps.reconstruction_pipeline(
         ball_points,
-        particle_radius=r,
-        smoothing_length=2.0,
-        cube_size=H / r,
-        iso_surface_threshold=0.6,
+        **_SPLASHSURF_SETTINGS,
         mesh_cleanup=True,
         mesh_smoothing_weights=True,
         mesh_smoothing_iters=25,
@@ -327,7 +326,7 @@ def test_timing_20k_particles_at_h_1_200(name):
 def test_point_triangle_distance_handles_degenerate_triangles():
     # smoothed meshes can hold zero-area triangles (collinear or repeated vertices);
     # the distance is then the distance to the segment they span
-    from o3d_fluidsurf.baselines.splashsurf import _point_triangle_d2
+    from o3d_fluidsurf.kernels.mesh_distance import point_triangle_d2 as _point_triangle_d2
 
     rng = np.random.default_rng(5)
     a, b = rng.normal(size=3), rng.normal(size=3)

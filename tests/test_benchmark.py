@@ -604,9 +604,10 @@ def test_bench_vdb_splits_the_write_into_its_parts(tmp_path, capsys):
 
     pts, dx = dam_break_scene(2000)
     surface = fs.reconstruct(pts, dx)
-    originals = {name: getattr(V, name) for name in bench_vdb.PARTS}
+    patched = (*bench_vdb.PARTS[:3], "import_openvdb")
+    originals = {name: getattr(V, name) for name in patched}
     row = bench_vdb.time_write(surface, tmp_path / "a.vdb", repeat=2)
-    assert {name: getattr(V, name) for name in bench_vdb.PARTS} == originals  # the writer is restored
+    assert {name: getattr(V, name) for name in patched} == originals  # the writer is restored
     assert set(row) == {*bench_vdb.PARTS, "rest", "total"} and all(row[n] > 0 for n in bench_vdb.PARTS)
     assert row["total"] == pytest.approx(sum(row[n] for n in (*bench_vdb.PARTS, "rest")))
     assert (tmp_path / "a.vdb").stat().st_size > 0

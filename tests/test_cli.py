@@ -9,6 +9,7 @@ import sys
 import types
 from pathlib import Path
 
+import numpy as np
 import open3d as o3d
 import pytest
 
@@ -21,21 +22,15 @@ VTK_125 = DATA / "free_particles_125_particles.vtk"
 PREFIX = "o3d-fluidsurf: error: "
 
 
-class _FakeSurface:
-    """Stands in for a FluidSurface: the CLI only needs these members."""
+def _stand_in_surface():
+    """A real FluidSurface of a sphere (radius 1, spacing 0.25, feature Δx 0.5): what
+    reconstruct() would return, made without the pipeline."""
+    from o3d_fluidsurf.surface import FluidSurface
 
-    voxel_size = 0.25
-    stats = {"feature_voxel_size": 0.5}
-    grid = [None] * 3
-    fail_mesh = False
-
-    def to_vdb(self, path) -> None:
-        Path(path).write_bytes(b"fake vdb")
-
-    def to_mesh(self):
-        if self.fail_mesh:
-            raise MeshError("iso value outside the band")
-        return o3d.geometry.TriangleMesh.create_sphere(radius=1.0, resolution=6)
+    g = np.arange(-1.75, 1.76, 0.25)
+    x, y, z = np.meshgrid(g, g, g, indexing="ij")
+    phi = np.sqrt(x * x + y * y + z * z) - 1.0
+    return FluidSurface.from_dense(phi, (-1.75, -1.75, -1.75), 0.25, band=0.75, stats={"feature_voxel_size": 0.5})
 
 
 @pytest.fixture
@@ -46,7 +41,7 @@ def fake_reconstruct(monkeypatch):
     pipeline imports.
     """
     calls: list[tuple[tuple, dict]] = []
-    behaviour = {"raise": None, "surface": _FakeSurface()}
+    behaviour = {"raise": None, "surface": _stand_in_surface()}
 
     def reconstruct(*args, **kwargs):
         calls.append((args, kwargs))
@@ -274,8 +269,13 @@ def test_interrupt_is_exit_130(in_tmp, fake_reconstruct, capsys):
     assert os.listdir(in_tmp) == []
 
 
-def test_mesh_failure_leaves_no_vdb_either(in_tmp, fake_reconstruct, capsys):
-    fake_reconstruct.behaviour["surface"].fail_mesh = True
+def test_mesh_failure_leaves_no_vdb_either(in_tmp, fake_reconstruct, capsys, monkeypatch):
+    import o3d_fluidsurf.formats.frame as frame_mod
+
+    def fail(*args, **kwargs):
+        raise MeshError("iso value outside the band")
+
+    monkeypatch.setattr(frame_mod, "mesh_level_set", fail)
     (in_tmp / "old.vdb").write_bytes(b"previous run")
     assert main(["reconstruct", str(VTK_125), "-o", "old.vdb", "--mesh", "new.ply", "--no-progress"]) == 2
     assert "iso value outside the band" in _one_error_line(capsys.readouterr().err)
@@ -300,7 +300,7 @@ def test_plumbing_with_a_stand_in_pipeline(in_tmp, fake_reconstruct, capsys):
     assert kwargs == {"model": model, "device": "cpu", "threads": 2, "progress": False}
     # Default VDB name: the input's stem, in the current directory.
     assert sorted(os.listdir(in_tmp)) == ["free_particles_125_particles.vdb", "m.pt", "surface.obj"]
-    assert (in_tmp / "free_particles_125_particles.vdb").read_bytes() == b"fake vdb"
+    assert (in_tmp / "free_particles_125_particles.vdb").read_bytes()[:4] == b" BDV"  # OpenVDB's magic number
     assert len(o3d.io.read_triangle_mesh(str(in_tmp / "surface.obj")).triangles) > 0
     out, err = capsys.readouterr()
     lines = out.splitlines()
@@ -347,7 +347,7 @@ def random_checkpoint(tmp_path):
 
 
 @pytest.mark.skipif(
-    not _importable("o3d_fluidsurf.engine.reconstruct", "o3d_fluidsurf.formats.vdb", "o3d_fluidsurf.formats.meshing"),
+    not _importable("o3d_fluidsurf.engine.reconstruct", "o3d_fluidsurf.formats.vdb", "o3d_fluidsurf.ops.meshing"),
     reason="reconstruct/vdb/mesh modules not importable yet",
 )
 def test_end_to_end_with_random_weights(in_tmp, random_checkpoint, capsys):

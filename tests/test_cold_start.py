@@ -11,7 +11,7 @@ from pathlib import Path
 
 import pytest
 
-from o3d_fluidsurf.engine import warmup
+from o3d_fluidsurf.cli import warmup
 
 ROOT = Path(__file__).resolve().parents[1]
 
@@ -20,7 +20,7 @@ def test_warmup_lists_every_cached_kernel():
     """Each ``njit(cache=True…)`` in the kernel modules is one entry of cached_kernels (none slips past the check)."""
     found = warmup.cached_kernels()
     declared = 0
-    for name in warmup.KERNEL_MODULES:
+    for name in warmup.kernel_modules():
         src = (ROOT / (name.replace(".", "/") + ".py")).read_text()
         declared += len(re.findall(r"cache=True", src))
     assert len(found) == declared
@@ -31,8 +31,8 @@ _PROBE = """
 import json, sys
 import numpy as np
 import o3d_fluidsurf as fs
-from o3d_fluidsurf.engine import warmup
-pts = warmup._scene(1)
+from o3d_fluidsurf.cli import warmup
+pts = warmup.scene(1)
 for threads in (1, 2):
     s = fs.reconstruct(pts, 1.0, threads=threads)
 s.to_mesh()
@@ -48,7 +48,7 @@ def test_fresh_process_loads_the_cache_without_compiling(tmp_path):
     """
     env = dict(os.environ, NUMBA_CACHE_DIR=str(tmp_path / "numba"))
     env.pop("O3D_FLUIDSURF_KERNELS", None)
-    subprocess.run([sys.executable, "-m", "o3d_fluidsurf.engine.warmup", "--quiet"], env=env, check=True, cwd=ROOT)
+    subprocess.run([sys.executable, "-m", "o3d_fluidsurf", "warmup", "--quiet"], env=env, check=True, cwd=ROOT)
     out = subprocess.run(
         [sys.executable, "-c", _PROBE], env=env, check=True, cwd=ROOT, capture_output=True, text=True
     ).stdout
@@ -57,5 +57,5 @@ def test_fresh_process_loads_the_cache_without_compiling(tmp_path):
     assert {k: v for k, v in report.items() if v["misses"]} == {}
     # and the warm-up's own check agrees
     subprocess.run(
-        [sys.executable, "-m", "o3d_fluidsurf.engine.warmup", "--quiet", "--check"], env=env, check=True, cwd=ROOT
+        [sys.executable, "-m", "o3d_fluidsurf", "warmup", "--quiet", "--check"], env=env, check=True, cwd=ROOT
     )

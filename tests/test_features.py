@@ -12,11 +12,10 @@ import o3d_fluidsurf as fs
 from o3d_fluidsurf.engine.features import (
     KERNEL_RADIUS,
     cell_features,
-    particle_density,
     poly6,
     stagger_features,
 )
-from o3d_fluidsurf.engine.neighbors import radius_pairs
+from o3d_fluidsurf.engine.neighbors import particle_density, radius_pairs
 from o3d_fluidsurf.kernels.runtime import reference_kernels
 from o3d_fluidsurf.structures.blocks import BlockGrid
 
@@ -69,7 +68,7 @@ def test_density_matches_brute_force(method):
 
 
 def test_density_cell_table_and_key_search_agree(monkeypatch):
-    import o3d_fluidsurf.engine.features as F
+    import o3d_fluidsurf.engine.neighbors as F
 
     rng = np.random.default_rng(14)
     u = rng.uniform(0, 10, (1200, 3))

@@ -17,10 +17,10 @@ import open3d as o3d
 import pytest
 
 from o3d_fluidsurf.errors import InputError, InputTypeError, ParticleFileError, VDBError
-from o3d_fluidsurf.formats.attributes import interpolate
 from o3d_fluidsurf.formats.frame import write_frame
 from o3d_fluidsurf.formats.mesh_files import ATTRIBUTE_MESH_EXTENSIONS, MESH_EXTENSIONS, write_mesh
 from o3d_fluidsurf.formats.particle_files import read_particle_data, read_particles
+from o3d_fluidsurf.ops.attributes import interpolate
 from o3d_fluidsurf.structures.particles import ParticleData
 from o3d_fluidsurf.surface import FluidSurface
 

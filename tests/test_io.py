@@ -101,6 +101,13 @@ def test_bgeo_written_with_all_attribute_kinds(tmp_path, cloud_points):
     np.testing.assert_array_equal(read_particles(path), cloud_points.astype(np.float32).astype(np.float64))
 
 
+def _refused(path: Path, match: str) -> ParticleFileError:
+    """Assert that ``read_particles(path)`` raises a ParticleFileError matching ``match``; return it."""
+    with pytest.raises(ParticleFileError, match=match) as info:
+        read_particles(path)
+    return info.value
+
+
 @pytest.mark.parametrize(
     "mutate, message",
     [
@@ -114,9 +121,7 @@ def test_bgeo_written_with_all_attribute_kinds(tmp_path, cloud_points):
 def test_bgeo_corrupt(tmp_path, cloud_points, mutate, message):
     path = tmp_path / "bad.bgeo"
     path.write_bytes(mutate(_bgeo_bytes(cloud_points)))
-    with pytest.raises(ParticleFileError, match=message) as info:
-        read_particles(path)
-    assert str(path) in str(info.value)
+    assert str(path) in str(_refused(path, message))
 
 
 def test_bgeo_no_points_and_bad_gzip(tmp_path):
@@ -276,9 +281,7 @@ def test_xyz_binary_vs_text_ambiguity(tmp_path):
 def test_xyz_bad(tmp_path, content, message):
     path = tmp_path / "bad.xyz"
     path.write_bytes(content)
-    with pytest.raises(ParticleFileError, match=message) as info:
-        read_particles(path)
-    assert str(path) in str(info.value)
+    assert str(path) in str(_refused(path, message))
 
 
 # --------------------------------------------------------------------------- NPY / NPZ
@@ -322,16 +325,13 @@ def test_npz_key_priority(tmp_path, cloud_points):
 def test_npy_bad(tmp_path, make, message):
     path = tmp_path / "bad.npy"
     make(str(path))
-    with pytest.raises(ParticleFileError, match=message) as info:
-        read_particles(path)
-    assert str(path) in str(info.value)
+    assert str(path) in str(_refused(path, message))
 
 
 def test_npz_corrupt(tmp_path):
     path = tmp_path / "bad.npz"
     path.write_bytes(b"PK\x03\x04 not really a zip")
-    with pytest.raises(ParticleFileError, match="not a readable .npz"):
-        read_particles(path)
+    _refused(path, "not a readable .npz")
 
 
 # --------------------------------------------------------------------------- generic errors
@@ -518,23 +518,15 @@ def test_json_particles_round_trip(tmp_path):
     ],
 )
 def test_json_particles_malformed(tmp_path, text, match):
-    from o3d_fluidsurf.errors import ParticleFileError
-    from o3d_fluidsurf.formats.particle_files import read_particles
-
     p = tmp_path / "bad.json"
     p.write_text(text, encoding="utf-8")
-    with pytest.raises(ParticleFileError, match=match):
-        read_particles(p)
+    _refused(p, match)
 
 
 def test_json_not_utf8(tmp_path):
-    from o3d_fluidsurf.errors import ParticleFileError
-    from o3d_fluidsurf.formats.particle_files import read_particles
-
     p = tmp_path / "bad.json"
     p.write_bytes(b"\xff\xfe[[1,2,3]]")
-    with pytest.raises(ParticleFileError, match="bad.json"):
-        read_particles(p)
+    _refused(p, "bad.json")
 
 
 def test_npy_header_claiming_a_huge_array_is_refused(tmp_path):

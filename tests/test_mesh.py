@@ -1,18 +1,20 @@
-"""Triangle meshes of the narrow band (o3d_fluidsurf.formats.meshing, docs/method.md §7)."""
+"""Triangle meshes of the narrow band (o3d_fluidsurf.ops.meshing, docs/method.md §7)."""
 
 from __future__ import annotations
 
 import numpy as np
 import open3d as o3d
 import pytest
+from conftest import noisy_field
 from hypothesis import given, settings
 from hypothesis import strategies as st
 from references import same_mesh
 
 from o3d_fluidsurf.errors import InputError, InputTypeError, MeshError
-from o3d_fluidsurf.formats import meshing as mesh_mod
-from o3d_fluidsurf.formats.meshing import marching_cubes_band
 from o3d_fluidsurf.kernels import meshing as _mc_kernels
+from o3d_fluidsurf.kernels.runtime import reference_kernels
+from o3d_fluidsurf.ops import meshing as mesh_mod
+from o3d_fluidsurf.ops.meshing import marching_cubes_band
 from o3d_fluidsurf.surface import FluidSurface
 
 H = 0.02
@@ -174,12 +176,8 @@ def test_band_cut_by_the_stored_region_still_closes() -> None:
 def test_clamped_jumps_stay_manifold(seed: int) -> None:
     """±band jumps and exact zeros (clamped network output at its worst): exact ties in
     marching cubes' face test and Lewiner's cell-interior vertices, welded correctly."""
-    rng = np.random.default_rng(seed)
-    h, band = 0.1, 0.3
-    shape = (17, 16, 15)
-    vals = rng.choice([-band, band, 0.0], size=shape, p=[0.45, 0.45, 0.1])
-    vals = np.clip(vals + rng.normal(0.0, 0.05, shape) * (rng.random(shape) < 0.3), -band, band)
-    s = FluidSurface.from_dense(vals, origin=rng.integers(-50, 50, 3) * h, voxel_size=h, band=band)
+    h = 0.1
+    s = noisy_field(seed, (17, 16, 15), h)
     v, f = marching_cubes_band(s)
     frac = np.abs(v / h - np.rint(v / h)) > 1e-9
     assert np.any(frac.sum(axis=1) > 1)  # some vertices lie inside cells, not on edges
@@ -215,7 +213,7 @@ def test_iso_outside_the_band_is_refused(sphere_surface: FluidSurface) -> None:
             sphere_surface.to_mesh(iso=iso)
     with pytest.raises(InputError):
         sphere_surface.to_mesh(iso="0")  # type: ignore[arg-type]
-    from o3d_fluidsurf.formats.meshing import extract_mesh
+    from o3d_fluidsurf.ops.meshing import extract_mesh
 
     with pytest.raises(InputTypeError):
         extract_mesh(np.zeros((4, 4, 4)))  # type: ignore[arg-type]
@@ -320,8 +318,9 @@ def assert_same_mesh(va, fa, vb, fb, h) -> None:
 def test_fast_marching_cubes_equals_the_reference(name: str) -> None:
     s = SURFACES[name]()
     for iso in (0.0, 0.37 * s.voxel_size, -0.5 * s.voxel_size):
-        vr, fr = marching_cubes_band(s, iso, method="reference")
-        vf, ff = marching_cubes_band(s, iso, method="fast")
+        with reference_kernels():
+            vr, fr = marching_cubes_band(s, iso)
+        vf, ff = marching_cubes_band(s, iso)
         assert len(ff) > 0
         assert vf.dtype == np.float64 and ff.dtype == np.int64
         assert_same_mesh(vr, fr, vf, ff, s.voxel_size)
@@ -332,8 +331,9 @@ def test_fast_mesh_equals_the_reference_mesh(name: str) -> None:
     """The whole of extract_mesh: the fast clean-up returns what pymeshlab's does."""
     s = SURFACES[name]()
     for clean in (True, False):
-        ref = mesh_mod.extract_mesh(s, clean=clean, method="reference")
-        fast = mesh_mod.extract_mesh(s, clean=clean, method="fast")
+        with reference_kernels():
+            ref = mesh_mod.extract_mesh(s, clean=clean)
+        fast = mesh_mod.extract_mesh(s, clean=clean)
         assert_same_mesh(
             np.asarray(ref.vertices),
             np.asarray(ref.triangles),
@@ -357,30 +357,12 @@ def test_random_fields_reach_every_kind_of_tiling() -> None:
         n = len(cand)
         boxes = np.empty((n, 9, 9, 9), np.float32)
         straddle = np.empty(n, np.bool_)
-        _mc_kernels.condition_boxes(
-            s.grid.data,
-            np.float32(s.grid.fill),
-            src,
-            cand,
-            s.origin_index,
-            s.band,
-            0.0,
-            1e-3 * s.voxel_size,
-            2e-5 * s.band,
-            boxes,
-            straddle,
-        )
+        grid = (s.grid.data, np.float32(s.grid.fill), src)
+        levels = (s.band, 0.0, 1e-3 * s.voxel_size, 2e-5 * s.band)
+        _mc_kernels.condition_boxes(grid, cand, s.origin_index, levels, (boxes, straddle))
         cell_row = np.empty((n, 512), np.int16)
-        _mc_kernels.count_cells(
-            boxes,
-            straddle,
-            0.0,
-            np.empty((n, 8, 8, 8, 3), np.int16),
-            cell_row,
-            np.empty(n, np.int64),
-            np.empty(n, np.int64),
-            np.empty(n, np.int64),
-        )
+        counts = tuple(np.empty(n, np.int64) for _ in range(3))
+        _mc_kernels.count_cells(boxes, straddle, 0.0, (np.empty((n, 8, 8, 8, 3), np.int16), cell_row, *counts))
         rows.append(cell_row[cell_row >= 0])
     tiling = np.searchsorted(_mc_kernels._BASE, np.concatenate(rows), side="right") - 1
     used = {_mc_kernels._TILINGS[t] for t in np.unique(tiling)}
@@ -410,9 +392,8 @@ def test_conditioned_boxes_equal_the_numpy_twin() -> None:
     delta, amp = 1e-3 * s.voxel_size, 2e-5 * s.band
     boxes = np.empty((len(cand), 9, 9, 9), np.float32)
     straddle = np.empty(len(cand), np.bool_)
-    _mc_kernels.condition_boxes(
-        s.grid.data, np.float32(s.grid.fill), src, cand, s.origin_index, s.band, 0.0, delta, amp, boxes, straddle
-    )
+    grid = (s.grid.data, np.float32(s.grid.fill), src)
+    _mc_kernels.condition_boxes(grid, cand, s.origin_index, (s.band, 0.0, delta, amp), (boxes, straddle))
     lows = cand * 8
     ref = mesh_mod._condition(
         np.clip(s.grid.gather_boxes(lows, 9).astype(np.float64), -s.band, s.band),
@@ -432,7 +413,7 @@ def test_fast_output_has_what_the_clean_up_proof_assumes(name: str) -> None:
     every triangle lying in one grid plane flagged TRI_IN_FACE; every triangle using a
     cell-centre vertex flagged TRI_HAS_CENTRE; no unused vertex."""
     s = SURFACES[name]()
-    v, f, flags = mesh_mod._marching_cubes_band_fast(s, 0.0)
+    v, f, flags = mesh_mod._marching_cubes_band_fast(s, 0.0, _mc_kernels)
     g = v / s.voxel_size - s.origin_index  # local node units, small numbers
     assert np.unique(v, axis=0).shape[0] == v.shape[0]
     whole = np.abs(g - np.rint(g)) < 1e-6
@@ -450,7 +431,7 @@ def test_fast_output_has_what_the_clean_up_proof_assumes(name: str) -> None:
 
 
 def test_clean_fast_defers_to_pymeshlab_when_there_is_something_to_clean() -> None:
-    v, f = marching_cubes_band(SURFACES["sphere"](), method="fast")
+    v, f = marching_cubes_band(SURFACES["sphere"]())
     cases = {
         "duplicate face": (v, np.concatenate([f, f[:1, ::-1]])),
         # (a copy of vertex 0: the cross product is exactly zero, a midpoint's need not be)
@@ -460,10 +441,10 @@ def test_clean_fast_defers_to_pymeshlab_when_there_is_something_to_clean() -> No
     for what, (vv, ff) in cases.items():
         ref_v, ref_f = mesh_mod._clean(vv, ff)
         assert (len(ref_v), len(ref_f)) != (len(vv), len(ff)), what  # pymeshlab did clean something
-        got_v, got_f = mesh_mod._clean_fast(vv, ff)
+        got_v, got_f = mesh_mod._clean_fast(vv, ff, None, _mc_kernels)
         assert_same_mesh(ref_v, ref_f, got_v, got_f, H)
     # Nothing to clean: returned as is, without pymeshlab.
-    got_v, got_f = mesh_mod._clean_fast(v, f)
+    got_v, got_f = mesh_mod._clean_fast(v, f, None, _mc_kernels)
     assert got_v is v and got_f is f
 
 
@@ -475,15 +456,6 @@ def test_fast_torus_and_touching_spheres_are_closed_manifolds() -> None:
     assert len(touching.cluster_connected_triangles()[1]) == 2
 
 
-def test_unknown_method_is_refused(sphere_surface: FluidSurface) -> None:
-    with pytest.raises(InputError, match="method"):
-        marching_cubes_band(sphere_surface, method="skimage")
-    from o3d_fluidsurf.formats.meshing import extract_mesh
-
-    with pytest.raises(InputError, match="method"):
-        extract_mesh(sphere_surface, method="")
-
-
 def test_other_block_sizes_and_dtypes_mesh_the_same() -> None:
     """4³ blocks (the kernels know only 8³: the reference runs) and float64 values."""
     from o3d_fluidsurf.structures.blocks import BlockGrid
@@ -492,12 +464,13 @@ def test_other_block_sizes_and_dtypes_mesh_the_same() -> None:
     k, i, j, l = np.nonzero(np.ones(s.grid.data.shape, bool))
     nodes = s.grid.coords[k] * 8 + np.stack([i, j, l], axis=1)
     values = s.grid.data[k, i, j, l]
-    v0, f0 = marching_cubes_band(s, method="reference")
+    with reference_kernels():
+        v0, f0 = marching_cubes_band(s)
     for grid in (
         BlockGrid.from_points(nodes, values, fill=s.band, block=4),
         BlockGrid(s.grid.keys, s.grid.data.astype(np.float64), s.grid.fill),
     ):
         other = FluidSurface(grid, s.voxel_size, s.origin_index, s.band)
-        v1, f1 = marching_cubes_band(other, method="fast")
+        v1, f1 = marching_cubes_band(other)
         assert_same_mesh(v0, f0, v1, f1, s.voxel_size)
         assert len(other.to_mesh().triangles) == len(f0)

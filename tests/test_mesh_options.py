@@ -7,7 +7,7 @@ import open3d as o3d
 import pytest
 
 from o3d_fluidsurf.errors import InputError, InputTypeError, MeshError
-from o3d_fluidsurf.formats.mesh_options import MeshOptions, check_mesh, clip_to_aabb, mesh_volume
+from o3d_fluidsurf.ops.mesh_options import MeshOptions, check_mesh, clip_to_aabb, mesh_volume
 from o3d_fluidsurf.surface import FluidSurface
 
 H = 0.01

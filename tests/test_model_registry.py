@@ -189,9 +189,9 @@ def test_sequence_refuses_bad_models_before_any_frame(tmp_path):
 
 @needs_weights
 def test_sequence_model_ref_resolves_names():
-    from o3d_fluidsurf.sequence.executors import _ModelRef
+    from o3d_fluidsurf.sequence.executors import ModelRef
 
-    ref = _ModelRef.of("reference")
+    ref = ModelRef.of("reference")
     target = registry.weights_dir() / registry.entry("reference").file
     assert ref.path == os.path.abspath(target)
     assert isinstance(ref.load(), FluidSDFNet)

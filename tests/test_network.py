@@ -76,20 +76,19 @@ def test_inference_form_equals_dense_form(dtype):
 def test_compiled_bf16_path_matches_torch_path(shape):
     # the compiled pooling is exact; the compiled head rounds linear1 to bfloat16 and uses
     # a rational tanh: within bfloat16 rounding of the torch path, and unbiased
-    from o3d_fluidsurf.model.inference import prepare_model
+    from o3d_fluidsurf.model.inference import prepare_network
 
     torch.manual_seed(5)
     base = load_model()
-    net = prepare_model(base, "bfloat16", torch.device("cpu"))
-    assert net.compiled_head is not None
+    net = prepare_network(base, "bfloat16", torch.device("cpu"))
+    assert net.head is not None
     cells = torch.rand(shape) * 1.3
     cells[0, :4] = 1.0  # deep inside and empty boxes, as in real tiles
     cells[-1, -4:] = 0.0
     x = cells[:, None].to(torch.bfloat16).contiguous(memory_format=torch.channels_last_3d)
     with torch.inference_mode():
         ref32 = base.dense(cells[:, None])[:, 0]
-        with reference_kernels():
-            torch_bf16 = net.dense_values(x)
+        torch_bf16 = net.net.dense_values(x)  # no head: torch only
         fast = net.dense_values(x)
         assert fast.shape == torch_bf16.shape and fast.dtype == torch.float32
         mask = torch.rand(fast.shape) < 0.6
@@ -107,22 +106,23 @@ def test_compiled_bf16_path_matches_torch_path(shape):
 def test_compiled_float32_path_matches_torch_path(shape):
     # float32 (CPUs without bfloat16 units): channels-last trunk, exact pooling, the head's
     # products in float32 and the rational tanh: the reference's values to float rounding
-    from o3d_fluidsurf.model.inference import prepare_model
+    from o3d_fluidsurf.model.inference import prepare_network
 
     torch.manual_seed(5)
     base = load_model()
-    net = prepare_model(base, "float32", torch.device("cpu"))
-    assert net is not base and getattr(base, "compiled_head", None) is None  # the caller's model untouched
-    assert net.compiled_head.dtype == torch.float32
-    assert net.conv1.weight.is_contiguous(memory_format=torch.channels_last_3d)
+    before = {k: v.clone() for k, v in base.state_dict().items()}
+    net = prepare_network(base, "float32", torch.device("cpu"))
+    assert net.net is not base and not base.conv1.weight.is_contiguous(memory_format=torch.channels_last_3d)
+    assert all(torch.equal(v, base.state_dict()[k]) for k, v in before.items())  # the caller's model untouched
+    assert net.head is not None and net.head.dtype == torch.float32
+    assert net.net.conv1.weight.is_contiguous(memory_format=torch.channels_last_3d)
     cells = torch.rand(shape) * 1.3
     cells[0, :4] = 1.0
     cells[-1, -4:] = 0.0
     x = cells[:, None].contiguous(memory_format=torch.channels_last_3d)
     with torch.inference_mode():
         ref = base.dense(cells[:, None])[:, 0]
-        with reference_kernels():
-            slow = net.dense_values(x)
+        slow = net.net.dense_values(x)  # no head: torch only
         fast = net.dense_values(x)  # compiled: the trunk's dtype
         mask = torch.rand(fast.shape) < 0.6
         fast_part = net.dense_values(x, mask)
@@ -143,7 +143,7 @@ def test_compiled_float32_path_matches_torch_path(shape):
         want[s, a : a + 4, b : b + 8, c : c + 8] = rng.random((4, 8, 8)) < 0.5
     with torch.inference_mode():
         got = net.dense_values_boxes(boxes, k, lo, want, crop)
-        y, _ = net.compiled_head.conv0(boxes, k, lo, want, crop)
+        y, _ = net.head.conv0(boxes, k, lo, want, crop)
         assert y.dtype == torch.float32 and y.is_contiguous(memory_format=torch.channels_last_3d)
     cells = np.stack(
         [
@@ -190,12 +190,14 @@ def test_compiled_pooling_is_exact():
 
 
 def test_compiled_tanh_and_conversions():
+    from references import tanh32_array
+
     import o3d_fluidsurf.kernels.network as _network
 
     x = np.linspace(-12.0, 12.0, 400_001).astype(np.float32)
-    got = _network.tanh32_array(x, np.empty_like(x))
+    got = tanh32_array(x, np.empty_like(x))
     assert np.abs(got.astype(np.float64) - np.tanh(x.astype(np.float64))).max() < 4e-7
-    assert np.array_equal(got, -_network.tanh32_array(-x, np.empty_like(x)))  # odd
+    assert np.array_equal(got, -tanh32_array(-x, np.empty_like(x)))  # odd
     assert got.max() <= 1.0 and got.min() >= -1.0
     # bias + tanh to bfloat16 rounds like torch's conversion (to nearest, ties to even)
     rng = np.random.default_rng(7)
@@ -204,7 +206,7 @@ def test_compiled_tanh_and_conversions():
     out = torch.empty_like(h)
     _network.bias_tanh_bf16(h.view(torch.int16).numpy(), bias, out.view(torch.int16).numpy())
     pre = h.float().numpy() + bias
-    want = torch.from_numpy(_network.tanh32_array(pre.ravel(), np.empty(pre.size, np.float32)).reshape(pre.shape))
+    want = torch.from_numpy(tanh32_array(pre.ravel(), np.empty(pre.size, np.float32)).reshape(pre.shape))
     assert torch.equal(out, want.to(torch.bfloat16))
     # the last pass: b2 + w · tanh(h + b1), in float32
     h1 = h[:, :32].contiguous()
@@ -218,10 +220,11 @@ def test_compiled_tanh_and_conversions():
 def test_compiled_conv0_matches_onednn():
     # relu(conv0) from float32 boxes with crops, against oneDNN's bfloat16 conv0 on the
     # same crops converted by torch
-    from o3d_fluidsurf.model.inference import prepare_model
+    from o3d_fluidsurf.model.inference import prepare_network
     from o3d_fluidsurf.model.network import _relu_
 
-    net = prepare_model(load_model(), "bfloat16", torch.device("cpu"))
+    net = prepare_network(load_model(), "bfloat16", torch.device("cpu"))
+    assert net.head is not None
     rng = np.random.default_rng(9)
     boxes = (rng.random((3, 21, 21, 21)) * 1.4).astype(np.float32)
     boxes[0, :6] = 1.0
@@ -229,14 +232,14 @@ def test_compiled_conv0_matches_onednn():
     k, crop = 2, (4, 8, 8)
     lo = np.array([[0, 0, 0], [4, 0, 4], [2, 3, 1]])
     want = rng.random((3, 12, 12, 12)) < 0.5
-    x, mask = net.compiled_head.conv0(boxes, k, lo, want, crop)
+    x, mask = net.head.conv0(boxes, k, lo, want, crop)
     assert x.shape == (3, 16, 10, 14, 14) and x.dtype == torch.bfloat16
     assert x.is_contiguous(memory_format=torch.channels_last_3d)
     for s in range(3):
         a, b, c = (k + lo[s]).tolist()
         cells = torch.from_numpy(boxes[s, a : a + 11, b : b + 15, c : c + 15].copy())[None, None].to(torch.bfloat16)
         with torch.inference_mode():
-            ref = _relu_(net.conv0(cells.contiguous(memory_format=torch.channels_last_3d)))[0]
+            ref = _relu_(net.net.conv0(cells.contiguous(memory_format=torch.channels_last_3d)))[0]
         d = (x[s].float() - ref.float()).abs()
         assert float(d.max()) <= float(ref.float().abs().max()) * 2**-8  # at most one bfloat16 step
         assert float((d > 0).float().mean()) < 1e-3
@@ -265,9 +268,9 @@ def test_compiled_conv0_matches_onednn():
 def test_compiled_paths_check_shapes():
     # the compiled passes have no bounds checks: wrong shapes must fail before them
     from o3d_fluidsurf.errors import InputError
-    from o3d_fluidsurf.model.inference import prepare_model
+    from o3d_fluidsurf.model.inference import prepare_network
 
-    net = prepare_model(load_model(), "bfloat16", torch.device("cpu"))
+    net = prepare_network(load_model(), "bfloat16", torch.device("cpu"))
     cells = torch.rand((2, 1, 15, 15, 15)).to(torch.bfloat16).contiguous(memory_format=torch.channels_last_3d)
     for bad in [(1, 2, 2, 2), (2, 8, 8, 8, 1), (4, 8, 8, 8)]:
         with pytest.raises(InputError, match="mask must have shape"):

@@ -124,7 +124,7 @@ def test_a_sequence_given_a_domain_treats_every_frame_alike(tmp_path, frame, ran
 
 
 def test_sequence_bar_shows_done_skipped_failed_and_time_per_frame():
-    from o3d_fluidsurf.cli import _bar_postfix
+    from o3d_fluidsurf.cli.sequence import bar_postfix as _bar_postfix
 
     assert _bar_postfix({"done": 0, "skipped": 2, "failed": 0}, 0.0) == "0 done, 2 skipped, - s/frame"
     text = _bar_postfix({"done": 4, "skipped": 1, "failed": 2}, 10.0)

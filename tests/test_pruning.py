@@ -159,16 +159,16 @@ def test_serial_kernels_are_their_own_builds():
     import subprocess
     import sys
 
+    import o3d_fluidsurf.kernels.blocks as _blocks
     import o3d_fluidsurf.kernels.pruning as _pruning
     import o3d_fluidsurf.kernels.runtime as _runtime
 
     if not _runtime.HAVE_NUMBA:
         pytest.skip("needs numba")
-    for serial, parallel in [
-        ("gather_boxes_serial", "_gather_boxes_py"),
-        ("window_min_serial", "_window_min_py"),
+    for module, serial, parallel in [
+        (_blocks, "gather_boxes_serial", "_gather_boxes_py"),
+        (_pruning, "window_min_serial", "_window_min_py"),
     ]:
-        module = _pruning
         kernel = getattr(module, serial)
         kernel = getattr(kernel, "dispatcher", kernel)  # under the SLP wrapper
         assert kernel.py_func.__qualname__ != getattr(module, parallel).__qualname__
@@ -210,7 +210,7 @@ def spy(self, **kw):
 codegen.CPUCodegen._pass_builder = spy
 import o3d_fluidsurf.kernels.runtime as _runtime
 import o3d_fluidsurf.kernels.features as _features
-f = _runtime._with_slp(numba.njit(lambda x: x + 1))
+f = _runtime.with_slp(numba.njit(lambda x: x + 1))
 assert f(1) == 2
 print("SLP", int(max(seen)), "after", numba.config.SLP_VECTORIZE)
 """

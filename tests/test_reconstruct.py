@@ -12,7 +12,9 @@ import pytest
 from conftest import ball_particles
 
 import o3d_fluidsurf as fs
+import o3d_fluidsurf.engine.infer as infer_mod
 import o3d_fluidsurf.engine.jobs as jobs_mod
+import o3d_fluidsurf.engine.pruning as pruning_mod
 import o3d_fluidsurf.engine.reconstruct as rec_mod
 from o3d_fluidsurf.errors import InputError, InputTypeError, MemoryBudgetError
 from o3d_fluidsurf.kernels.runtime import reference_kernels
@@ -193,7 +195,8 @@ def test_compiled_job_kernels_match_numpy(doubling, monkeypatch, shipped_model_p
 
     rng = np.random.default_rng(12)
     pts = np.concatenate([ball_particles(24000, 0.45, seed=2), rng.uniform(-0.8, 0.8, (40, 3))])  # ~2 per cell
-    params = fs.ReconstructionParams(doubling=doubling)
+    # float32 pinned: this compares arithmetic paths (bfloat16's: tests/test_precision.py)
+    params = fs.ReconstructionParams(doubling=doubling, precision="float32")
     model = fs.load_model(shipped_model_path)
     kinds = set()
     crops = set()
@@ -205,7 +208,7 @@ def test_compiled_job_kernels_match_numpy(doubling, monkeypatch, shipped_model_p
         crops.update(job.crop for job in out if job.members.shape[1] == 1)
         return out
 
-    monkeypatch.setattr(rec_mod, "plan_jobs", spy)
+    monkeypatch.setattr(infer_mod, "plan_jobs", spy)
     a = fs.reconstruct(pts, 0.03, params=params, model=model, threads=1)
     assert kinds == {1, 2}  # single tiles and blocks of 2×2×2 tiles
     if doubling:
@@ -300,9 +303,9 @@ def test_stagger_flags_compiled_matches_numpy():
     rng = np.random.default_rng(3)
     labels = rng.choice(np.array([-1, 0, 1], np.int8), size=(7, 16, 16, 16), p=[0.45, 0.002, 0.548])
     labels[2] = 1
-    fast = jobs_mod.stagger_flags(labels, 0)
+    fast = pruning_mod.stagger_flags(labels, 0)
     with reference_kernels():
-        ref = jobs_mod.stagger_flags(labels, 0)
+        ref = pruning_mod.stagger_flags(labels, 0)
     np.testing.assert_array_equal(fast, ref)
     assert fast[0].any() and not fast[2].any()
 

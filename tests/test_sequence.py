@@ -56,6 +56,29 @@ def _dense(path: Path) -> tuple[np.ndarray, np.ndarray]:
     return values, origin
 
 
+#: Frames 1–4 at the coarse voxel size, no progress bar: the options of the sequence runs compared with ``reference``.
+FRAMES_1_TO_4 = ("-s", "1", "-e", "4", "--voxel-size", str(DX), "--no-progress")
+
+
+def _sequence_args(
+    src: Path, out: Path, *options: str, vdb: str = "s_{}.vdb", mesh: str | None = "m_{}.ply"
+) -> list[str]:
+    """``sequence <src>/fluid_{}.bgeo -o <out>/<vdb> [--mesh <out>/<mesh>] <options>``."""
+    args = ["sequence", str(src / "fluid_{}.bgeo"), "-o", str(out / vdb)]
+    if mesh is not None:
+        args += ["--mesh", str(out / mesh)]
+    return args + list(options)
+
+
+def _run_frames_1_to_4(capsys: pytest.CaptureFixture[str], seq_dir: Path, out: Path, *options: str) -> str:
+    """Run frames 1–4 of ``seq_dir`` into ``out`` with ``options``; check all four were done; its output."""
+    rc = main(_sequence_args(seq_dir, out, *FRAMES_1_TO_4, *options))
+    text = capsys.readouterr().out
+    assert rc == 0, text
+    assert _summary(text) == {"frames": 4, "done": 4, "skipped": 0, "failed": 0}
+    return text
+
+
 # ------------------------------------------------------------------------ patterns
 def _touch(d: Path, *names: str) -> None:
     d.mkdir(parents=True, exist_ok=True)
@@ -247,24 +270,7 @@ def test_reconstruct_sequence_failed_frame_is_yielded(tmp_path, random_model, se
 def reference(tmp_path_factory, seq_dir):
     """Frames 1–4 through the sequence command in this process (the --jobs 1 path)."""
     out = tmp_path_factory.mktemp("reference")
-    rc = main(
-        [
-            "sequence",
-            str(seq_dir / "fluid_{}.bgeo"),
-            "-o",
-            str(out / "s_{}.vdb"),
-            "--mesh",
-            str(out / "m_{}.ply"),
-            "-s",
-            "1",
-            "-e",
-            "4",
-            "--voxel-size",
-            str(DX),
-            "--no-progress",
-        ]
-    )
-    assert rc == 0
+    assert main(_sequence_args(seq_dir, out, *FRAMES_1_TO_4)) == 0
     return out
 
 
@@ -274,21 +280,7 @@ def test_sequence_skip_existing_and_force(tmp_path, capsys, seq_dir, reference):
     (out / "m_3.ply").write_bytes((out / "m_3.ply").read_bytes()[:-7])  # an incomplete output is redone
     (out / "s_2.vdb").unlink()
     before = (out / "s_1.vdb").stat().st_mtime_ns
-    args = [
-        "sequence",
-        str(seq_dir / "fluid_{}.bgeo"),
-        "-o",
-        str(out / "s_{}.vdb"),
-        "--mesh",
-        str(out / "m_{}.ply"),
-        "-s",
-        "1",
-        "-e",
-        "4",
-        "--voxel-size",
-        str(DX),
-        "--no-progress",
-    ]
+    args = _sequence_args(seq_dir, out, *FRAMES_1_TO_4)
     assert main(args) == 0
     text = capsys.readouterr().out
     assert _summary(text) == {"frames": 4, "done": 2, "skipped": 2, "failed": 0}
@@ -313,9 +305,7 @@ def test_sequence_corrupt_frame_reported_and_skipped(tmp_path, capsys, seq_dir):
     raw = (src / "fluid_2.bgeo").read_bytes()
     (src / "fluid_2.bgeo").write_bytes(raw[: len(raw) // 2])  # a truncated gzip stream
     out = tmp_path / "out"
-    rc = main(
-        ["sequence", str(src / "fluid_{}.bgeo"), "-o", str(out / "s_{}.vdb"), "--voxel-size", str(DX), "--no-progress"]
-    )
+    rc = main(_sequence_args(src, out, "--voxel-size", str(DX), "--no-progress", mesh=None))
     captured = capsys.readouterr()
     assert rc == 1
     errors = [line for line in captured.err.splitlines() if "error" in line]
@@ -323,20 +313,7 @@ def test_sequence_corrupt_frame_reported_and_skipped(tmp_path, capsys, seq_dir):
     assert _summary(captured.out) == {"frames": 3, "done": 2, "skipped": 0, "failed": 1}
     assert sorted(p.name for p in out.iterdir()) == ["s_1.vdb", "s_3.vdb"]
     # a rerun keeps the finished frames and fails the corrupt one again
-    assert (
-        main(
-            [
-                "sequence",
-                str(src / "fluid_{}.bgeo"),
-                "-o",
-                str(out / "s_{}.vdb"),
-                "--voxel-size",
-                str(DX),
-                "--no-progress",
-            ]
-        )
-        == 1
-    )
+    assert main(_sequence_args(src, out, "--voxel-size", str(DX), "--no-progress", mesh=None)) == 1
     assert _summary(capsys.readouterr().out) == {"frames": 3, "done": 0, "skipped": 2, "failed": 1}
 
 
@@ -353,28 +330,8 @@ def test_sequence_suggested_voxel_size_is_shared(tmp_path, capsys, seq_dir):
 
 def test_jobs_2_equals_jobs_1(tmp_path, capsys, seq_dir, reference):
     out = tmp_path / "out"
-    rc = main(
-        [
-            "sequence",
-            str(seq_dir / "fluid_{}.bgeo"),
-            "-o",
-            str(out / "s_{}.vdb"),
-            "--mesh",
-            str(out / "m_{}.ply"),
-            "-s",
-            "1",
-            "-e",
-            "4",
-            "--voxel-size",
-            str(DX),
-            "--no-progress",
-            "--jobs",
-            "2",
-        ]
-    )
-    text = capsys.readouterr().out
-    assert rc == 0 and "2 worker processes × 1 torch thread" in text
-    assert _summary(text) == {"frames": 4, "done": 4, "skipped": 0, "failed": 0}
+    text = _run_frames_1_to_4(capsys, seq_dir, out, "--jobs", "2")
+    assert "2 worker processes × 1 torch thread" in text
     assert [m.group(1) for m in re.finditer(r"^frame (\d+):", text, re.MULTILINE)] == ["1", "2", "3", "4"]
     for k in range(1, 5):
         got, want = _dense(out / f"s_{k}.vdb"), _dense(reference / f"s_{k}.vdb")
@@ -386,28 +343,8 @@ def test_jobs_2_equals_jobs_1(tmp_path, capsys, seq_dir, reference):
 def test_dask_local_cluster(tmp_path, capsys, seq_dir, reference):
     pytest.importorskip("distributed")
     out = tmp_path / "out"
-    rc = main(
-        [
-            "sequence",
-            str(seq_dir / "fluid_{}.bgeo"),
-            "-o",
-            str(out / "s_{}.vdb"),
-            "--mesh",
-            str(out / "m_{}.ply"),
-            "-s",
-            "1",
-            "-e",
-            "4",
-            "--voxel-size",
-            str(DX),
-            "--no-progress",
-            "--dask-local",
-            "2",
-        ]
-    )
-    text = capsys.readouterr().out
-    assert rc == 0 and "Dask local cluster (127.0.0.1) of 2 worker processes" in text
-    assert _summary(text) == {"frames": 4, "done": 4, "skipped": 0, "failed": 0}
+    text = _run_frames_1_to_4(capsys, seq_dir, out, "--dask-local", "2")
+    assert "Dask local cluster (127.0.0.1) of 2 worker processes" in text
     for k in range(1, 5):
         assert check_vdb_file(out / f"s_{k}.vdb") is None and check_mesh_file(out / f"m_{k}.ply") is None
         np.testing.assert_array_equal(_dense(out / f"s_{k}.vdb")[0], _dense(reference / f"s_{k}.vdb")[0])
@@ -417,22 +354,8 @@ def test_sigkill_then_resume(tmp_path, seq_dir):
     frames = list(range(1, 7))
     src = _copy_frames(seq_dir, tmp_path / "in", frames)
     out = tmp_path / "out"
-    cmd = [
-        sys.executable,
-        "-m",
-        "o3d_fluidsurf",
-        "sequence",
-        str(src / "fluid_{}.bgeo"),
-        "-o",
-        str(out / "s_{}.vdb"),
-        "--mesh",
-        str(out / "m_{}.ply"),
-        "--voxel-size",
-        str(DX),
-        "--no-progress",
-        "--threads",
-        "1",
-    ]
+    args = _sequence_args(src, out, "--voxel-size", str(DX), "--no-progress", "--threads", "1")
+    cmd = [sys.executable, "-m", "o3d_fluidsurf", *args]
     env = dict(os.environ, OMP_NUM_THREADS="1")
     proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.PIPE, env=env, cwd=ROOT)
     try:
@@ -488,19 +411,8 @@ def test_acceptance_all_frames(tmp_path, seq_dir, where):
     if not os.path.exists(vdb_print):
         pytest.skip("vdb_print (libopenvdb-tools) is not installed")
     out = tmp_path / "out"
-    cmd = [
-        sys.executable,
-        "-m",
-        "o3d_fluidsurf",
-        "sequence",
-        str(seq_dir / "fluid_{}.bgeo"),
-        "-o",
-        str(out / "surface_{}.vdb"),
-        "--mesh",
-        str(out / "mesh_{}.ply"),
-        "--no-progress",
-        *where,
-    ]
+    args = _sequence_args(seq_dir, out, "--no-progress", *where, vdb="surface_{}.vdb", mesh="mesh_{}.ply")
+    cmd = [sys.executable, "-m", "o3d_fluidsurf", *args]
     run = subprocess.run(cmd, check=False, capture_output=True, text=True, cwd=ROOT, timeout=1800)
     assert run.returncode == 0, run.stderr
     assert _summary(run.stdout) == {"frames": 26, "done": 26, "skipped": 0, "failed": 0}
@@ -537,10 +449,10 @@ def test_worker_death_becomes_a_failed_frame(random_model):
 
     frames = [ball_particles(600, 0.3, seed=s) for s in range(3)]
     plan = run_mod._plan(
-        frames_mod._as_frames(frames),
+        frames_mod.as_frames(frames),
         0.06,
         params=fs.ReconstructionParams(),
-        model=executors_mod._ModelRef.of(random_model),
+        model=executors_mod.ModelRef.of(random_model),
         device="cpu",
         threads=1,
         vdb=None,
@@ -567,7 +479,7 @@ def test_tasks_carry_absolute_paths(tmp_path, monkeypatch, seq_dir):
         frames,
         DX,
         params=fs.ReconstructionParams(),
-        model=executors_mod._ModelRef.of(None),
+        model=executors_mod.ModelRef.of(None),
         device="cpu",
         threads=1,
         vdb="out/s_{}.vdb",
@@ -577,7 +489,7 @@ def test_tasks_carry_absolute_paths(tmp_path, monkeypatch, seq_dir):
         keep_surfaces=False,
     )
     for task, k in zip(plan.items, (1, 2)):
-        assert isinstance(task, executors_mod._FrameTask)
+        assert isinstance(task, executors_mod.FrameTask)
         assert task.frame.source == tmp_path / "in" / f"fluid_{k}.bgeo"
         assert task.vdb == str(tmp_path / "out" / f"s_{k}.vdb") and task.mesh == str(tmp_path / "out" / f"m_{k}.ply")
         # what is shown to the user stays as written
@@ -613,7 +525,7 @@ def test_worker_processes_compile_kernels_after_their_thread_cap(tmp_path):
     import subprocess
     import sys
 
-    from o3d_fluidsurf.engine.features import particle_density
+    from o3d_fluidsurf.engine.neighbors import particle_density
 
     particle_density(np.random.default_rng(0).uniform(0, 3, (50, 3)))
     script = tmp_path / "worker_compile.py"
@@ -624,7 +536,7 @@ import multiprocessing as mp
 def job():
     import numba
     import numpy as np
-    from o3d_fluidsurf.engine.features import particle_density
+    from o3d_fluidsurf.engine.neighbors import particle_density
     rho = particle_density(np.random.default_rng(0).uniform(0, 3, (50, 3)))  # from the cache: threads start
     f = numba.njit(parallel=True)(lambda a: a.sum())  # a fresh compile rereads NUMBA_*
     return float(f(np.ones(100))) + float(rho.min() > 0), numba.config.NUMBA_NUM_THREADS

@@ -213,14 +213,20 @@ def test_volume_matches_monte_carlo(kind):
 # --------------------------------------------------------------------------- erosion and shells
 
 
+def _shape_and_depth(kind: str, seed: int, frac: float) -> tuple[np.random.Generator, S.Shape, float]:
+    """A random shape of ``kind`` (from ``seed``), the generator after it, and the depth
+    ``frac`` of half its bounding box's smallest side."""
+    rng = np.random.default_rng(seed)
+    shape = make_shape(kind, rng)
+    lo, hi = shape.bounding_box()
+    return rng, shape, frac * 0.5 * float((hi - lo).min())
+
+
 @pytest.mark.parametrize("kind", ALL_KINDS)
 @SETTINGS
 @given(seed=st.integers(0, 2**31 - 1), frac=st.floats(0.05, 0.6))
 def test_eroded_is_the_sublevel_set(kind, seed, frac):
-    rng = np.random.default_rng(seed)
-    shape = make_shape(kind, rng)
-    lo, hi = shape.bounding_box()
-    delta = frac * 0.5 * float((hi - lo).min())
+    rng, shape, delta = _shape_and_depth(kind, seed, frac)
     inner = shape.eroded(delta)
     x = probe_points(shape, rng, m=3000, pad=0.0)
     phi = shape.sdf(x)
@@ -245,10 +251,7 @@ def test_eroded_pointed_cone_apex_inside_slab():
 @SETTINGS
 @given(seed=st.integers(0, 2**31 - 1), frac=st.floats(0.1, 0.5))
 def test_shell_sdf_is_exact(kind, seed, frac):
-    rng = np.random.default_rng(seed)
-    shape = make_shape(kind, rng)
-    lo, hi = shape.bounding_box()
-    delta = frac * 0.5 * float((hi - lo).min())
+    rng, shape, delta = _shape_and_depth(kind, seed, frac)
     shell = S.Shell(shape, delta)
     s = _spacing(shape)
     samples = [surface_samples(shape, s)]

@@ -7,6 +7,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+from conftest import tiny_training
 
 from training._pkg import load_checkpoint
 from training.dataset import generate, generate_shard, load_spec, load_split
@@ -49,13 +50,7 @@ def test_training_smoke_loss_goes_down(tiny_data, tmp_path):
         data_root=str(tiny_data),
         out=str(tmp_path / "run"),
         epochs=10,
-        batch=32,
-        lr=3e-3,
-        channels=(4, 8, 8, 16),
-        hidden=(16, 8),
-        generate_missing=False,
-        progress=False,
-        max_steps=300,
+        **tiny_training(batch=32, max_steps=300),
     )
     hist = json.loads((tmp_path / "run" / "history.json").read_text())
     first, last = hist[0], hist[-1]
@@ -71,16 +66,7 @@ def test_resumed_training_equals_uninterrupted(tiny_data, tmp_path):
 
     from training.train import train
 
-    kw = dict(
-        data_root=str(tiny_data),
-        batch=64,
-        lr=3e-3,
-        channels=(4, 8, 8, 16),
-        hidden=(16, 8),
-        generate_missing=False,
-        progress=False,
-        threads=1,
-    )
+    kw = tiny_training(data_root=str(tiny_data), batch=64, threads=1)
     straight = train(str(TINY), out=str(tmp_path / "a"), epochs=2, **kw)
     train(str(TINY), out=str(tmp_path / "b"), epochs=1, **kw)  # stopped after epoch 1 …
     resumed = train(str(TINY), out=str(tmp_path / "b"), epochs=2, **kw)  # … and resumed

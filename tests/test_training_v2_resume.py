@@ -12,6 +12,7 @@ from pathlib import Path
 
 import pytest
 import torch
+from conftest import tiny_training
 
 from training._pkg import load_checkpoint
 from training.dataset import generate, load_spec
@@ -19,17 +20,7 @@ from training.train import main, train
 
 ROOT = Path(__file__).resolve().parents[1]
 TINY_V2 = ROOT / "data_specs" / "tiny_v2.yaml"
-KW = dict(
-    batch=32,
-    lr=3e-3,
-    channels=(4, 8, 8, 16),
-    hidden=(16, 8),
-    generate_missing=False,
-    progress=False,
-    threads=1,
-    schedule="cosine",
-    warmup=3,
-)
+KW = tiny_training(batch=32, threads=1, schedule="cosine", warmup=3)
 
 
 @pytest.fixture(scope="module")

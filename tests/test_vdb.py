@@ -10,6 +10,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+from conftest import noisy_field
 
 from o3d_fluidsurf.errors import InputError, VDBError
 from o3d_fluidsurf.structures.blocks import BlockGrid
@@ -181,12 +182,7 @@ def test_truncated_band_round_trips(tmp_path: Path, monkeypatch: pytest.MonkeyPa
 def test_noisy_field_needs_no_repair(seed: int, tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
     """Signed flood fill alone reproduces even a field of random ±band jumps: the writer
     makes the ±band nodes next to a sign change active, so the fill cannot err."""
-    rng = np.random.default_rng(seed)
-    h, band = 0.1, 0.3
-    shape = (30, 27, 25)
-    vals = rng.choice([-band, band, 0.0], size=shape, p=[0.45, 0.45, 0.1])
-    vals = np.clip(vals + rng.normal(0.0, 0.05, shape) * (rng.random(shape) < 0.3), -band, band)
-    s = FluidSurface.from_dense(vals, origin=rng.integers(-50, 50, 3) * h, voxel_size=h, band=band)
+    s = noisy_field(seed, (30, 27, 25))
     monkeypatch.setattr(vdb_mod, "_verify_and_fix", lambda *args: None)  # no safety net
     path = tmp_path / "noise.vdb"
     s.to_vdb(path)
@@ -278,11 +274,17 @@ def test_failed_write_leaves_no_file_and_keeps_the_old_one(
     target = tmp_path / "out.vdb"
     target.write_bytes(b"previous content")
 
-    def broken(_vdb, path, _grid):
-        Path(path).write_bytes(b"half a file")
-        raise RuntimeError("disk full")
+    real = vdb_mod.import_openvdb()
 
-    monkeypatch.setattr(vdb_mod, "_write_file", broken)
+    class Broken:  # the real bindings, but a write that fails half-way
+        def __getattr__(self, name: str):
+            return getattr(real, name)
+
+        def write(self, path, _grids):
+            Path(path).write_bytes(b"half a file")
+            raise RuntimeError("disk full")
+
+    monkeypatch.setattr(vdb_mod, "import_openvdb", lambda: Broken())
     with pytest.raises(VDBError, match="disk full"):
         sphere_surface.to_vdb(target)
     assert sorted(os.listdir(tmp_path)) == ["out.vdb"]

@@ -2,7 +2,8 @@
 
 from __future__ import annotations
 
-from o3d_fluidsurf.engine.features import KERNEL_RADIUS, cell_features, particle_density
+from o3d_fluidsurf.engine.features import KERNEL_RADIUS, cell_features
+from o3d_fluidsurf.engine.neighbors import particle_density
 from o3d_fluidsurf.formats.atomic import atomic_output
 from o3d_fluidsurf.model.checkpoints import load_checkpoint, save_checkpoint
 from o3d_fluidsurf.model.network import FluidSDFNet

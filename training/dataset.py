@@ -29,6 +29,7 @@ import json
 import os
 import sys
 import time
+from collections.abc import Callable
 from dataclasses import dataclass, field, replace
 from pathlib import Path
 from typing import Any
@@ -166,6 +167,23 @@ def _pick(rng: np.random.Generator, table: dict[Any, float]) -> Any:
     return keys[int(rng.choice(len(keys), p=w / w.sum()))]
 
 
+def _strategy_body(
+    spec: DatasetSpec, rng: np.random.Generator, shape: Any, strategy: str
+) -> tuple[Any, Callable[[np.ndarray], np.ndarray] | None]:
+    """The body ``strategy`` makes of ``shape`` (inverted in a box, a thin sheet, or itself) and, for
+    the inverted one, which points count (those ``WALL_CLEARANCE`` from its walls; else None)."""
+    from . import shapes
+
+    if strategy == "inverted":
+        lo, hi = shape.bounding_box()
+        pad = WALL_CLEARANCE + 3.0  # surface nodes of the shape stay ≥ 8Δx from the walls
+        body = shapes.Inverted(shape, lo - pad, hi + pad)
+        return body, lambda x: body.wall_distance(x) >= WALL_CLEARANCE
+    if strategy == "thin_sheet":
+        return shapes.Shell(shape, float(rng.uniform(*spec.thin_sheet_delta))), None
+    return shape, None
+
+
 def _body(spec: DatasetSpec, rng: np.random.Generator):
     """One sampled body → (particles (N,3) cell units, target sdf, valid-centre mask fn, tag)."""
     from . import sampling, shapes
@@ -181,16 +199,7 @@ def _body(spec: DatasetSpec, rng: np.random.Generator):
     strategy = _pick(rng, {k: v["weight"] for k, v in spec.strategies.items()})
     ppc = _pick(rng, spec.strategies[strategy]["ppc"])
     shape = shapes.random_shape(kind, rng, 1.0)
-    valid = None
-    if strategy == "inverted":
-        lo, hi = shape.bounding_box()
-        pad = WALL_CLEARANCE + 3.0  # surface nodes of the shape stay ≥ 8Δx from the walls
-        body = shapes.Inverted(shape, lo - pad, hi + pad)
-        valid = lambda x: body.wall_distance(x) >= WALL_CLEARANCE  # noqa: E731
-    elif strategy == "thin_sheet":
-        body = shapes.Shell(shape, float(rng.uniform(*spec.thin_sheet_delta)))
-    else:
-        body = shape
+    body, valid = _strategy_body(spec, rng, shape, strategy)
     # blocks on nodes |φ| ≤ 2Δx never see particles deeper than ~13Δx (sampling.py)
     # "tiled": cached periodic Poisson-disk tiles under a random rotation and shift, then
     # fresh jitter — ~6–75× faster than growing each body (sampling.py measures it)
@@ -284,35 +293,28 @@ def _body_v2(spec: DatasetSpec, rng: np.random.Generator):
         depth = MAX_DEPTH if base_kind == "regular" else None
         particles, body, name = _deform(spec, rng, base, particles, sampling.GAP_CELLS, depth)
         return particles, body, None, f"{kind}/deformed-{base_kind}-{name}/{ppc:g}"
-    valid = None
-    if strategy == "inverted":
-        lo, hi = shape.bounding_box()
-        pad = WALL_CLEARANCE + 3.0
-        body = shapes.Inverted(shape, lo - pad, hi + pad)
-        valid = lambda x: body.wall_distance(x) >= WALL_CLEARANCE  # noqa: E731
-    elif strategy == "thin_sheet":
-        body = shapes.Shell(shape, float(rng.uniform(*spec.thin_sheet_delta)))
-    else:
-        body = shape
+    body, valid = _strategy_body(spec, rng, shape, strategy)
     particles = sampling.sample_particles(body, 1.0, ppc, rng, max_depth=MAX_DEPTH, method="tiled")
     return particles, body, valid, f"{kind}/{strategy}/{ppc:g}"
 
 
-def _samples_from_body_v2(spec, rng, particles, body, valid, limit):
-    """As :func:`_samples_from_body`; mesh targets are evaluated only near their surface."""
-    if particles.shape[0] == 0:
-        return None
+def _feature_nodes(particles: np.ndarray) -> tuple[Any, np.ndarray]:
+    """The cell features of ``particles`` and every node of their bounding box padded by 3–4 cells: ``(K, 3) int64``."""
     feats = cell_features(particles, 1.0 / particle_density(particles))
     lo = np.floor(particles.min(axis=0)).astype(np.int64) - 3
     hi = np.ceil(particles.max(axis=0)).astype(np.int64) + 4
     axes = [np.arange(a, b) for a, b in zip(lo, hi)]
-    nodes = np.stack(np.meshgrid(*axes, indexing="ij"), -1).reshape(-1, 3)
-    band = getattr(body, "band", None)
-    if band is not None:
-        nodes = nodes[band(nodes.astype(np.float64), CENTRE_BAND)]
-        if nodes.shape[0] == 0:
-            return None
-    phi = body.sdf(nodes.astype(np.float64))
+    return feats, np.stack(np.meshgrid(*axes, indexing="ij"), -1).reshape(-1, 3)
+
+
+def _pick_centres(
+    rng: np.random.Generator,
+    nodes: np.ndarray,
+    phi: np.ndarray,
+    valid: Callable[[np.ndarray], np.ndarray] | None,
+    limit: int,
+) -> np.ndarray | None:
+    """Up to ``limit`` random nodes with ``|φ| ≤ CENTRE_BAND`` (and ``valid``); None if there are none."""
     ok = np.abs(phi) <= CENTRE_BAND
     if valid is not None:
         ok &= valid(nodes.astype(np.float64))
@@ -320,7 +322,22 @@ def _samples_from_body_v2(spec, rng, particles, body, valid, limit):
     if centres.shape[0] == 0:
         return None
     take = rng.choice(centres.shape[0], size=min(limit, centres.shape[0]), replace=False)
-    centres = centres[take]
+    return centres[take]
+
+
+def _samples_from_body_v2(spec, rng, particles, body, valid, limit):
+    """As :func:`_samples_from_body`; mesh targets are evaluated only near their surface."""
+    if particles.shape[0] == 0:
+        return None
+    feats, nodes = _feature_nodes(particles)
+    band = getattr(body, "band", None)
+    if band is not None:
+        nodes = nodes[band(nodes.astype(np.float64), CENTRE_BAND)]
+        if nodes.shape[0] == 0:
+            return None
+    centres = _pick_centres(rng, nodes, body.sdf(nodes.astype(np.float64)), valid, limit)
+    if centres is None:
+        return None
     blocks = feats.gather_boxes(centres - BLOCK_CELLS // 2, BLOCK_CELLS)
     targets = body.sdf((centres[:, None, :] + OFFSETS[None]).reshape(-1, 3).astype(np.float64)).reshape(-1, 27)
     return blocks.astype(np.float32), targets.astype(np.float32)
@@ -329,20 +346,10 @@ def _samples_from_body_v2(spec, rng, particles, body, valid, limit):
 def _samples_from_body(spec, rng, particles, sdf, valid, limit):
     if particles.shape[0] == 0:
         return None
-    feats = cell_features(particles, 1.0 / particle_density(particles))
-    lo = np.floor(particles.min(axis=0)).astype(np.int64) - 3
-    hi = np.ceil(particles.max(axis=0)).astype(np.int64) + 4
-    axes = [np.arange(a, b) for a, b in zip(lo, hi)]
-    nodes = np.stack(np.meshgrid(*axes, indexing="ij"), -1).reshape(-1, 3)
-    phi = sdf(nodes.astype(np.float64))
-    ok = np.abs(phi) <= CENTRE_BAND
-    if valid is not None:
-        ok &= valid(nodes.astype(np.float64))
-    centres = nodes[ok]
-    if centres.shape[0] == 0:
+    feats, nodes = _feature_nodes(particles)
+    centres = _pick_centres(rng, nodes, sdf(nodes.astype(np.float64)), valid, limit)
+    if centres is None:
         return None
-    take = rng.choice(centres.shape[0], size=min(limit, centres.shape[0]), replace=False)
-    centres = centres[take]
     blocks = feats.gather_boxes(centres - BLOCK_CELLS // 2, BLOCK_CELLS)
     targets = sdf((centres[:, None, :] + OFFSETS[None]).reshape(-1, 3)).reshape(-1, 27)
     return blocks.astype(np.float32), targets.astype(np.float32)

@@ -14,7 +14,6 @@ precision and a translation by whole blocks translates the output exactly.
 
 from __future__ import annotations
 
-import math
 from collections.abc import Callable
 from dataclasses import dataclass
 from typing import Any
@@ -22,7 +21,8 @@ from typing import Any
 import numpy as np
 
 from o3d_fluidsurf.errors import InputError
-from o3d_fluidsurf.kernels.runtime import HAVE_NUMBA, njit, pack_key, prange
+from o3d_fluidsurf.kernels import mesh_distance, splats
+from o3d_fluidsurf.kernels.runtime import use_compiled
 from o3d_fluidsurf.structures.blocks import BLOCK, BlockGrid, pack_keys, unpack_keys
 from o3d_fluidsurf.structures.particles import as_positions, check_voxel_size
 from o3d_fluidsurf.surface import FluidSurface
@@ -36,6 +36,8 @@ __all__ = [
     "neighbor_pairs",
     "neighbor_sums",
     "node_coordinates",
+    "SplatKernels",
+    "splat_kernels",
     "surface_from_blocks",
 ]
 
@@ -106,61 +108,61 @@ def neighbor_pairs(
     return np.concatenate(qs), np.concatenate(js), np.concatenate(ds)
 
 
-def _neighbor_sums_py(x, sorted_keys, order, cell, radius, hs, out):  # pragma: no cover - compiled
-    """Per particle, over its neighbours ``j`` closer than ``radius`` (itself included):
-    ``out[i] = [Σ w, Σ w d (3), Σ w d dᵀ (xx, xy, xz, yy, yz, zz), count, Σ P(|d| / hs)]``
-    with ``d = x_j − x_i``, ``w = 1 − (|d| / radius)³`` and ``P`` the M4 cubic spline.
-    A cell list of cell size ``cell >= radius``: the 3×3 cells around, z-runs consecutive."""
-    n = x.shape[0]
-    r2 = radius * radius
-    for i in prange(n):
-        gx = int(math.floor(x[i, 0] / cell))
-        gy = int(math.floor(x[i, 1] / cell))
-        gz = int(math.floor(x[i, 2] / cell))
-        acc = np.zeros(13)
-        for a in range(-1, 2):
-            for b in range(-1, 2):
-                k0 = pack_key(gx + a, gy + b, gz - 1)
-                start = np.searchsorted(sorted_keys, k0)
-                end = np.searchsorted(sorted_keys, k0 + 3)
-                for s in range(start, end):
-                    j = order[s]
-                    dx = x[j, 0] - x[i, 0]
-                    dy = x[j, 1] - x[i, 1]
-                    dz = x[j, 2] - x[i, 2]
-                    d2 = dx * dx + dy * dy + dz * dz
-                    if d2 < r2:
-                        d = math.sqrt(d2)
-                        t = d / radius
-                        w = 1.0 - t * t * t
-                        acc[0] += w
-                        acc[1] += w * dx
-                        acc[2] += w * dy
-                        acc[3] += w * dz
-                        acc[4] += w * dx * dx
-                        acc[5] += w * dx * dy
-                        acc[6] += w * dx * dz
-                        acc[7] += w * dy * dy
-                        acc[8] += w * dy * dz
-                        acc[9] += w * dz * dz
-                        acc[10] += 1.0
-                        q = d / hs
-                        u2 = max(2.0 - q, 0.0)
-                        u1 = max(1.0 - q, 0.0)
-                        acc[11] += 0.25 * u2 * u2 * u2 - u1 * u1 * u1
-        for c in range(12):
-            out[i, c] = acc[c]
+@dataclass(frozen=True)
+class SplatKernels:
+    """The baselines' loops, all compiled or all plain Python (:func:`splat_kernels`).
+
+    Signatures and meaning: :mod:`o3d_fluidsurf.kernels.splats` and
+    :mod:`o3d_fluidsurf.kernels.mesh_distance`.
+    """
+
+    compiled: bool
+    block_ranges: Callable[..., np.ndarray]
+    expand_pairs: Callable[..., None]
+    neighbor_sums: Callable[..., None]
+    scatter_zb: Callable[..., None]
+    scatter_cubic: Callable[..., None]
+    scatter_aniso: Callable[..., None]
+    triangle_distances: Callable[..., None]
+
+
+def splat_kernels(compiled: bool | None = None) -> SplatKernels:
+    """The baselines' kernels: compiled, or their plain-Python loops (the same arithmetic).
+
+    ``compiled`` None asks :func:`~o3d_fluidsurf.kernels.runtime.use_compiled`, the
+    package's one switch (``O3D_FLUIDSURF_KERNELS=reference``); the plain loops are what a
+    machine without numba runs, slow but exact.
+    """
+    if use_compiled() if compiled is None else compiled:
+        return SplatKernels(
+            True,
+            splats.block_ranges,
+            splats.expand_pairs,
+            splats.neighbor_sums,
+            splats.scatter_zb,
+            splats.scatter_cubic,
+            splats.scatter_aniso,
+            mesh_distance.triangle_distances,
+        )
+    return SplatKernels(
+        False,
+        splats.block_ranges_py,
+        splats.expand_pairs_py,
+        splats.neighbor_sums_py,
+        splats.scatter_zb_py,
+        splats.scatter_cubic_py,
+        splats.scatter_aniso_py,
+        mesh_distance.triangle_distances_py,
+    )
 
 
 def neighbor_sums(points: np.ndarray, radius: float, hs: float) -> np.ndarray:
     """The neighbour sums of Yu & Turk's kernels in one compiled pass, ``(N, 12) float64``.
 
     Columns: ``Σ w``, ``Σ w d`` (3), ``Σ w d dᵀ`` (xx, xy, xz, yy, yz, zz), neighbour count
-    (itself included), ``Σ P(|d| / hs)`` — see :func:`_neighbor_sums_py`. The reference
-    is the same sums over :func:`neighbor_pairs`.
+    (itself included), ``Σ P(|d| / hs)`` — see :func:`o3d_fluidsurf.kernels.splats.neighbor_sums_py`.
+    The reference is the same sums over :func:`neighbor_pairs`.
     """
-    if not HAVE_NUMBA:  # pragma: no cover
-        raise ImportError("the baselines need numba (a dependency of o3d_fluidsurf)")
     # cells relative to the data's corner keep the keys small and the offsets exact
     x = np.ascontiguousarray(points - points.min(axis=0))
     cell = radius * (1.0 + 1e-9)
@@ -168,7 +170,7 @@ def neighbor_sums(points: np.ndarray, radius: float, hs: float) -> np.ndarray:
     keys = pack_keys(g)
     order = np.argsort(keys, kind="stable")
     out = np.empty((x.shape[0], 12), np.float64)
-    _neighbor_sums(x, keys[order], order.astype(np.int64), cell, radius, hs, out)
+    splat_kernels().neighbor_sums(x, keys[order], order.astype(np.int64), cell, radius, hs, out)
     return out
 
 
@@ -253,37 +255,6 @@ class BlockScatter:
         return int(self.block_coords.shape[0])
 
 
-def _block_ranges_py(u, reach):  # pragma: no cover - compiled below
-    """Per particle the inclusive block range its reach box touches, ``(N, 6) int64``."""
-    n = u.shape[0]
-    out = np.empty((n, 6), np.int64)
-    for p in range(n):
-        for a in range(3):
-            lo = int(math.ceil(u[p, a] - reach[p, a]))
-            hi = int(math.floor(u[p, a] + reach[p, a]))
-            out[p, a] = lo >> 3
-            out[p, 3 + a] = hi >> 3
-    return out
-
-
-def _expand_pairs_py(ranges, counts_offsets, out_blocks, out_particles):  # pragma: no cover
-    n = ranges.shape[0]
-    for p in range(n):
-        s = counts_offsets[p]
-        for i in range(ranges[p, 0], ranges[p, 3] + 1):
-            for j in range(ranges[p, 1], ranges[p, 4] + 1):
-                for k in range(ranges[p, 2], ranges[p, 5] + 1):
-                    out_blocks[s, 0] = i
-                    out_blocks[s, 1] = j
-                    out_blocks[s, 2] = k
-                    out_particles[s] = p
-                    s += 1
-
-
-_block_ranges = njit(cache=True, nogil=True)(_block_ranges_py)
-_expand_pairs = njit(cache=True, nogil=True)(_expand_pairs_py)
-
-
 def make_scatter(positions: np.ndarray, h: float, reach: np.ndarray | float) -> BlockScatter:
     """Group particles by the node blocks their reach touches.
 
@@ -299,8 +270,6 @@ def make_scatter(positions: np.ndarray, h: float, reach: np.ndarray | float) -> 
     -------
     BlockScatter
     """
-    if not HAVE_NUMBA:  # pragma: no cover - numba is a dependency
-        raise ImportError("the baselines need numba (a dependency of o3d_fluidsurf)")
     n = positions.shape[0]
     r = np.broadcast_to(np.asarray(reach, dtype=np.float64).reshape(-1, 1) if np.ndim(reach) == 1 else reach, (n, 3))
     r = np.ascontiguousarray(r, dtype=np.float64) / h
@@ -310,12 +279,13 @@ def make_scatter(positions: np.ndarray, h: float, reach: np.ndarray | float) -> 
     lo = np.floor((g - r).min(axis=0)).astype(np.int64) - 1
     origin = np.floor_divide(lo, BLOCK) * BLOCK
     u = np.ascontiguousarray(g - origin)
-    ranges = _block_ranges(u, r)
+    kernels = splat_kernels()
+    ranges = kernels.block_ranges(u, r)
     per = np.prod(ranges[:, 3:] - ranges[:, :3] + 1, axis=1)
     offs = np.concatenate([[0], np.cumsum(per)]).astype(np.int64)
     blocks = np.empty((int(offs[-1]), 3), np.int64)
     parts = np.empty(int(offs[-1]), np.int64)
-    _expand_pairs(ranges, offs, blocks, parts)
+    kernels.expand_pairs(ranges, offs, blocks, parts)
     keys = pack_keys(blocks)
     order = np.argsort(keys, kind="stable")
     keys = keys[order]
@@ -346,128 +316,3 @@ def surface_from_blocks(
     stats.setdefault("blocks", int(keep.sum()))
     stats.setdefault("nodes_evaluated", int(scatter.n_blocks) * BLOCK**3)
     return FluidSurface(grid, h, scatter.origin_index, band, stats)
-
-
-# ----------------------------------------------------- compiled scatters
-def _scatter_zb_py(block_coords, offsets, particles, u, radius, acc):  # pragma: no cover
-    """Zhu–Bridson sums per node: ``acc[..., 0] = Σ k``, ``acc[..., 1:4] = Σ k (x_p − x)``.
-
-    ``k(s) = max(0, 1 − s²)³``, ``s = |x − x_p| / radius`` (node units).
-    """
-    nb = block_coords.shape[0]
-    r2 = radius * radius
-    for b in prange(nb):
-        bx = block_coords[b, 0] * 8
-        by = block_coords[b, 1] * 8
-        bz = block_coords[b, 2] * 8
-        for s in range(offsets[b], offsets[b + 1]):
-            p = particles[s]
-            px, py, pz = u[p, 0], u[p, 1], u[p, 2]
-            i0 = max(int(math.ceil(px - radius)) - bx, 0)
-            i1 = min(int(math.floor(px + radius)) - bx, 7)
-            j0 = max(int(math.ceil(py - radius)) - by, 0)
-            j1 = min(int(math.floor(py + radius)) - by, 7)
-            k0 = max(int(math.ceil(pz - radius)) - bz, 0)
-            k1 = min(int(math.floor(pz + radius)) - bz, 7)
-            for i in range(i0, i1 + 1):
-                dx = px - (bx + i)
-                for j in range(j0, j1 + 1):
-                    dy = py - (by + j)
-                    for k in range(k0, k1 + 1):
-                        dz = pz - (bz + k)
-                        d2 = dx * dx + dy * dy + dz * dz
-                        if d2 < r2:
-                            t = 1.0 - d2 / r2
-                            w = t * t * t
-                            acc[b, i, j, k, 0] += w
-                            acc[b, i, j, k, 1] += w * dx
-                            acc[b, i, j, k, 2] += w * dy
-                            acc[b, i, j, k, 3] += w * dz
-
-
-def _scatter_cubic_py(block_coords, offsets, particles, u, support, weight, acc):  # pragma: no cover
-    """``acc[node] += weight_p · W(|x − x_p|)``, splashsurf's cubic spline of compact
-    support ``support`` (node units): ``σ = 8 / (π support³)``, ``q = r / support``,
-    ``σ (6 (q³ − q²) + 1)`` for ``q <= 1/2``, ``2σ (1 − q)³`` for ``q <= 1``."""
-    nb = block_coords.shape[0]
-    r2 = support * support
-    sigma = 8.0 / (math.pi * support**3)
-    for b in prange(nb):
-        bx = block_coords[b, 0] * 8
-        by = block_coords[b, 1] * 8
-        bz = block_coords[b, 2] * 8
-        for s in range(offsets[b], offsets[b + 1]):
-            p = particles[s]
-            px, py, pz = u[p, 0], u[p, 1], u[p, 2]
-            wp = weight[p] * sigma
-            i0 = max(int(math.ceil(px - support)) - bx, 0)
-            i1 = min(int(math.floor(px + support)) - bx, 7)
-            j0 = max(int(math.ceil(py - support)) - by, 0)
-            j1 = min(int(math.floor(py + support)) - by, 7)
-            k0 = max(int(math.ceil(pz - support)) - bz, 0)
-            k1 = min(int(math.floor(pz + support)) - bz, 7)
-            for i in range(i0, i1 + 1):
-                dx = px - (bx + i)
-                for j in range(j0, j1 + 1):
-                    dy = py - (by + j)
-                    for k in range(k0, k1 + 1):
-                        dz = pz - (bz + k)
-                        d2 = dx * dx + dy * dy + dz * dz
-                        if d2 < r2:
-                            q = math.sqrt(d2) / support
-                            if q <= 0.5:
-                                w = 6.0 * (q * q * q - q * q) + 1.0
-                            else:
-                                t = 1.0 - q
-                                w = 2.0 * t * t * t
-                            acc[b, i, j, k] += wp * w
-
-
-def _scatter_aniso_py(block_coords, offsets, particles, u, g, reach, weight, acc):  # pragma: no cover
-    """``acc[node] += weight_p · P(|G_p (x − x_p)|)``, ``P`` the M4 cubic spline (support 2).
-
-    ``g`` is ``(N, 3, 3)`` in inverse node units; ``reach (N, 3)`` bounds the support's box.
-    """
-    nb = block_coords.shape[0]
-    for b in prange(nb):
-        bx = block_coords[b, 0] * 8
-        by = block_coords[b, 1] * 8
-        bz = block_coords[b, 2] * 8
-        for s in range(offsets[b], offsets[b + 1]):
-            p = particles[s]
-            px, py, pz = u[p, 0], u[p, 1], u[p, 2]
-            i0 = max(int(math.ceil(px - reach[p, 0])) - bx, 0)
-            i1 = min(int(math.floor(px + reach[p, 0])) - bx, 7)
-            j0 = max(int(math.ceil(py - reach[p, 1])) - by, 0)
-            j1 = min(int(math.floor(py + reach[p, 1])) - by, 7)
-            k0 = max(int(math.ceil(pz - reach[p, 2])) - bz, 0)
-            k1 = min(int(math.floor(pz + reach[p, 2])) - bz, 7)
-            g00, g01, g02 = g[p, 0, 0], g[p, 0, 1], g[p, 0, 2]
-            g10, g11, g12 = g[p, 1, 0], g[p, 1, 1], g[p, 1, 2]
-            g20, g21, g22 = g[p, 2, 0], g[p, 2, 1], g[p, 2, 2]
-            wp = weight[p]
-            for i in range(i0, i1 + 1):
-                dx = (bx + i) - px
-                for j in range(j0, j1 + 1):
-                    dy = (by + j) - py
-                    for k in range(k0, k1 + 1):
-                        dz = (bz + k) - pz
-                        a0 = g00 * dx + g01 * dy + g02 * dz
-                        a1 = g10 * dx + g11 * dy + g12 * dz
-                        a2 = g20 * dx + g21 * dy + g22 * dz
-                        q2 = a0 * a0 + a1 * a1 + a2 * a2
-                        if q2 < 4.0:
-                            q = math.sqrt(q2)
-                            t = 2.0 - q
-                            w = 0.25 * t * t * t
-                            if q < 1.0:
-                                t1 = 1.0 - q
-                                w -= t1 * t1 * t1
-                            acc[b, i, j, k] += wp * w
-
-
-_jit = njit(cache=True, nogil=True, parallel=True)
-scatter_zb = _jit(_scatter_zb_py)
-scatter_cubic = _jit(_scatter_cubic_py)
-scatter_aniso = _jit(_scatter_aniso_py)
-_neighbor_sums = _jit(_neighbor_sums_py)

@@ -59,7 +59,7 @@ from o3d_fluidsurf.baselines._common import (
     make_scatter,
     neighbor_pairs,
     neighbor_sums,
-    scatter_aniso,
+    splat_kernels,
     surface_from_blocks,
 )
 from o3d_fluidsurf.errors import InputError
@@ -215,7 +215,7 @@ def anisotropic(
     sc = make_scatter(kp["centres"], h, reach)
     acc = np.zeros((sc.n_blocks, 8, 8, 8), np.float64)
     # node units: G scales by h, the weight V det(G) / π is dimensionless
-    scatter_aniso(
+    splat_kernels().scatter_aniso(
         sc.block_coords,
         sc.offsets,
         sc.particles,

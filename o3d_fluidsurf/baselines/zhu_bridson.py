@@ -24,7 +24,13 @@ from typing import Any
 
 import numpy as np
 
-from o3d_fluidsurf.baselines._common import DEFAULT_BAND_H, check_inputs, make_scatter, scatter_zb, surface_from_blocks
+from o3d_fluidsurf.baselines._common import (
+    DEFAULT_BAND_H,
+    check_inputs,
+    make_scatter,
+    splat_kernels,
+    surface_from_blocks,
+)
 from o3d_fluidsurf.surface import FluidSurface
 
 __all__ = ["zhu_bridson"]
@@ -60,7 +66,7 @@ def zhu_bridson(
     big_r = dp * _positive(neighborhood_factor, "neighborhood_factor")
     sc = make_scatter(p, h, big_r)
     acc = np.zeros((sc.n_blocks, 8, 8, 8, 4), np.float64)
-    scatter_zb(sc.block_coords, sc.offsets, sc.particles, sc.u, big_r / h, acc)
+    splat_kernels().scatter_zb(sc.block_coords, sc.offsets, sc.particles, sc.u, big_r / h, acc)
     sw = acc[..., 0]
     has = sw > 0.0
     # acc[..., 1:] / Σw is x̄ − x in node units

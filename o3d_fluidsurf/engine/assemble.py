@@ -23,18 +23,21 @@ class Assembled(NamedTuple):
     nodes_outside: int
 
 
-def assemble(tiles: np.ndarray, values: np.ndarray, labels: np.ndarray, band: float) -> Assembled:
+def assemble(
+    tiles: np.ndarray, values: np.ndarray, labels: np.ndarray, band: float, *, compiled: bool | None = None
+) -> Assembled:
     """Keep the blocks of ``values`` with a node below ``+band``.
 
     tiles : (T, 3) int64, tile coordinates; values : (T, E, E, E) float32, φ per tile node
-    (E a multiple of 8); labels : (T, E, E, E) int8, the final pruning labels; band : float.
+    (E a multiple of 8); labels : (T, E, E, E) int8, the final pruning labels; band : float;
+    compiled : the kernels or the numpy reference (None: the kernels' switch, asked here only).
     """
     edge = values.shape[1]
     per = edge // BLOCK
     r = np.arange(per)
     rel = np.stack(np.meshgrid(r, r, r, indexing="ij"), axis=-1).reshape(-1, 3)
     coords = (tiles[:, None, :] * per + rel[None]).reshape(-1, 3)
-    if use_compiled():
+    if use_compiled() if compiled is None else compiled:
         return _assemble_compiled(values, labels, band, coords, rel, per)
     return _assemble_numpy(tiles, values, labels, band, coords, per)
 

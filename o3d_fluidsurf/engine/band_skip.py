@@ -21,10 +21,79 @@ import math
 
 import numpy as np
 
-from o3d_fluidsurf.engine.pruning import INFER, INSIDE, OUTSIDE
+from o3d_fluidsurf.engine.infer import STAGGERS, Inference, Inferred, Skipped
+from o3d_fluidsurf.engine.pruning import INFER, INSIDE, OUTSIDE, stagger_flags
 from o3d_fluidsurf.structures.blocks import pack_keys
 
-__all__ = ["coarse_halo", "skip_stagger", "suspects", "threshold"]
+__all__ = ["infer_band_skipping", "coarse_halo", "skip_stagger", "suspects", "threshold"]
+
+#: At most this many rounds of the fallback (each recomputes the suspects and checks
+#: their neighbours again).
+FALLBACK_ROUNDS = 8
+
+
+def infer_band_skipping(inference: Inference, infer_any: np.ndarray) -> Inferred:
+    """The inference stage with band skipping (doubling only).
+
+    Stagger (0, 0, 0) first, clamped to a wider band so that its values tell how far
+    beyond the band they are; then the other seven staggers without the nodes whose
+    coarse corners are all beyond ``band + L·d``; then the coarse values are clamped to
+    the band (the same values as clamping them at once); last, the fallback: skipped
+    nodes that an inferred neighbour's value puts possibly inside the band are
+    recomputed, until none is left.
+
+    infer_any : (T, 2, 2, 2) bool, the pruning stage's flags per tile and stagger.
+    """
+    inf, p, dx, band = inference, inference.params, inference.dx, inference.band
+    labels, values = inf.labels, inf.values
+    compiled = inf.network.compiled
+    lip = p.band_skip_lipschitz
+    wide = float(np.float32(band + lip * dx))  # ≥ every stagger's threshold
+    counts = inf.run([inf.stagger_tasks((0, 0, 0), infer_any[:, 0, 0, 0], band=wide)])
+    others = list(STAGGERS[1:])
+    cv = values[:, ::2, ::2, ::2]
+    nearest = min(threshold(abc, band, lip, dx) for abc in others)
+    if not (np.abs(cv) >= np.float32(nearest)).any():
+        # no coarse value reaches a threshold (the usual case at the default band):
+        # nothing can be skipped, so the other staggers run as without band skipping
+        np.clip(cv, np.float32(-band), np.float32(band), out=cv)
+        return Inferred(counts + inf.run_staggers(others, infer_any), Skipped(0, 0, 0))
+    halo = coarse_halo(inf.tiles, values, labels)
+    skipped = np.zeros(labels.shape, np.bool_)
+    inside = outside = 0
+    for abc in others:
+        out_, in_ = skip_stagger(halo, abc, labels, values, band, threshold(abc, band, lip, dx))
+        a, b, c = abc
+        skipped[:, a::2, b::2, c::2] = out_ | in_
+        outside += int(out_.sum())
+        inside += int(in_.sum())
+    del halo
+    counts += inf.run_staggers(others, stagger_flags(labels, INFER, compiled=compiled))
+    np.clip(cv, np.float32(-band), np.float32(band), out=cv)
+    fallback = 0
+    limit = float(np.float32(band) - np.float32(lip * 0.5 * dx))
+    for _ in range(FALLBACK_ROUNDS):
+        redo = suspects(values, labels, skipped, limit)
+        n_redo = int(redo.sum())
+        if n_redo == 0:
+            break
+        fallback += n_redo
+        n_out = int((redo & (labels == OUTSIDE)).sum())
+        outside -= n_out
+        inside -= n_redo - n_out
+        fb_labels = np.where(redo, np.int8(INFER), np.int8(OUTSIDE))
+        fb_values = np.full(values.shape, np.float32(band))
+        fb_need = stagger_flags(fb_labels, INFER, compiled=compiled)
+        counts += inf.run(
+            [
+                inf.stagger_tasks(abc, fb_need[:, abc[0], abc[1], abc[2]], labels=fb_labels, values=fb_values)
+                for abc in others
+            ]
+        )
+        labels[redo] = fb_labels[redo]
+        values[redo] = fb_values[redo]
+        skipped &= ~redo
+    return Inferred(counts, Skipped(inside, outside, fallback))
 
 
 def threshold(abc: tuple[int, int, int], band: float, lipschitz: float, dx: float) -> float:

@@ -12,17 +12,14 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from o3d_fluidsurf._types import NeighborMethod
-from o3d_fluidsurf.engine.neighbors import radius_pairs
-from o3d_fluidsurf.errors import InputError, MemoryBudgetError
-from o3d_fluidsurf.kernels.features import density, splat_fine
+from o3d_fluidsurf.errors import InputError
+from o3d_fluidsurf.kernels.features import splat_fine
 from o3d_fluidsurf.kernels.runtime import use_compiled
-from o3d_fluidsurf.structures.blocks import KEY_LIMIT, BlockGrid, bounding_box, linear_index, pack_keys, unpack_keys
+from o3d_fluidsurf.structures.blocks import BlockGrid, pack_keys, run_starts, unpack_keys
 
 __all__ = [
     "KERNEL_RADIUS",
     "poly6",
-    "particle_density",
     "cell_features",
     "stagger_features",
     "StaggeredFeatures",
@@ -39,11 +36,6 @@ KERNEL_RADIUS = 3.0
 # c ∈ (u − R − ½, u + R − ½), i.e. 2R = 6 integers from floor(u − R − ½) + 1.
 _REACH = int(2 * KERNEL_RADIUS)
 _STENCIL = np.stack(np.meshgrid(*(np.arange(_REACH),) * 3, indexing="ij"), axis=-1).reshape(-1, 3).astype(np.int64)
-
-# Cell list for the densities: cells of R/2 searched ±2 (125 cells of (R/2)³ hold ~1.9×
-# the particles inside the kernel sphere, against ~6.4× for cells of R searched ±1).
-_DENSITY_SPLIT = 2
-_DENSITY_CELL = KERNEL_RADIUS / _DENSITY_SPLIT
 
 #: Particles per batch when splatting (bounds the (P, 216) temporaries to ~100 MB).
 _SPLAT_CHUNK = 16_384
@@ -68,89 +60,14 @@ def poly6(r2: np.ndarray, radius: float = KERNEL_RADIUS) -> np.ndarray:
     return c * d * d * d
 
 
-def particle_density(u: np.ndarray, *, method: NeighborMethod = "cells", mask: np.ndarray | None = None) -> np.ndarray:
-    """Kernel density ``ρ_p = Σ_q W(|u_p − u_q|, R)`` of each particle, ``q = p`` included.
-
-    Parameters
-    ----------
-    u : (N, 3) float64, particle positions in cell units.
-    method : ``"cells"`` (compiled cell list, the fastest measured here; falls back to
-        open3d without numba) or a back end of :mod:`o3d_fluidsurf.engine.neighbors`.
-    mask : (N,) bool or None; only ``ρ_p`` with ``mask[p]`` are computed (every
-        particle still counts as a neighbour), the others are 0.
-
-    Returns
-    -------
-    rho : (N,) float64, in particles per cell³ (≥ W(0) > 0 where computed).
-    """
-    n = u.shape[0]
-    if mask is not None:
-        mask = np.asarray(mask, dtype=bool)
-        if mask.shape != (n,):
-            raise InputError(f"mask must have shape ({n},) like the particles, got {mask.shape}")
-    if method == "cells":
-        if use_compiled():
-            cells = np.floor(u / _DENSITY_CELL).astype(np.int64)
-            if n and int(np.abs(cells).max()) >= KEY_LIMIT - 2 * _DENSITY_SPLIT - 2:
-                # the cell keys pack 21 bits per axis (the kernel searches ±2 cells): further
-                # out they would alias other cells
-                raise MemoryBudgetError(
-                    f"the particles reach more than {KEY_LIMIT - 2 * _DENSITY_SPLIT - 2:,} density cells "
-                    f"({_DENSITY_CELL:g} feature cells each) from the grid origin along one axis: raise voxel_size"
-                )
-            keys = pack_keys(cells)
-            order = np.argsort(keys, kind="stable")
-            sorted_keys = keys[order]
-            # particles sorted by cell: neighbours are contiguous in memory
-            xs, ys, zs = (np.ascontiguousarray(u[order, axis], np.float64) for axis in range(3))
-            # queries by position in the sorted order, so that a cell's queries are a run
-            queries = np.arange(n) if mask is None else np.flatnonzero(mask[order])
-            groups = _run_starts(sorted_keys[queries])
-            table, lo, dims = _cell_table(cells[order], _DENSITY_SPLIT)
-            rho = np.zeros(n)
-            rho[order[queries]] = density(
-                xs, ys, zs, sorted_keys, queries, groups, KERNEL_RADIUS, _DENSITY_SPLIT, table, lo, dims
-            )
-            return rho
-        method = "open3d"
-    rho = np.zeros(n, dtype=np.float64)
-    for _, q, _, d2 in radius_pairs(u, KERNEL_RADIUS, method=method):
-        rho += np.bincount(q, weights=poly6(d2), minlength=n)
-    if mask is not None:
-        rho[~mask] = 0.0
-    return rho
+def _compiled(choice: bool | None) -> bool:
+    """The features stage's one backend choice: ``choice``, or the kernels' switch when None."""
+    return use_compiled() if choice is None else choice
 
 
-def _run_starts(sorted_keys: np.ndarray) -> np.ndarray:
-    """Starts of the runs of equal values in ``sorted_keys``, and its length at the end:
-    run ``i`` is ``[starts[i], starts[i + 1])``. (R + 1,) int64."""
-    n = sorted_keys.shape[0]
-    heads = np.flatnonzero(np.r_[True, sorted_keys[1:] != sorted_keys[:-1]]) if n else np.zeros(0, np.int64)
-    return np.append(heads, n).astype(np.int64)
-
-
-def _cell_table(sorted_cells: np.ndarray, pad: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """Dense run starts of cells sorted in key order, over their bounding box widened by ``pad``.
-
-    Entry ``c`` (linear index of the cell ``lo + (i, j, k)``, z fastest) is the first
-    particle of that cell or of any later one, so the particles of the z-run of cells
-    ``c … c + w − 1`` are ``[table[c], table[c + w])``. Returns empty arrays (the kernel
-    then searches the keys) when the box has more than ``8 N + 2²⁰`` cells: scattered
-    particles must not cost memory in proportion to their bounding box.
-    """
-    n = sorted_cells.shape[0]
-    empty = (np.zeros(0, np.int64), np.zeros(3, np.int64), np.zeros(3, np.int64))
-    if n == 0:
-        return empty
-    lo, dims, total = bounding_box(sorted_cells, pad)
-    if total > 8 * n + (1 << 20):
-        return empty
-    table = np.zeros(total + 1, np.int32 if n < 2**31 - 1 else np.int64)
-    np.cumsum(np.bincount(linear_index(sorted_cells, lo, dims), minlength=total), out=table[1:])
-    return table, lo, dims
-
-
-def cell_features(u: np.ndarray, inv_rho: np.ndarray, *, blocks: np.ndarray | None = None) -> BlockGrid:
+def cell_features(
+    u: np.ndarray, inv_rho: np.ndarray, *, blocks: np.ndarray | None = None, compiled: bool | None = None
+) -> BlockGrid:
     """Splat particles into the sparse feature grid ``m_c = Σ_p W(|x_c − u_p|) / ρ_p``.
 
     Cell ``c`` has its centre at ``c + ½`` (cell units, relative to the origin that
@@ -170,8 +87,10 @@ def cell_features(u: np.ndarray, inv_rho: np.ndarray, *, blocks: np.ndarray | No
     features : BlockGrid of float32 8³ blocks, fill 0; with ``blocks=None`` it holds
         every cell within R of a particle (and only blocks touching one), else the
         blocks asked for (all of them, zeros included).
+
+    ``compiled``: the compiled splat or the numpy reference (None: the kernels' switch).
     """
-    if use_compiled():
+    if _compiled(compiled):
         return _cell_features_compiled(u, inv_rho, blocks)
     return _cell_features_numpy(u, inv_rho, blocks)
 
@@ -277,7 +196,9 @@ class StaggeredFeatures:
         return BlockGrid(self.keys, self.data[a, b, c], self.fill)
 
 
-def stagger_features(u: np.ndarray, inv_rho: np.ndarray, *, blocks: np.ndarray | None = None) -> StaggeredFeatures:
+def stagger_features(
+    u: np.ndarray, inv_rho: np.ndarray, *, blocks: np.ndarray | None = None, compiled: bool | None = None
+) -> StaggeredFeatures:
     """The features of all eight staggers (docs/method.md §5) in one pass over the particles.
 
     Stagger ``(a, b, c)`` holds :func:`cell_features` of the particles shifted by
@@ -293,7 +214,7 @@ def stagger_features(u: np.ndarray, inv_rho: np.ndarray, *, blocks: np.ndarray |
     Returns
     -------
     StaggeredFeatures with the blocks asked for (all of them, zeros included) or, with
-    ``blocks=None``, the blocks non-zero on some stagger.
+    ``blocks=None``, the blocks non-zero on some stagger. ``compiled`` as in :func:`cell_features`.
     """
     u = np.asarray(u, np.float64)
     inv_rho = np.asarray(inv_rho, np.float64)
@@ -307,7 +228,7 @@ def stagger_features(u: np.ndarray, inv_rho: np.ndarray, *, blocks: np.ndarray |
         keys = np.unique(pack_keys((starts[:, None, :] + around[None]).reshape(-1, 3)))
     else:
         keys = np.unique(pack_keys(np.asarray(blocks, np.int64).reshape(-1, 3)))
-    if use_compiled():
+    if _compiled(compiled):
         data = _stagger_splat_compiled(g, inv_rho[live], keys)
     else:  # the reference: eight numpy splats, one per stagger
         data = np.zeros((2, 2, 2, keys.shape[0], 8, 8, 8), np.float32)
@@ -329,7 +250,7 @@ def _stagger_splat_compiled(g: np.ndarray, inv_rho: np.ndarray, keys: np.ndarray
     pkeys_all = pack_keys(np.floor_divide(np.floor(g).astype(np.int64), FINE_BLOCK))
     order = np.argsort(pkeys_all, kind="stable")
     pk = pkeys_all[order]
-    pstarts = _run_starts(pk)
+    pstarts = run_starts(pk)
     radius = 2.0 * KERNEL_RADIUS  # in half-cells
     # W in cell units: (R² − r²)³ = ((2R)² − (2r)²)³ / 64
     w = inv_rho[order] * (315.0 / (64.0 * math.pi * KERNEL_RADIUS**9) / 64.0)

@@ -15,14 +15,10 @@ from typing import NamedTuple
 
 import numpy as np
 
-from o3d_fluidsurf.engine.features import KERNEL_RADIUS
 from o3d_fluidsurf.engine.pruning import INFER
-from o3d_fluidsurf.kernels.assembly import stagger_flags as _stagger_flags_compiled
-from o3d_fluidsurf.kernels.features import touches
-from o3d_fluidsurf.kernels.runtime import use_compiled
-from o3d_fluidsurf.structures.blocks import BLOCK, pack_keys, unpack_keys
+from o3d_fluidsurf.structures.blocks import pack_keys, unpack_keys
 
-__all__ = ["Job", "plan_jobs", "crops", "feature_blocks", "touch_mask", "stagger_flags"]
+__all__ = ["Job", "plan_jobs", "crops"]
 
 #: An aligned 2×2×2 block of tiles runs as one region when at least this many of its
 #: tiles need the network (``docs/performance.md``, "What was made faster", row "regions").
@@ -126,55 +122,3 @@ def _batched(
             part = sel[s : s + step]
             jobs.append(Job(origins[part], members[part], lo[part], (int(cls[0]), int(cls[1]), int(cls[2]))))
     return jobs
-
-
-def feature_blocks(tiles: np.ndarray, tile: int, margin: int) -> np.ndarray:
-    """Sorted keys of the feature blocks under the input boxes of ``tiles``: coarse cells
-    ``[tile·t − 4 − k, tile·t + tile + 3 + k)`` with ``k = margin`` (the boxes the jobs gather)."""
-    t, k = tile, margin
-    lo = np.floor_divide(tiles * t - 4 - k, BLOCK)
-    hi = np.floor_divide(tiles * t + t + 3 + k - 1, BLOCK)
-    span = int((hi - lo).max(initial=0)) + 1
-    r = np.arange(span)
-    rel = np.stack(np.meshgrid(r, r, r, indexing="ij"), axis=-1).reshape(-1, 3)
-    keys: list[np.ndarray] = [np.zeros(0, np.int64)]
-    for s in range(0, len(tiles), 8192):
-        cand = lo[s : s + 8192, None, :] + rel[None]
-        ok = (cand <= hi[s : s + 8192, None, :]).all(axis=-1)
-        keys.append(np.unique(pack_keys(cand[ok])))
-    return np.unique(np.concatenate(keys))
-
-
-def touch_mask(u: np.ndarray, keys: np.ndarray) -> np.ndarray:
-    """Particles whose kernel stencil, on any stagger, meets a block in ``keys``.
-
-    u : (N, 3) float64, particles in cell units; keys : (K,) int64, sorted block keys.
-    On stagger ``s ∈ {0, ½}³`` a particle reaches the cells ``floor(u − s − R − ½) + 1 + [0, 2R)``
-    (see :func:`o3d_fluidsurf.engine.features.cell_features`); over all staggers that is
-    ``[floor(u − R − 1) + 1, floor(u − R − ½) + 2R]`` per axis. Returns (N,) bool.
-    """
-    lo_off = -KERNEL_RADIUS - 1.0
-    hi_off = -KERNEL_RADIUS - 0.5 + (2 * KERNEL_RADIUS - 1)
-    if use_compiled():
-        return touches(np.ascontiguousarray(u, np.float64), keys, lo_off, hi_off)  # type: ignore[no-any-return]
-    return _touch_mask_numpy(u, keys, lo_off, hi_off)
-
-
-def _touch_mask_numpy(u: np.ndarray, keys: np.ndarray, lo_off: float, hi_off: float) -> np.ndarray:
-    """The reference of :func:`touch_mask` (a stencil spans at most 2 blocks per axis)."""
-    lo = np.floor_divide(np.floor(u + lo_off).astype(np.int64) + 1, BLOCK)
-    hi = np.floor_divide(np.floor(u + hi_off).astype(np.int64) + 1, BLOCK)
-    out = np.zeros(len(u), bool)
-    for corner in np.ndindex(2, 2, 2):
-        b = np.where(np.asarray(corner) == 1, hi, lo)
-        out |= np.isin(pack_keys(b), keys)
-    return out
-
-
-def stagger_flags(labels: np.ndarray, value: int) -> np.ndarray:
-    """(T, 2, 2, 2) bool: whether tile ``t`` of ``labels`` (T, E, E, E) int8 has a node of
-    each parity (stagger) labelled ``value``."""
-    if use_compiled():
-        return _stagger_flags_compiled(np.ascontiguousarray(labels), np.int8(value))  # type: ignore[no-any-return]
-    t, e = labels.shape[0], labels.shape[1]
-    return (labels == value).reshape(t, e // 2, 2, e // 2, 2, e // 2, 2).any(axis=(1, 3, 5))  # type: ignore[no-any-return]

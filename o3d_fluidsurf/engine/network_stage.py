@@ -4,8 +4,8 @@ A job gathers the feature boxes of its regions, applies the feature rule of prun
 runs the network on the crops and writes the inferred values and the final labels into
 the reconstruction's per-tile arrays. Jobs hold disjoint tiles, so they run on several
 threads at once. The compiled path (label gather and store in numba, no GIL between
-workers) and the numpy reference give the same values; one switch chooses
-(:func:`~o3d_fluidsurf.kernels.runtime.use_compiled`).
+workers) and the numpy reference give the same values; :meth:`Network.prepare` chooses
+once (:func:`~o3d_fluidsurf.kernels.runtime.use_compiled`).
 """
 
 from __future__ import annotations
@@ -20,9 +20,9 @@ import torch
 from o3d_fluidsurf._types import Precision
 from o3d_fluidsurf.engine import pruning
 from o3d_fluidsurf.engine.jobs import Job
-from o3d_fluidsurf.kernels.assembly import job_labels, job_store
+from o3d_fluidsurf.kernels.network_stage import job_labels, job_store
 from o3d_fluidsurf.kernels.runtime import use_compiled
-from o3d_fluidsurf.model.inference import run_dense
+from o3d_fluidsurf.model.inference import PreparedNetwork, prepare_network, run_dense
 from o3d_fluidsurf.model.network import SHRINK, FluidSDFNet, dense_macs, head_rows
 from o3d_fluidsurf.structures.blocks import BlockGrid
 
@@ -39,17 +39,37 @@ class JobCounts(NamedTuple):
 
 @dataclass
 class Network:
-    """The prepared model and how to call it on boxes of features; counts FLOPs per crop shape."""
+    """The prepared model and how to call it on boxes of features; counts FLOPs per crop shape.
 
-    net: FluidSDFNet
-    device: torch.device
-    precision: Precision
+    ``compiled``: the jobs' label gather and store run compiled (else their numpy
+    reference); chosen once, with the network's head, by :meth:`prepare`.
+    """
+
+    prepared: PreparedNetwork
+    compiled: bool
     _macs: dict[tuple[int, int, int], tuple[int, int]] = field(default_factory=dict)
+
+    @classmethod
+    def prepare(cls, model: FluidSDFNet, precision: Precision, device: torch.device) -> Network:
+        """The network stage's one backend choice: compiled kernels and head, or the references."""
+        return cls(prepare_network(model, precision, device), use_compiled())
+
+    @property
+    def net(self) -> FluidSDFNet:
+        return self.prepared.net
+
+    @property
+    def device(self) -> torch.device:
+        return self.prepared.device
+
+    @property
+    def precision(self) -> Precision:
+        return self.prepared.precision
 
     @property
     def compiled_conv0(self) -> bool:
         """conv0 and the crops in one compiled pass (CPU, compiled head), else numpy copies and run_dense."""
-        return use_compiled() and self.device.type == "cpu" and getattr(self.net, "compiled_head", None) is not None
+        return self.prepared.head is not None
 
     def values(
         self, big: np.ndarray, k: int, edge: int, want: np.ndarray, lo: np.ndarray, crop: tuple[int, int, int]
@@ -61,17 +81,21 @@ class Network:
         """
         if self.compiled_conv0:
             # the same values as below (see FluidSDFNet.dense_values_boxes)
-            return self.net.dense_values_boxes(big, k, lo, want, crop)
+            return self.prepared.dense_values_boxes(big, k, lo, want, crop)
         if tuple(crop) == (edge, edge, edge):
             cells = big[:, k : k + edge + SHRINK, k : k + edge + SHRINK, k : k + edge + SHRINK]
-            return run_dense(self.net, cells, device=self.device, precision=self.precision, mask=want)
+            return run_dense(
+                self.net, cells, device=self.device, precision=self.precision, mask=want, head=self.prepared.head
+            )
         cx, cy, cz = (int(e) for e in crop)
         cells = np.empty((len(big), cx + SHRINK, cy + SHRINK, cz + SHRINK), np.float32)
         sub = np.empty((len(big), cx, cy, cz), np.bool_)
         for i, (x, y, z) in enumerate(lo.tolist()):
             cells[i] = big[i, k + x : k + x + cx + SHRINK, k + y : k + y + cy + SHRINK, k + z : k + z + cz + SHRINK]
             sub[i] = want[i, x : x + cx, y : y + cy, z : z + cz]
-        return run_dense(self.net, cells, device=self.device, precision=self.precision, mask=sub)
+        return run_dense(
+            self.net, cells, device=self.device, precision=self.precision, mask=sub, head=self.prepared.head
+        )
 
     def flops(self, crop: tuple[int, int, int], regions: int, head_nodes: int) -> int:
         """FLOPs (2 per multiply-add) of one call: ``regions`` boxes of ``crop + 7`` cells, the
@@ -120,8 +144,12 @@ def run_job(ctx: StaggerJobs, job: Job) -> JobCounts:
     edge = job.members.shape[1] * ctx.tile
     # Coarse nodes [o, o + E) need the cells [o − 4, o + E + 3), k more on each side.
     big = ctx.grid.gather_boxes(job.origins - 4 - ctx.k, edge + SHRINK + 2 * ctx.k, parallel=ctx.parallel)
-    deep = pruning.feature_inside(big, edge, ctx.feature_min, parallel=ctx.parallel) if ctx.k else None
-    if use_compiled():
+    deep = (
+        pruning.feature_inside(big, edge, ctx.feature_min, parallel=ctx.parallel, compiled=ctx.network.compiled)
+        if ctx.k
+        else None
+    )
+    if ctx.network.compiled:
         return _run_job_compiled(ctx, job, big, deep, edge)
     return _run_job_numpy(ctx, job, big, deep, edge)
 

@@ -9,13 +9,21 @@ per tile, never from loops over windows.
 
 from __future__ import annotations
 
+from typing import NamedTuple
+
 import numpy as np
 
-from o3d_fluidsurf.kernels.pruning import tile_labels, window_min, window_min_serial
+from o3d_fluidsurf.engine.budget import FEATURE_REACH_FINE, check_budget, check_extent, estimate_memory
+from o3d_fluidsurf.kernels.pruning import INFER, INSIDE, OUTSIDE, tile_labels, window_min, window_min_serial
+from o3d_fluidsurf.kernels.pruning import stagger_flags as stagger_flags_kernel
 from o3d_fluidsurf.kernels.runtime import use_compiled
+from o3d_fluidsurf.params import ReconstructionParams
 from o3d_fluidsurf.structures.blocks import BLOCK, BlockGrid, bounding_box, linear_index, pack_keys, unpack_keys
+from o3d_fluidsurf.structures.particles import grid_origin
 
 __all__ = [
+    "PrunedTiles",
+    "prune",
     "WINDOW_FINE",
     "occupancy_grid",
     "candidate_tiles",
@@ -23,6 +31,7 @@ __all__ = [
     "classify",
     "feature_inside",
     "label_tiles",
+    "stagger_flags",
     "INSIDE",
     "OUTSIDE",
     "INFER",
@@ -31,10 +40,6 @@ __all__ = [
 #: Fine cells per axis in one node's window (8 coarse cells of two fine cells each).
 WINDOW_FINE = 16
 _HALF = WINDOW_FINE // 2
-
-INSIDE: int = -1
-OUTSIDE: int = 1
-INFER: int = 0
 
 
 def occupancy_grid(fine_cells: np.ndarray) -> BlockGrid:
@@ -140,12 +145,19 @@ def window_counts(occupancy: BlockGrid, tiles: np.ndarray, tile: int, pad: int =
     return s(w, w, w) - s(0, w, w) - s(w, 0, w) - s(w, w, 0) + s(0, 0, w) + s(0, w, 0) + s(w, 0, 0) - s(0, 0, 0)
 
 
+def _compiled(choice: bool | None) -> bool:
+    """The pruning stage's one backend choice: ``choice``, or the kernels' switch when None."""
+    return use_compiled() if choice is None else choice
+
+
 def label_tiles(
     occupancy: BlockGrid,
     tiles: np.ndarray,
     tile: int,
     inside_fraction: float,
     margin: int,
+    *,
+    compiled: bool | None = None,
 ) -> np.ndarray:
     """Prune labels of the fine nodes of each tile.
 
@@ -158,13 +170,13 @@ def label_tiles(
 
     The compiled kernel (gather, running-sum counts, classes and erosion per tile in
     one pass) or the numpy reference (summed-volume table and scipy's minimum filter),
-    by :func:`~o3d_fluidsurf.kernels.runtime.use_compiled`; the same labels.
+    by ``compiled`` (None: :func:`~o3d_fluidsurf.kernels.runtime.use_compiled`); the same labels.
 
     Returns
     -------
     labels : (T, tile, tile, tile) int8, ``INSIDE``, ``OUTSIDE`` or ``INFER``.
     """
-    if not use_compiled():
+    if not _compiled(compiled):
         return _label_tiles_numpy(occupancy, tiles, tile, inside_fraction, margin)
     tiles = np.asarray(tiles, np.int64).reshape(-1, 3)
     if occupancy.data.dtype != np.uint8:
@@ -195,7 +207,9 @@ def _label_tiles_numpy(
     return np.ascontiguousarray(labels)
 
 
-def feature_inside(cells: np.ndarray, tile: int, threshold: float, *, parallel: bool = True) -> np.ndarray:
+def feature_inside(
+    cells: np.ndarray, tile: int, threshold: float, *, parallel: bool = True, compiled: bool | None = None
+) -> np.ndarray:
     """Our inside rule, from the features the network would see (docs/method.md §6 welcomes one).
 
     A node is inside when every feature in its 8³ window, widened by ``k`` cells on
@@ -210,6 +224,7 @@ def feature_inside(cells: np.ndarray, tile: int, threshold: float, *, parallel: 
     cells : (T, tile + 7 + 2k, …) float32, features of each tile widened by ``k``.
     tile : int, coarse nodes per tile edge.
     parallel : bool, the compiled kernel on all kernel threads or on the calling one.
+    compiled : the compiled kernel or the numpy reference (None: the kernels' switch).
 
     Returns
     -------
@@ -218,7 +233,7 @@ def feature_inside(cells: np.ndarray, tile: int, threshold: float, *, parallel: 
     cells = np.asarray(cells)
     if cells.ndim != 4 or len(set(cells.shape[1:])) != 1 or cells.shape[1] < tile:
         raise ValueError(f"cells must be (T, E, E, E) boxes with E >= tile = {tile}, got shape {cells.shape}")
-    if not use_compiled():
+    if not _compiled(compiled):
         return _feature_inside_numpy(cells, tile, threshold)
     kernel = window_min if parallel else window_min_serial
     return kernel(np.ascontiguousarray(cells, np.float32), int(tile), np.float32(threshold))  # type: ignore[no-any-return]
@@ -243,3 +258,74 @@ def classify(counts: np.ndarray, inside_fraction: float) -> np.ndarray:
     labels[counts > threshold] = INSIDE
     labels[counts == 0] = OUTSIDE
     return labels
+
+
+class PrunedTiles(NamedTuple):
+    """What the pruning stage hands on.
+
+    origin : (3,) int64, the grid origin in cells (whole cells: :func:`grid_origin`);
+    u : (N, 3) float64, the particles in cell units relative to it; tiles : (T, 3) int64;
+    labels : (T, 2t, 2t, 2t) int8, the fine nodes' labels (``INSIDE``, ``OUTSIDE``,
+    ``INFER``); infer_any : (T, 2, 2, 2) bool (with doubling; else (T, 1, 1, 1)), whether a
+    tile has a node of that stagger to infer.
+    """
+
+    origin: np.ndarray
+    u: np.ndarray
+    tiles: np.ndarray
+    labels: np.ndarray
+    infer_any: np.ndarray
+
+
+def prune(positions: np.ndarray, dx: float, params: ReconstructionParams, *, compiled: bool) -> PrunedTiles:
+    """The stage: fine-cell occupancy → candidate tiles → labels of their fine nodes.
+
+    positions : (N, 3) float64, world units; dx : Δx; compiled : the kernels or their
+    references. Checks the grid's extent and the memory budget before labelling.
+    """
+    p = params
+    origin = grid_origin(positions, dx)
+    # Relative to a whole-cell origin: far-away data keeps its precision.
+    u = (positions - origin * dx) / dx
+    fine_cells = np.floor(2.0 * u).astype(np.int64)
+    check_extent(fine_cells, dx)
+    tile2 = 2 * p.tile_nodes  # fine nodes per tile edge (all staggers)
+    occ = occupancy_grid(fine_cells)
+    margin = WINDOW_FINE // 2 + (0 if p.prune == "occupancy" else FEATURE_REACH_FINE)
+    tiles = candidate_tiles(occ, tile2, margin)
+    check_budget(
+        estimate_memory(len(u), len(tiles), p),
+        p,
+        dx,
+        f"{len(tiles):,} tiles of {tile2}³ nodes for {len(u):,} particles",
+    )
+    labels = _labels(occ, tiles, tile2, p, compiled)
+    t_ = len(tiles)
+    if p.doubling:  # per tile and stagger (fine node parity): does any node need the network
+        infer_any = stagger_flags(labels, INFER, compiled=compiled)
+    else:  # only the coarse nodes (even fine nodes) are inferred
+        infer_any = (labels[:, ::2, ::2, ::2] == INFER).reshape(t_, 1, 1, 1, -1).any(axis=-1)
+    return PrunedTiles(origin, u, tiles, labels, infer_any)
+
+
+def _labels(occ: BlockGrid, tiles: np.ndarray, tile2: int, p: ReconstructionParams, compiled: bool) -> np.ndarray:
+    if p.prune == "none":
+        return np.zeros((len(tiles), tile2, tile2, tile2), np.int8)
+    margin = int(np.ceil(2.0 * p.prune_margin))  # Δx → fine nodes
+    # the compiled kernel keeps one tile's temporaries at a time: all tiles at once
+    step = len(tiles) if compiled else 32
+    out = np.empty((len(tiles), tile2, tile2, tile2), np.int8)
+    for s in range(0, len(tiles), max(step, 1)):
+        out[s : s + step] = label_tiles(
+            occ, tiles[s : s + step], tile2, p.prune_inside_fraction, margin, compiled=compiled
+        )
+    return out
+
+
+def stagger_flags(labels: np.ndarray, value: int, *, compiled: bool | None = None) -> np.ndarray:
+    """(T, 2, 2, 2) bool: whether tile ``t`` of ``labels`` (T, E, E, E) int8 has a node of
+    each parity (stagger) labelled ``value``. ``compiled``: the kernel or numpy (None: the switch)."""
+    if _compiled(compiled):
+        return stagger_flags_kernel(np.ascontiguousarray(labels), np.int8(value))  # type: ignore[no-any-return]
+    t, e = labels.shape[0], labels.shape[1]
+    return (labels == value).reshape(t, e // 2, 2, e // 2, 2, e // 2, 2).any(axis=(1, 3, 5))  # type: ignore[no-any-return]

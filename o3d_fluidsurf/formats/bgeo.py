@@ -14,11 +14,11 @@ from o3d_fluidsurf.errors import ParticleFileError, first_line
 _BGEO_FLOAT, _BGEO_INT, _BGEO_STRING, _BGEO_INDEX, _BGEO_VECTOR = 0, 1, 2, 4, 5
 
 
-def _read_bgeo(path: Path) -> np.ndarray:
+def read_bgeo(path: Path) -> np.ndarray:
     return _parse_bgeo(path, with_attributes=False)[0]
 
 
-def _read_bgeo_data(path: Path) -> tuple[np.ndarray, dict[str, np.ndarray]]:
+def read_bgeo_data(path: Path) -> tuple[np.ndarray, dict[str, np.ndarray]]:
     return _parse_bgeo(path, with_attributes=True)
 
 

@@ -12,18 +12,18 @@ import contextlib
 import os
 from collections.abc import Sequence
 from pathlib import Path
-from typing import TYPE_CHECKING, Any, cast
+from typing import Any, cast
 
 import numpy as np
 
 from o3d_fluidsurf.errors import InputError, InputTypeError
 from o3d_fluidsurf.formats.atomic import atomic_output
 from o3d_fluidsurf.formats.mesh_files import ATTRIBUTE_MESH_EXTENSIONS, write_mesh
-from o3d_fluidsurf.formats.mesh_options import MeshOptions
-
-if TYPE_CHECKING:  # annotations only: the surface writes itself (formats sit below it)
-    from o3d_fluidsurf.surface import FluidSurface
-from o3d_fluidsurf.structures.particles import ParticleData
+from o3d_fluidsurf.formats.vdb import band_nodes, write_vdb
+from o3d_fluidsurf.ops.attributes import default_radius, interpolate_attributes
+from o3d_fluidsurf.ops.mesh_options import MeshOptions, mesh_level_set
+from o3d_fluidsurf.structures.level_set import LevelSet
+from o3d_fluidsurf.structures.particles import ATTRIBUTE_ALIASES, ParticleData, resolve_attribute
 
 __all__ = ["VDB_GRID_NAMES", "check_attributes", "vdb_grid_name", "write_frame"]
 
@@ -34,8 +34,6 @@ VDB_GRID_NAMES = {"velocity": "vel"}
 
 def vdb_grid_name(attribute: str) -> str:
     """The extra-grid name for a particle attribute: ``vel`` for any velocity alias, else the name."""
-    from o3d_fluidsurf.structures.particles import ATTRIBUTE_ALIASES
-
     low = attribute.lower()
     for group in ATTRIBUTE_ALIASES:
         if low in group and group[0] in VDB_GRID_NAMES:
@@ -44,7 +42,7 @@ def vdb_grid_name(attribute: str) -> str:
 
 
 def write_frame(
-    surface: FluidSurface,
+    surface: LevelSet,
     *,
     vdb_path: str | os.PathLike[str] | None,
     mesh_path: str | os.PathLike[str] | None = None,
@@ -57,7 +55,7 @@ def write_frame(
 
     Parameters
     ----------
-    surface : FluidSurface, the reconstruction.
+    surface : LevelSet, the reconstruction (a :class:`~o3d_fluidsurf.surface.FluidSurface` is one).
     vdb_path : path of the OpenVDB level set, or None for no VDB.
     mesh_path : path of the mesh (extension picks the format), or None for no mesh.
     particles : ParticleData, the frame's particles (positions and per-particle
@@ -68,8 +66,8 @@ def write_frame(
         :data:`~o3d_fluidsurf.formats.mesh_files.ATTRIBUTE_MESH_EXTENSIONS`) and to write as extra VDB
         grids (float scalars → FloatGrid, float 3-vectors → Vec3SGrid).
     radius : float or None, the interpolation kernel's support in world units;
-        default :func:`o3d_fluidsurf.formats.attributes.default_radius` (``3 Δx``).
-    mesh_options : MeshOptions or None, passed to ``surface.to_mesh(options=...)``
+        default :func:`o3d_fluidsurf.ops.attributes.default_radius` (``3 Δx``).
+    mesh_options : MeshOptions or None, passed to :func:`~o3d_fluidsurf.ops.mesh_options.mesh_level_set`
         (level, decimation, smoothing, box cut, ∇φ normals, check); what they did is
         in ``surface.stats["mesh"]`` afterwards.
 
@@ -86,31 +84,21 @@ def write_frame(
     InputTypeError
         ``particles`` is not a ParticleData or ``attributes`` is a bare str.
     """
-    # duck-typed: anything that writes itself like a FluidSurface will do
-    if not (callable(getattr(surface, "to_vdb", None)) and callable(getattr(surface, "to_mesh", None))):
+    if not isinstance(surface, LevelSet):
         raise InputTypeError(
-            f"surface must be a FluidSurface (from reconstruct()) or have to_vdb() and to_mesh(), got {type(surface).__name__}"
+            f"surface must be a FluidSurface (from reconstruct()) or a LevelSet, got {type(surface).__name__}"
         )
     names = check_attributes(particles, attributes, vdb_path=vdb_path, mesh_path=mesh_path)
     vertex_values: dict[str, np.ndarray] = {}
     extra_grids: dict[str, np.ndarray] = {}
     if mesh_options is not None and not isinstance(mesh_options, MeshOptions):
         raise InputTypeError(f"mesh_options must be a MeshOptions, got {type(mesh_options).__name__}")
-    if mesh_path is None:
-        mesh = None
-    elif mesh_options is None:
-        mesh = surface.to_mesh()
-    else:
-        mesh = surface.to_mesh(options=mesh_options)
+    mesh = None if mesh_path is None else mesh_level_set(surface, options=mesh_options)
     if names:
-        from o3d_fluidsurf.formats.attributes import default_radius, interpolate_attributes
-
         particles = cast(ParticleData, particles)  # checked above
         r = default_radius(surface) if radius is None else radius
         vertices = np.asarray(mesh.vertices) if mesh is not None else np.zeros((0, 3))
         if vdb_path is not None:
-            from o3d_fluidsurf.formats.vdb import band_nodes
-
             voxels = band_nodes(surface) * float(surface.voxel_size)
         else:
             voxels = np.zeros((0, 3))
@@ -130,12 +118,7 @@ def write_frame(
     with contextlib.ExitStack() as stack:
         if vdb_path is not None:
             tmp_vdb = stack.enter_context(atomic_output(vdb_path))
-            if extra_grids:
-                from o3d_fluidsurf.formats.vdb import write_vdb
-
-                write_vdb(surface, tmp_vdb, extra_grids=extra_grids)
-            else:
-                surface.to_vdb(tmp_vdb)
+            write_vdb(surface, tmp_vdb, extra_grids=extra_grids or None)
             written.append(Path(vdb_path))
         if mesh_path is not None:
             tmp_mesh = stack.enter_context(atomic_output(mesh_path))
@@ -169,8 +152,6 @@ def check_attributes(particles: Any, attributes: Any, *, vdb_path: Any, mesh_pat
         raise InputTypeError(
             f"particles must be a ParticleData (o3d_fluidsurf.formats.particle_files.read_particle_data), got {type(particles).__name__}"
         )
-    from o3d_fluidsurf.structures.particles import resolve_attribute
-
     where = str(particles.source) if particles.source is not None else "the particle data"
     resolved = list(dict.fromkeys(resolve_attribute(a, particles.attributes, where=where) for a in names))
     if mesh_path is not None and Path(mesh_path).suffix.lower() not in ATTRIBUTE_MESH_EXTENSIONS:

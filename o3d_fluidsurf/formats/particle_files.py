@@ -19,9 +19,9 @@ from typing import Any
 import numpy as np
 
 from o3d_fluidsurf.errors import FluidSurfError, InputError, InputTypeError, ParticleFileError, first_line
-from o3d_fluidsurf.formats.bgeo import _read_bgeo, _read_bgeo_data
+from o3d_fluidsurf.formats.bgeo import read_bgeo, read_bgeo_data
 from o3d_fluidsurf.formats.extensions import PARTICLE_EXTENSIONS  # what read_particles understands
-from o3d_fluidsurf.structures.particles import ParticleData, _normalise_attribute, as_positions
+from o3d_fluidsurf.structures.particles import ParticleData, as_positions, normalise_attribute
 
 # How much of an .xyz file is inspected to tell text from binary.
 _XYZ_SNIFF_BYTES = 4096
@@ -182,7 +182,7 @@ def read_particle_data(
         except InputError as exc:
             raise ParticleFileError(str(exc)) from None
         raw_attrs = {k: raw_attrs[k] for k in keep}
-    attrs = {k: _normalise_attribute(v, n, f"{p}: attribute {k!r}", ParticleFileError) for k, v in raw_attrs.items()}
+    attrs = {k: normalise_attribute(v, n, f"{p}: attribute {k!r}", ParticleFileError) for k, v in raw_attrs.items()}
     # Everything is validated and owned here: skip __post_init__'s second pass and copies.
     positions.setflags(write=False)
     data = object.__new__(ParticleData)
@@ -580,8 +580,8 @@ _READERS: dict[str, Callable[[Path], Any]] = {
     ".vtk": lambda p: _read_meshio(p, "vtk"),
     ".vtu": lambda p: _read_meshio(p, "vtu"),
     ".json": _read_json,
-    ".bgeo": _read_bgeo,
-    ".bgeo.gz": _read_bgeo,
+    ".bgeo": read_bgeo,
+    ".bgeo.gz": read_bgeo,
 }
 
 
@@ -594,6 +594,6 @@ _DATA_READERS: dict[str, Callable[[Path], tuple[Any, dict[str, np.ndarray]]]] = 
     ".vtk": lambda p: _read_meshio_data(p, "vtk"),
     ".vtu": lambda p: _read_meshio_data(p, "vtu"),
     ".json": lambda p: (_read_json(p), {}),
-    ".bgeo": _read_bgeo_data,
-    ".bgeo.gz": _read_bgeo_data,
+    ".bgeo": read_bgeo_data,
+    ".bgeo.gz": read_bgeo_data,
 }

@@ -11,15 +11,15 @@ import numpy as np
 
 from o3d_fluidsurf.errors import InputError, InputTypeError, VDBError
 from o3d_fluidsurf.formats.vdb_read import (
-    _COORD_LIMIT,
+    COORD_LIMIT,
     META_BAND,
     META_BAND_VOXELS,
     META_FEATURE_VOXEL_SIZE,
     META_VERSION,
     VELOCITY_GRID_NAMES,
-    _collect_blocks,
-    _log2dims,
+    collect_blocks,
     import_openvdb,
+    log2dims,
 )
 from o3d_fluidsurf.params import DEFAULT_MEMORY_BUDGET_BYTES
 from o3d_fluidsurf.structures.blocks import BLOCK, BlockGrid
@@ -45,11 +45,6 @@ def _library_version() -> str:
 
 
 # ---------------------------------------------------------------------------------- write
-def _write_file(vdb: Any, path: str, grids: list[Any]) -> None:
-    """Write the grids to ``path`` (a separate function so tests can make it fail)."""
-    vdb.write(path, grids)
-
-
 def band_nodes(surface: "LevelSet") -> np.ndarray:
     """The global node indices (OpenVDB voxel ``ijk``) where ``|φ| < band``, block by block.
 
@@ -222,7 +217,7 @@ def _build_grid(vdb: Any, surface: "LevelSet", name: str) -> Any:
     if not np.isfinite(data).all():
         raise InputError("surface values must be finite")
     origins = sgrid.coords * BLOCK + surface.origin_index  # (K, 3) voxel ijk of each block's node 0
-    if origins.shape[0] and (origins.min() < -_COORD_LIMIT or origins.max() + BLOCK > _COORD_LIMIT):
+    if origins.shape[0] and (origins.min() < -COORD_LIMIT or origins.max() + BLOCK > COORD_LIMIT):
         raise VDBError("the surface's node indices do not fit OpenVDB's 32-bit coordinates")
 
     grid = vdb.FloatGrid(band)
@@ -328,7 +323,7 @@ def _verify_and_fix(grid: Any, surface: "LevelSet", data: np.ndarray, origins: n
     """
     band32 = np.float32(surface.band)
     bg32 = np.float32(grid.background)
-    span2 = 1 << sum(_log2dims(grid)[1:])
+    span2 = 1 << sum(log2dims(grid)[1:])
     if grid.leafCount() > 0:
         llo, lhi = (np.asarray(c, dtype=np.int64) for c in grid.evalLeafBoundingBox())
         lo = np.floor_divide(llo, span2) * span2
@@ -350,7 +345,7 @@ def _verify_and_fix(grid: Any, surface: "LevelSet", data: np.ndarray, origins: n
     for attempt in range(2):
         bad_nodes: list[np.ndarray] = [np.zeros((0, 3), np.int64)]
         bad_vals: list[np.ndarray] = [np.zeros(0, np.float32)]
-        coords, got = _collect_blocks(grid, budget, beyond_leaves=False)
+        coords, got = collect_blocks(grid, budget, beyond_leaves=False)
         readback = BlockGrid.from_blocks(coords, got, fill=float(bg32))  # indexed by voxel ijk
         # Every block read back against the surface ...
         for s in range(0, coords.shape[0], batch):
@@ -406,7 +401,7 @@ def write_vdb(
         ``(M, 3)`` (→ Vec3SGrid, vector type *contravariant relative* for the names
         in :data:`VELOCITY_GRID_NAMES`, else *invariant*), or a callable taking the
         nodes' world positions ``(M, 3) float64`` and returning such an array (e.g.
-        interpolated particle attributes, :mod:`o3d_fluidsurf.formats.attributes`). Stored as
+        interpolated particle attributes, :mod:`o3d_fluidsurf.ops.attributes`). Stored as
         float32.
 
     Raises
@@ -450,7 +445,7 @@ def write_vdb(
             grids.append(_build_extra_grid(vdb, extra_name, nodes, values, h))
     try:
         with atomic_output(fspath) as tmp:
-            _write_file(vdb, os.fspath(tmp), grids)
+            vdb.write(os.fspath(tmp), grids)
             with open(tmp, "rb") as fh:  # on disk before it replaces the old file
                 os.fsync(fh.fileno())
     except VDBError:

@@ -48,7 +48,7 @@ VELOCITY_GRID_NAMES = ("vel", "v", "velocity")
 
 
 #: OpenVDB coordinates are 32-bit signed integers.
-_COORD_LIMIT = 2**31 - 1
+COORD_LIMIT = 2**31 - 1
 
 
 def import_openvdb() -> Any:
@@ -73,7 +73,7 @@ def import_openvdb() -> Any:
     raise VDBError(INSTALL_HINT + " (tried " + "; ".join(errors) + ")")
 
 
-def _log2dims(grid: Any) -> tuple[int, int, int]:
+def log2dims(grid: Any) -> tuple[int, int, int]:
     """Log2 edge of (internal-1, internal-2, leaf) nodes, e.g. ``(5, 4, 3)`` for ``Tree_float_5_4_3``."""
     dims = grid.nodeLog2Dims
     dims = dims() if callable(dims) else dims
@@ -154,7 +154,7 @@ def _scan(grid: Any, out: _BlockCollector, lo: np.ndarray, hi: np.ndarray) -> No
     anything deeper is an internal node whose 128³ is copied out densely in one call
     (far cheaper from Python than visiting leaves or voxels).
     """
-    l1, l2, l3 = _log2dims(grid)
+    l1, l2, l3 = log2dims(grid)
     if l3 != 3:
         raise VDBError(f"unsupported leaf size 2^{l3}; this library stores 8³ blocks")
     span1 = 1 << (l1 + l2 + l3)  # extent of a root child (internal node, 4096)
@@ -231,7 +231,7 @@ def _root_regions(grid: Any, span1: int, lo: np.ndarray, hi: np.ndarray) -> list
     return [np.asarray(o, dtype=np.int64) for o in sorted(seen)]
 
 
-def _collect_blocks(
+def collect_blocks(
     grid: Any, budget_bytes: int, *, destructive: bool = False, beyond_leaves: bool = True
 ) -> tuple[np.ndarray, np.ndarray]:
     """Every 8³ leaf-aligned block of ``grid`` whose values are not all the background.
@@ -251,7 +251,7 @@ def _collect_blocks(
     """
     bg = np.float32(grid.background)
     out = _BlockCollector(bg, budget_bytes)
-    span2 = 1 << sum(_log2dims(grid)[1:])
+    span2 = 1 << sum(log2dims(grid)[1:])
     rest = grid
     if grid.leafCount() > 0:
         llo, lhi = (np.asarray(c, dtype=np.int64) for c in grid.evalLeafBoundingBox())
@@ -391,7 +391,7 @@ def read_vdb(
         band = float(stored_band)
     h, shift = _transform_offset(grid)
 
-    coords, data = _collect_blocks(grid, memory_budget_bytes, destructive=True)
+    coords, data = collect_blocks(grid, memory_budget_bytes, destructive=True)
     if not np.isfinite(data).all():
         raise VDBError(f"grid {chosen.name!r} in {fspath!r} holds non-finite values")
     band32 = np.float32(band)

@@ -6,7 +6,8 @@ import math
 
 import numpy as np
 
-from o3d_fluidsurf.kernels.runtime import KEY_BITS, KEY_OFFSET, _serialised, _with_slp, njit, pack_key, prange
+from o3d_fluidsurf.kernels.blocks import KEY_BITS, KEY_OFFSET, pack_key
+from o3d_fluidsurf.kernels.runtime import njit, prange, serialised, with_slp
 
 
 def _splat_py(u, inv_rho, keys, data, radius, slab_starts, order):  # pragma: no cover - compiled below
@@ -242,9 +243,9 @@ def _splat_fine_py(g, w, pkeys, pstarts, bkeys, radius):  # pragma: no cover - c
 
 
 _splat_range = njit(cache=True, nogil=True)(_splat_range_py)
-splat = _serialised(njit(cache=True, nogil=True, parallel=True)(_splat_py))
-touches = _serialised(njit(cache=True, nogil=True, parallel=True)(_touches_py))
+splat = serialised(njit(cache=True, nogil=True, parallel=True)(_splat_py))
+touches = serialised(njit(cache=True, nogil=True, parallel=True)(_touches_py))
 # reassociation lets the inner sums vectorise; no other fast-math liberties
 _row_sum = njit(inline="always", fastmath={"reassoc", "nsz", "contract"})(_row_sum_py)
-density = _serialised(njit(cache=True, nogil=True, parallel=True, fastmath={"reassoc", "nsz", "contract"})(_density_py))
-splat_fine = _serialised(_with_slp(njit(cache=True, nogil=True, parallel=True)(_splat_fine_py)))
+density = serialised(njit(cache=True, nogil=True, parallel=True, fastmath={"reassoc", "nsz", "contract"})(_density_py))
+splat_fine = serialised(with_slp(njit(cache=True, nogil=True, parallel=True)(_splat_fine_py)))

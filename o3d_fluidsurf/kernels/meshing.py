@@ -4,7 +4,7 @@ The triangulation is Lewiner et al.'s (*Efficient implementation of marching cub
 cases with topological guarantees*, JGT 2003), decision for decision the one
 scikit-image's ``marching_cubes`` makes, driven by scikit-image's own look-up tables
 (``skimage.measure._marching_cubes_lewiner_luts``): the reference path of
-:mod:`o3d_fluidsurf.formats.meshing` calls scikit-image per 9³ box, and ``tests/test_mesh.py``
+:mod:`o3d_fluidsurf.ops.meshing` calls scikit-image per 9³ box, and ``tests/test_mesh.py``
 checks that both give the same triangles. What changes is the bookkeeping: vertices are
 keyed by their grid edge while meshing (one vertex per sign-changing edge, numbered by
 the block that holds the edge's lower node), so no welding pass is needed afterwards.
@@ -413,20 +413,10 @@ def _load_cell(box: np.ndarray, i: int, j: int, k: int, iso: float, v: np.ndarra
 # Each pass is a serial per-block function under a thin prange loop: numba's parallel
 # transform then only sees one call, which keeps compile time to seconds.
 @njit(cache=True)
-def _condition_block(
-    c: int,
-    data: np.ndarray,
-    fill: np.float32,
-    src: np.ndarray,
-    cand: np.ndarray,
-    origin: np.ndarray,
-    band: float,
-    iso: float,
-    delta: float,
-    amp: float,
-    boxes: np.ndarray,
-    straddle: np.ndarray,
-) -> None:
+def _condition_block(c: int, grid: tuple, cand: np.ndarray, origin: np.ndarray, levels: tuple, out: tuple) -> None:
+    data, fill, src = grid
+    band, iso, delta, amp = levels
+    boxes, straddle = out
     lo = np.inf
     hi = -np.inf
     for i in range(9):
@@ -457,46 +447,28 @@ def _condition_block(
 
 
 @njit(cache=True, parallel=True)
-def condition_boxes(
-    data: np.ndarray,
-    fill: np.float32,
-    src: np.ndarray,
-    cand: np.ndarray,
-    origin: np.ndarray,
-    band: float,
-    iso: float,
-    delta: float,
-    amp: float,
-    boxes: np.ndarray,
-    straddle: np.ndarray,
-) -> None:
+def condition_boxes(grid: tuple, cand: np.ndarray, origin: np.ndarray, levels: tuple, out: tuple) -> None:
     """9³ node boxes of the candidate blocks, conditioned as ``mesh._condition`` does.
 
     Parameters
     ----------
+    grid : ``(data, fill, src)``:
     data : (K, 8, 8, 8) float32 (or float64), the grid's blocks; fill : the absent value,
         of data's dtype.
     src : (C, 8) int64, block index of candidate ``c``'s block + shift ``(sx, sy, sz)`` at
         ``4 sx + 2 sy + sz``, -1 where absent.
     cand : (C, 3) int64, candidate block coordinates; origin : (3,) int64, node offset.
-    band, iso, delta, amp : float, world units, as in ``mesh._condition``.
-    boxes : (C, 9, 9, 9) float32, out; straddle : (C,) bool, out, values on both sides of iso.
+    levels : ``(band, iso, delta, amp)``, float, world units, as in ``mesh._condition``.
+    out : ``(boxes, straddle)``: boxes (C, 9, 9, 9) float32, out; straddle (C,) bool, out,
+        values on both sides of iso.
     """
     for c in prange(cand.shape[0]):
-        _condition_block(c, data, fill, src, cand, origin, band, iso, delta, amp, boxes, straddle)
+        _condition_block(c, grid, cand, origin, levels, out)
 
 
 @njit(cache=True)
-def _count_block(
-    c: int,
-    boxes: np.ndarray,
-    iso: float,
-    edge_rank: np.ndarray,
-    cell_row: np.ndarray,
-    n_edge: np.ndarray,
-    n_tri: np.ndarray,
-    n_centre: np.ndarray,
-) -> None:
+def _count_block(c: int, boxes: np.ndarray, iso: float, out: tuple) -> None:
+    edge_rank, cell_row, n_edge, n_tri, n_centre = out
     box = boxes[c]
     above = np.empty((9, 9, 9), np.uint8)
     for i in range(9):
@@ -537,16 +509,7 @@ def _count_block(
 
 
 @njit(cache=True, parallel=True)
-def count_cells(
-    boxes: np.ndarray,
-    straddle: np.ndarray,
-    iso: float,
-    edge_rank: np.ndarray,
-    cell_row: np.ndarray,
-    n_edge: np.ndarray,
-    n_tri: np.ndarray,
-    n_centre: np.ndarray,
-) -> None:
+def count_cells(boxes: np.ndarray, straddle: np.ndarray, iso: float, out: tuple) -> None:
     """Number the sign-changing edges each block owns, and triangulate its cells.
 
     A block owns the edges whose lower node is one of its 8³ nodes, and the cells whose
@@ -555,6 +518,8 @@ def count_cells(
     Parameters
     ----------
     boxes : (C, 9, 9, 9) float32, conditioned (no value equals iso); straddle : (C,) bool.
+    out : ``(edge_rank, cell_row, n_edge, n_tri, n_centre)``, written:
+
     edge_rank : (C, 8, 8, 8, 3) int16, out, each owned crossing edge's rank in its block
         (-1: no crossing), along array axis 0, 1, 2.
     cell_row : (C, 512) int16, out, the tiling row of each owned cell (-1: no triangle).
@@ -563,34 +528,26 @@ def count_cells(
     """
     for c in prange(boxes.shape[0]):
         if straddle[c]:
-            _count_block(c, boxes, iso, edge_rank, cell_row, n_edge, n_tri, n_centre)
+            _count_block(c, boxes, iso, out)
         else:
-            edge_rank[c] = -1
-            cell_row[c] = -1
-            n_edge[c] = 0
-            n_tri[c] = 0
-            n_centre[c] = 0
+            _clear_block(c, out)
 
 
 @njit(cache=True)
-def _emit_block(
-    c: int,
-    boxes: np.ndarray,
-    cand: np.ndarray,
-    nbr: np.ndarray,
-    edge_rank: np.ndarray,
-    cell_row: np.ndarray,
-    e_base: np.ndarray,
-    t_base: np.ndarray,
-    c_base: np.ndarray,
-    iso: float,
-    origin: np.ndarray,
-    h: float,
-    vertices: np.ndarray,
-    faces: np.ndarray,
-    flags: np.ndarray,
-    errors: np.ndarray,
-) -> None:
+def _clear_block(c: int, out: tuple) -> None:
+    """No crossing in block ``c``: no edges, no cells, no vertices."""
+    edge_rank, cell_row, n_edge, n_tri, n_centre = out
+    edge_rank[c] = -1
+    cell_row[c] = -1
+    n_edge[c] = 0
+    n_tri[c] = 0
+    n_centre[c] = 0
+
+
+@njit(cache=True)
+def _emit_block(c: int, blocks: tuple, iso: float, origin: np.ndarray, h: float, out: tuple) -> None:
+    boxes, cand, nbr, edge_rank, cell_row, e_base, t_base, c_base = blocks
+    vertices, faces, flags, errors = out
     box = boxes[c]
     lx, ly, lz = cand[c, 0] * 8, cand[c, 1] * 8, cand[c, 2] * 8
     for i in range(8):
@@ -668,56 +625,27 @@ def _emit_block(
 
 
 @njit(cache=True, parallel=True)
-def emit_mesh(
-    boxes: np.ndarray,
-    straddle: np.ndarray,
-    cand: np.ndarray,
-    nbr: np.ndarray,
-    edge_rank: np.ndarray,
-    cell_row: np.ndarray,
-    e_base: np.ndarray,
-    t_base: np.ndarray,
-    c_base: np.ndarray,
-    iso: float,
-    origin: np.ndarray,
-    h: float,
-    vertices: np.ndarray,
-    faces: np.ndarray,
-    flags: np.ndarray,
-    errors: np.ndarray,
-) -> None:
+def emit_mesh(straddle: np.ndarray, blocks: tuple, iso: float, origin: np.ndarray, h: float, out: tuple) -> None:
     """Write the vertices and triangles :func:`count_cells` counted.
 
     Parameters
     ----------
+    straddle : (C,) bool, the blocks with a crossing.
+    blocks : ``(boxes, cand, nbr, edge_rank, cell_row, e_base, t_base, c_base)``, the
+        per-block arrays of :func:`count_cells` and these:
     nbr : (C, 8) int64, candidate index of block ``c`` + shift (as ``src``), -1 if none.
     e_base, t_base, c_base : (C,) int64, first edge vertex, triangle and centre vertex of
         each block (centre vertices are numbered after all edge vertices).
+    out : ``(vertices, faces, flags, errors)``, written:
+
     vertices : (V, 3) float64, out, world positions ``(node + origin) · h``.
     faces : (F, 3) int64, out, counter-clockwise seen from larger φ.
     flags : (F,) uint8, out, :data:`TRI_IN_FACE` / :data:`TRI_HAS_CENTRE`.
     errors : (C,) int64, out, 1 where a triangle needed an edge no block numbered (a bug).
     """
-    for c in prange(boxes.shape[0]):
+    for c in prange(straddle.shape[0]):
         if straddle[c]:
-            _emit_block(
-                c,
-                boxes,
-                cand,
-                nbr,
-                edge_rank,
-                cell_row,
-                e_base,
-                t_base,
-                c_base,
-                iso,
-                origin,
-                h,
-                vertices,
-                faces,
-                flags,
-                errors,
-            )
+            _emit_block(c, blocks, iso, origin, h, out)
 
 
 @njit(cache=True)

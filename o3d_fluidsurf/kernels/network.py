@@ -46,13 +46,6 @@ def _tanh32_py(x):  # pragma: no cover - compiled below
     return x * p / q
 
 
-def _tanh32_array_py(x, out):  # pragma: no cover - compiled below
-    """:func:`_tanh32_py` over a float32 array (for the tests)."""
-    for i in range(x.shape[0]):
-        out[i] = _tanh32(x[i])
-    return out
-
-
 def _bf16_to_f32_py(v):  # pragma: no cover - compiled below
     return np.int32(np.int32(v) << 16).view(np.float32)
 
@@ -185,7 +178,7 @@ def _bias_tanh_bf16_py(h, bias, out):  # pragma: no cover - compiled below
         src = h[t]
         dst = out[t]
         for c in range(C):
-            dst[c] = _f32_to_bf16(_tanh32(_bf16_to_f32(src[c]) + bias[c]))
+            dst[c] = _f32_to_bf16(tanh32(_bf16_to_f32(src[c]) + bias[c]))
     return out
 
 
@@ -196,7 +189,7 @@ def _bias_tanh_dot_bf16_py(h, bias, w, b2, out):  # pragma: no cover - compiled 
         src = h[t]
         acc = np.float32(0.0)
         for c in range(C):
-            acc += w[c] * _tanh32(_bf16_to_f32(src[c]) + bias[c])
+            acc += w[c] * tanh32(_bf16_to_f32(src[c]) + bias[c])
         out[t] = acc + b2
     return out
 
@@ -233,7 +226,7 @@ def _bias_tanh_f32_py(h, bias, out):  # pragma: no cover - compiled below
         src = h[t]
         dst = out[t]
         for c in range(C):
-            dst[c] = _tanh32(src[c] + bias[c])
+            dst[c] = tanh32(src[c] + bias[c])
     return out
 
 
@@ -244,7 +237,7 @@ def _bias_tanh_dot_f32_py(h, bias, w, b2, out):  # pragma: no cover - compiled b
         src = h[t]
         acc = np.float32(0.0)
         for c in range(C):
-            acc += w[c] * _tanh32(src[c] + bias[c])
+            acc += w[c] * tanh32(src[c] + bias[c])
         out[t] = acc + b2
     return out
 
@@ -252,13 +245,12 @@ def _bias_tanh_dot_f32_py(h, bias, w, b2, out):  # pragma: no cover - compiled b
 # error_model="numpy": no zero-division checks, which would keep the loops scalar;
 # "contract": the polynomial's multiply-adds as FMAs (the loops are bound by the
 # number of vector operations: ~0.4× the time)
-_tanh32 = njit(inline="always", error_model="numpy", fastmath={"contract"})(_tanh32_py)
+tanh32 = njit(inline="always", error_model="numpy", fastmath={"contract"})(_tanh32_py)
 _bf16_to_f32 = njit(inline="always")(_bf16_to_f32_py)
 _f32_to_bf16 = njit(inline="always")(_f32_to_bf16_py)
 # inlined as numba IR: each caller's fastmath flags apply (FMA in float32, none in bfloat16)
 _conv0_tap_relu = njit(inline="always")(_conv0_tap_relu_py)
 _crop_mask = njit(inline="always")(_crop_mask_py)
-tanh32_array = njit(cache=True, error_model="numpy", fastmath={"contract"})(_tanh32_array_py)
 relu_max_pool = njit(cache=True, nogil=True, error_model="numpy")(_relu_max_pool_py)
 relu_rows = njit(cache=True, nogil=True, error_model="numpy")(_relu_rows_py)
 # no "contract": the products and sums rounded one by one, as in the AMX tiles

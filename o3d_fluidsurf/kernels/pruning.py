@@ -1,17 +1,23 @@
-"""Compiled kernels of the pruning stage: window sums, tile labels, box gathers, window minima."""
+"""Compiled kernels of the pruning stage and its labels: window sums, tile labels, window minima, stagger flags."""
 
 from __future__ import annotations
 
 import numpy as np
 
+from o3d_fluidsurf.kernels.blocks import pack_key
 from o3d_fluidsurf.kernels.runtime import (
-    _serial_twin,
-    _serialised,
-    _with_slp,
     njit,
-    pack_key,
     prange,
+    serial_twin,
+    serialised,
+    with_slp,
 )
+
+#: The pruning labels of a node, defined here once (the kernels compare them as int8):
+#: deep inside (φ = −band), far outside (φ = +band), or to be inferred by the network.
+INSIDE = -1
+OUTSIDE = 1
+INFER = 0
 
 
 def _window_sums_py(box, w, o):  # pragma: no cover - compiled below
@@ -118,7 +124,7 @@ def _tile_labels_py(keys, data, lows, size, edge, threshold, margin):  # pragma:
                 dst = lab[x, y]
                 for z in range(edge):
                     a = src[z]
-                    dst[z] = -1 if a > threshold else (1 if a == 0 else 0)
+                    dst[z] = INSIDE if a > threshold else (OUTSIDE if a == 0 else INFER)
         if margin == 0:
             out[t] = lab
             continue
@@ -134,7 +140,7 @@ def _tile_labels_py(keys, data, lows, size, edge, threshold, margin):  # pragma:
                 for z in range(e2):
                     n = 0
                     for d in range(span):
-                        n += 1 if row[z + d] == -1 else 0
+                        n += 1 if row[z + d] == INSIDE else 0
                     o[z] = 1 if n == span else 0
         iy = np.zeros((edge, e2, e2), np.int32)  # counts up to span = 2m + 1
         for x in range(edge):
@@ -154,44 +160,14 @@ def _tile_labels_py(keys, data, lows, size, edge, threshold, margin):  # pragma:
             for y in range(e2):
                 for z in range(e2):
                     v = lab[x + margin, y + margin, z + margin]
-                    if v == -1 and acc[y, z] < span:
-                        v = 0
+                    if v == INSIDE and acc[y, z] < span:
+                        v = INFER
                     out[t, x, y, z] = v
     return out
 
 
 _window_sums = njit(inline="always")(_window_sums_py)
-tile_labels = _serialised(njit(cache=True, nogil=True, parallel=True)(_tile_labels_py))
-
-
-def _gather_boxes_py(keys, data, fill, lows, size):  # pragma: no cover - compiled below
-    """Dense boxes ``[lows[t], lows[t] + size)³`` of 8³ blocks ``(keys, data)``, ``fill`` elsewhere."""
-    nt = lows.shape[0]
-    out = np.empty((nt, size, size, size), data.dtype)
-    nk = keys.shape[0]
-    for t in prange(nt):
-        lx, ly, lz = lows[t, 0], lows[t, 1], lows[t, 2]
-        for bx in range(lx >> 3, ((lx + size - 1) >> 3) + 1):
-            x0 = max(bx * 8, lx)
-            x1 = min(bx * 8 + 8, lx + size)
-            for by in range(ly >> 3, ((ly + size - 1) >> 3) + 1):
-                y0 = max(by * 8, ly)
-                y1 = min(by * 8 + 8, ly + size)
-                for bz in range(lz >> 3, ((lz + size - 1) >> 3) + 1):
-                    z0 = max(bz * 8, lz)
-                    z1 = min(bz * 8 + 8, lz + size)
-                    key = pack_key(bx, by, bz)
-                    pos = np.searchsorted(keys, key)
-                    hit = pos < nk and keys[pos] == key
-                    for x in range(x0, x1):
-                        for y in range(y0, y1):
-                            for z in range(z0, z1):
-                                out[t, x - lx, y - ly, z - lz] = data[pos, x & 7, y & 7, z & 7] if hit else fill
-    return out
-
-
-gather_boxes = _serialised(njit(cache=True, nogil=True, parallel=True)(_gather_boxes_py))
-gather_boxes_serial = njit(cache=True, nogil=True)(_serial_twin(_gather_boxes_py))
+tile_labels = serialised(njit(cache=True, nogil=True, parallel=True)(_tile_labels_py))
 
 
 def _window_min_py(cells, out_edge, threshold):  # pragma: no cover - compiled below
@@ -225,5 +201,24 @@ def _window_min_py(cells, out_edge, threshold):  # pragma: no cover - compiled b
     return out
 
 
-window_min = _serialised(_with_slp(njit(cache=True, nogil=True, parallel=True)(_window_min_py)))
-window_min_serial = _with_slp(njit(cache=True, nogil=True)(_serial_twin(_window_min_py)))
+window_min = serialised(with_slp(njit(cache=True, nogil=True, parallel=True)(_window_min_py)))
+window_min_serial = with_slp(njit(cache=True, nogil=True)(serial_twin(_window_min_py)))
+
+
+def _stagger_flags_py(labels, value):  # pragma: no cover - compiled below
+    """``out[t, a, b, c]``: whether tile ``t`` has a node ``(x, y, z)`` of parity ``(a, b, c)``
+    labelled ``value``. labels (T, E, E, E) int8 → (T, 2, 2, 2) bool (one pass; numpy's
+    reduction over the strided parity axes is ~20× slower, measured)."""
+    nt, ex, ey, ez = labels.shape
+    out = np.zeros((nt, 2, 2, 2), np.bool_)
+    for t in prange(nt):
+        for x in range(ex):
+            for y in range(ey):
+                row = labels[t, x, y]
+                for z in range(ez):
+                    if row[z] == value:
+                        out[t, x & 1, y & 1, z & 1] = True
+    return out
+
+
+stagger_flags = serialised(njit(cache=True, nogil=True, parallel=True)(_stagger_flags_py))

@@ -19,9 +19,9 @@ from typing import Any
 # set: numba reloads its whole config from the environment at the next compile when a
 # NUMBA_* variable has changed, which would undo settings made in code (the SLP switch
 # below, a thread count).
-_LAYER = os.environ.get("NUMBA_THREADING_LAYER", "workqueue")
+THREADING_LAYER = os.environ.get("NUMBA_THREADING_LAYER", "workqueue")
 if "numba" not in sys.modules:
-    os.environ.setdefault("NUMBA_THREADING_LAYER", _LAYER)
+    os.environ.setdefault("NUMBA_THREADING_LAYER", THREADING_LAYER)
 
 
 numba: Any
@@ -31,7 +31,7 @@ try:
     import numba
 
     HAVE_NUMBA = True
-    numba.config.THREADING_LAYER = _LAYER  # if numba was imported before us
+    numba.config.THREADING_LAYER = THREADING_LAYER  # if numba was imported before us
     njit, prange = numba.njit, numba.prange
 except ImportError:  # pragma: no cover - numba is a dependency; without it every stage runs its reference
     numba = None
@@ -67,20 +67,6 @@ def reference_kernels(reference: bool = True) -> Iterator[None]:
         _reference[0] = before
 
 
-#: Block keys pack three coordinates of ``KEY_BITS`` bits each, offset to be non-negative
-#: (``structures.blocks.pack_keys``; the kernels use :func:`pack_key`).
-KEY_BITS = 21
-KEY_OFFSET = 1 << (KEY_BITS - 1)
-
-
-def _pack_key_py(x, y, z):  # pragma: no cover - compiled below
-    """The block key of coordinates ``(x, y, z)``, as ``structures.blocks.pack_keys`` packs them."""
-    return (((x + KEY_OFFSET) << (2 * KEY_BITS)) | ((y + KEY_OFFSET) << KEY_BITS)) | (z + KEY_OFFSET)
-
-
-#: Inlined into the kernels that look blocks up by key.
-pack_key = njit(inline="always")(_pack_key_py)
-
 #: Variables that cap the OpenMP, BLAS and numba thread pools of a process.
 THREAD_VARS = ("OMP_NUM_THREADS", "MKL_NUM_THREADS", "OPENBLAS_NUM_THREADS", "NUMBA_NUM_THREADS")
 
@@ -94,7 +80,7 @@ def thread_env(threads: int) -> dict[str, str]:
 _LAUNCH = threading.Lock()
 
 
-def _serialised(kernel: Callable[..., Any]) -> Callable[..., Any]:
+def serialised(kernel: Callable[..., Any]) -> Callable[..., Any]:
     @functools.wraps(kernel)
     def launch(*args: Any) -> Any:
         with _LAUNCH:
@@ -103,7 +89,7 @@ def _serialised(kernel: Callable[..., Any]) -> Callable[..., Any]:
     return launch
 
 
-def _serial_twin(func: Callable[..., Any]) -> Callable[..., Any]:
+def serial_twin(func: Callable[..., Any]) -> Callable[..., Any]:
     """A copy of ``func`` under its own name, to compile without ``parallel``.
 
     numba's on-disk cache is keyed by the function's name, not by its ``parallel``
@@ -122,7 +108,7 @@ def _serial_twin(func: Callable[..., Any]) -> Callable[..., Any]:
 _SLP_LOCK = threading.Lock()
 
 
-def _with_slp(kernel: Callable[..., Any]) -> Callable[..., Any]:
+def with_slp(kernel: Callable[..., Any]) -> Callable[..., Any]:
     """Compile ``kernel`` (lazily, on its first call) with LLVM's SLP vectoriser on.
 
     numba leaves it off by default; the fine splat's unrolled 16-wide rows only

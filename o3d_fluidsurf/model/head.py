@@ -8,7 +8,7 @@ import numpy as np
 import torch
 
 from o3d_fluidsurf.errors import InputError, ModelError
-from o3d_fluidsurf.model.network import _INT_VIEW, SHRINK, FluidSDFNet, head_rows
+from o3d_fluidsurf.model.network import INT_VIEW, SHRINK, FluidSDFNet, head_rows
 
 
 class CompiledHead:
@@ -113,7 +113,7 @@ class CompiledHead:
             n = int(np.count_nonzero(pick))
         # conv3's ReLU and the selection of the rows in one pass, into rows rounded up
         # to one matmul shape per 1024 (see dense_values); the padding rows are zero
-        as_int = _INT_VIEW[self.dtype]
+        as_int = INT_VIEW[self.dtype]
         g = torch.empty((head_rows(n), c3), dtype=self.dtype)
         _network.relu_rows(flat.view(as_int).numpy(), pick, g.view(as_int).numpy())
         h = torch.mm(g, self.w0t)

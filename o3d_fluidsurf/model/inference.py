@@ -5,8 +5,10 @@ from __future__ import annotations
 import contextlib
 import copy
 import functools
+import os
 import warnings
-from collections.abc import Iterator
+from collections.abc import Iterator, Sequence
+from dataclasses import dataclass
 
 import numpy as np
 import torch
@@ -17,7 +19,15 @@ from o3d_fluidsurf.kernels.runtime import use_compiled
 from o3d_fluidsurf.model.head import CompiledHead
 from o3d_fluidsurf.model.network import SHRINK, FluidSDFNet
 
-__all__ = ["resolve_device", "resolve_precision", "prepare_model", "torch_threads", "run_dense"]
+__all__ = [
+    "resolve_device",
+    "resolve_precision",
+    "prepare_model",
+    "prepare_network",
+    "PreparedNetwork",
+    "torch_threads",
+    "run_dense",
+]
 
 
 def resolve_device(device: Device | str) -> torch.device:
@@ -45,30 +55,52 @@ def cpu_has_native_bf16() -> bool:
         return False
 
 
+#: ``O3D_FLUIDSURF_PRECISION=float32`` (or ``bfloat16``) in the environment decides what
+#: ``precision="auto"`` means, on every CPU: the test suite pins float32 with it, so that a
+#: machine with bfloat16 units runs the same arithmetic as one without.
+PRECISION_ENV = "O3D_FLUIDSURF_PRECISION"
+
+
 def resolve_precision(precision: Precision | str, device: torch.device) -> Precision:
-    """``"auto"`` → ``"bfloat16"`` where the hardware has native bfloat16, else ``"float32"``."""
+    """``"auto"`` → ``"bfloat16"`` where the hardware has native bfloat16, else ``"float32"``.
+
+    An explicit ``"float32"`` or ``"bfloat16"`` is kept; ``"auto"`` follows
+    :data:`PRECISION_ENV` when it is set.
+    """
     if precision not in ("auto", "float32", "bfloat16"):
         raise InputError(f"precision must be 'auto', 'float32' or 'bfloat16', got {precision!r}")
     if precision != "auto":
         return precision  # type: ignore[return-value]
+    forced = os.environ.get(PRECISION_ENV, "").strip().lower()
+    if forced in ("float32", "bfloat16"):
+        return forced  # type: ignore[return-value]
+    if forced not in ("", "auto"):
+        raise InputError(f"{PRECISION_ENV} must be 'auto', 'float32' or 'bfloat16', got {forced!r}")
     if device.type == "cuda":
         return "bfloat16" if torch.cuda.is_bf16_supported() else "float32"
     return "bfloat16" if cpu_has_native_bf16() else "float32"
 
 
-def prepare_model(model: FluidSDFNet, precision: Precision, device: torch.device) -> FluidSDFNet:
+def _compiled(device: torch.device) -> bool:
+    """Inference's one backend choice: the compiled head on the CPU when the compiled kernels are on."""
+    return device.type == "cpu" and use_compiled()
+
+
+def prepare_model(
+    model: FluidSDFNet, precision: Precision, device: torch.device, *, compiled: bool | None = None
+) -> FluidSDFNet:
     """The model as inference runs it: on ``device``, in eval mode, in ``precision``.
 
     bfloat16 gets a converted copy in channels-last layout (oneDNN's fast path for
     small 3-D convolutions; ~1.5–2× over bfloat16 in the default layout, measured
     with ``python -m pipelines.benchmarks.benchmark --network``); the caller's model is left unchanged.
-    On the CPU with numba, bfloat16 and float32 alike get a channels-last copy that
-    carries a :class:`~o3d_fluidsurf.model.head.CompiledHead` (``model.compiled_head``),
-    which :meth:`~o3d_fluidsurf.model.network.FluidSDFNet.dense_values` then uses with its
-    compiled pooling; elsewhere float32 is the model itself, moved to ``device``.
+    With ``compiled`` (None: on the CPU when the compiled kernels are on), float32 too
+    gets a channels-last copy, the layout of :class:`~o3d_fluidsurf.model.head.CompiledHead`
+    (:func:`prepare_network` makes both); elsewhere float32 is the model itself, moved to ``device``.
     """
     device = torch.device(device)
-    compiled = device.type == "cpu" and use_compiled()
+    if compiled is None:
+        compiled = _compiled(device)
     bf16 = precision == "bfloat16"
     if not (bf16 or compiled):
         return model.to(device).eval()
@@ -81,9 +113,36 @@ def prepare_model(model: FluidSDFNet, precision: Precision, device: torch.device
         conv.to(dtype=torch.bfloat16 if bf16 else None, memory_format=torch.channels_last_3d)  # type: ignore[call-overload]
     if bf16:
         model.linear0.to(torch.bfloat16)
-    if compiled:
-        model.compiled_head = CompiledHead(model)  # type: ignore[assignment]
     return model.eval()
+
+
+@dataclass(frozen=True)
+class PreparedNetwork:
+    """A prepared model (:func:`prepare_model`) and, on the CPU with the compiled kernels,
+    its :class:`~o3d_fluidsurf.model.head.CompiledHead` (None: torch only, the reference)."""
+
+    net: FluidSDFNet
+    head: CompiledHead | None
+    device: torch.device
+    precision: Precision
+
+    def dense_values(self, cells: torch.Tensor, mask: torch.Tensor | None = None) -> torch.Tensor:
+        """:meth:`FluidSDFNet.dense_values` with this network's head."""
+        return self.net.dense_values(cells, mask, head=self.head)
+
+    def dense_values_boxes(
+        self, boxes: np.ndarray, k: int, lo: np.ndarray, want: np.ndarray, crop: Sequence[int]
+    ) -> np.ndarray:
+        """:meth:`FluidSDFNet.dense_values_boxes` with this network's head."""
+        return self.net.dense_values_boxes(boxes, k, lo, want, crop, head=self.head)
+
+
+def prepare_network(model: FluidSDFNet, precision: Precision, device: torch.device) -> PreparedNetwork:
+    """:func:`prepare_model` and the compiled head, decided once: the one backend choice of inference."""
+    device = torch.device(device)
+    compiled = _compiled(device)
+    net = prepare_model(model, precision, device, compiled=compiled)
+    return PreparedNetwork(net, CompiledHead(net) if compiled else None, device, precision)
 
 
 @contextlib.contextmanager
@@ -110,6 +169,7 @@ def run_dense(
     device: torch.device,
     precision: Precision = "float32",
     mask: np.ndarray | None = None,
+    head: CompiledHead | None = None,
 ) -> np.ndarray:
     """Evaluate the dense form on a batch of cell blocks.
 
@@ -121,6 +181,7 @@ def run_dense(
         :func:`prepare_model` to convert once.
     mask : (T, L−7, L−7, L−7) bool or None, the nodes wanted (the network's head,
         a per-node function, runs on these only).
+    head : the model's CompiledHead (:func:`prepare_network`), or None: torch only.
 
     Returns
     -------
@@ -140,16 +201,17 @@ def run_dense(
     else:
         x = torch.from_numpy(np.ascontiguousarray(cells, dtype=np.float32)).to(device).unsqueeze(1)
     if model.conv0.weight.dtype != dtype:
-        model = prepare_model(model, precision, device)
-    if dtype == torch.bfloat16 or getattr(model, "compiled_head", None) is not None:
+        model = prepare_model(model, precision, device, compiled=False)
+        head = None  # a head belongs to the model it was made from
+    if dtype == torch.bfloat16 or head is not None:
         x = x.to(dtype).contiguous(memory_format=torch.channels_last_3d)
     nodes = (cells.shape[0],) + tuple(d - SHRINK for d in cells.shape[1:])
     if mask is not None:
         mask = np.asarray(mask, dtype=bool)
         if mask.shape != nodes:
             raise InputError(f"mask must have shape {nodes}, got {mask.shape}")
-        return model.dense_values(x, torch.from_numpy(mask).to(device)).cpu().numpy()
-    out = model.dense_values(x).cpu().numpy()
+        return model.dense_values(x, torch.from_numpy(mask).to(device), head=head).cpu().numpy()
+    out = model.dense_values(x, head=head).cpu().numpy()
     if out.shape != nodes:  # pragma: no cover - guards the dense-form contract
         raise RuntimeError("dense form returned an unexpected shape")
     return out

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 from collections.abc import Sequence
+from typing import Protocol
 
 import numpy as np
 import torch
@@ -10,7 +11,20 @@ import torch.nn.functional as F
 from torch import nn
 
 from o3d_fluidsurf.errors import ModelError
-from o3d_fluidsurf.kernels.runtime import use_compiled
+
+
+class Head(Protocol):
+    """What the network asks of a compiled head (:class:`o3d_fluidsurf.model.head.CompiledHead`,
+    which imports this module: named here by its shape, not imported)."""
+
+    dtype: torch.dtype
+
+    def __call__(self, x: torch.Tensor, mask: torch.Tensor | None) -> torch.Tensor: ...
+
+    def conv0(
+        self, boxes: np.ndarray, k: int, lo: np.ndarray, want: np.ndarray, crop: Sequence[int]
+    ) -> tuple[torch.Tensor, torch.Tensor]: ...
+
 
 FORMAT = "o3d_fluidsurf-sdfnet"
 
@@ -78,7 +92,9 @@ class FluidSDFNet(nn.Module):
         y = self._head(x.movedim(1, -1))  # linear layers act on channels, i.e. 1×1×1 convs
         return y.movedim(-1, 1)
 
-    def dense_values(self, cells: torch.Tensor, mask: torch.Tensor | None = None) -> torch.Tensor:
+    def dense_values(
+        self, cells: torch.Tensor, mask: torch.Tensor | None = None, *, head: Head | None = None
+    ) -> torch.Tensor:
         """:meth:`dense` for inference only: the same values, computed with less memory traffic.
 
         ReLUs and the pooling's maxima taken in place on the integer view of the
@@ -90,25 +106,23 @@ class FluidSDFNet(nn.Module):
         ----------
         cells : (B, 1, L, L, L) features (float32, or bfloat16 for a converted trunk).
         mask : (B, L−7, L−7, L−7) bool or None.
-
-        The compiled path (:class:`~o3d_fluidsurf.model.head.CompiledHead`: the pooling
-        in one pass, exact, and the head as two matrix products in the trunk's dtype with
-        compiled bias, tanh and output passes; in bfloat16 within its rounding of the torch
-        path, in float32 within ~10⁻⁶, tested) runs when the model was prepared for it
-        (:func:`o3d_fluidsurf.model.inference.prepare_model` on the CPU), ``cells`` has
-        the trunk's dtype and :func:`~o3d_fluidsurf.kernels.runtime.use_compiled` holds;
-        else torch only, the reference.
+        head : CompiledHead or None. With a head (:func:`o3d_fluidsurf.model.inference.prepare_network`
+            makes one on the CPU when the compiled kernels are on) and ``cells`` of the
+            trunk's dtype on the CPU, the compiled path runs: the pooling in one pass,
+            exact, and the head as two matrix products in the trunk's dtype with compiled
+            bias, tanh and output passes; in bfloat16 within its rounding of the torch
+            path, in float32 within ~10⁻⁶, tested. Else torch only, the reference.
 
         Returns
         -------
         (B, L−7, L−7, L−7) float32 ``φ/Δx``, or ``(mask.sum(),)`` in the order of
         ``mask.nonzero()`` when a mask is given.
         """
-        head = getattr(self, "compiled_head", None)
-        compiled = use_compiled() and head is not None and cells.dtype == head.dtype and cells.device.type == "cpu"
+        compiled = head is not None and cells.dtype == head.dtype and cells.device.type == "cpu"
         x = _relu_(self.conv0(cells))
         if compiled:
-            return self._compiled_after_conv0(x, mask)
+            assert head is not None  # for mypy: compiled implies a head
+            return self._compiled_after_conv0(x, mask, head)
         x = _relu_max_pool_2_stride_1(self.conv1(x))
         x = _relu_(F.conv3d(x, self.conv2.weight, self.conv2.bias, dilation=2))
         x = F.conv3d(x, self.conv3.weight, self.conv3.bias, dilation=2)
@@ -128,14 +142,21 @@ class FluidSDFNet(nn.Module):
         out = self.linear2(x)[..., 0].float()
         return out if rows is None else out[:rows]
 
-    def _compiled_after_conv0(self, x: torch.Tensor, mask: torch.Tensor | None) -> torch.Tensor:
+    def _compiled_after_conv0(self, x: torch.Tensor, mask: torch.Tensor | None, head: Head) -> torch.Tensor:
         x = _relu_max_pool_compiled(self.conv1(x))
         x = _relu_(F.conv3d(x, self.conv2.weight, self.conv2.bias, dilation=2))
         x = F.conv3d(x, self.conv3.weight, self.conv3.bias, dilation=2)
-        return self.compiled_head(x, mask)  # type: ignore[operator, no-any-return]  # it applies conv3's ReLU
+        return head(x, mask)  # it applies conv3's ReLU
 
     def dense_values_boxes(
-        self, boxes: np.ndarray, k: int, lo: np.ndarray, want: np.ndarray, crop: Sequence[int]
+        self,
+        boxes: np.ndarray,
+        k: int,
+        lo: np.ndarray,
+        want: np.ndarray,
+        crop: Sequence[int],
+        *,
+        head: Head | None,
     ) -> np.ndarray:
         """:meth:`dense_values` (compiled path, bfloat16 or float32) on crops of float32 feature boxes.
 
@@ -149,19 +170,19 @@ class FluidSDFNet(nn.Module):
             ``k + lo[s] + [0, crop + 7)``.
         lo : (S, 3) int64; want : (S, e, e, e) bool, the nodes asked for in each box
             (all inside the crops); crop : (3,) nodes per axis.
+        head : the CompiledHead of this (prepared) model.
 
         Returns
         -------
         (want.sum(),) float32 ``φ/Δx`` in the order of ``want.nonzero()``.
         """
-        head = getattr(self, "compiled_head", None)
         if head is None:
             raise ModelError(
-                "dense_values_boxes needs a model from prepare_model(model, precision, cpu) with numba installed"
+                "dense_values_boxes needs the compiled head of prepare_network(model, precision, cpu) with numba installed"
             )
         with torch.inference_mode():
             x, mask = head.conv0(boxes, k, lo, want, crop)
-            return self._compiled_after_conv0(x, mask).numpy()
+            return self._compiled_after_conv0(x, mask, head).numpy()
 
     def _head(self, x: torch.Tensor) -> torch.Tensor:
         # A bfloat16 trunk hands over to a float32 head here (see inference.prepare_model):
@@ -185,7 +206,7 @@ def _relu_max_pool_compiled(x: torch.Tensor) -> torch.Tensor:
     """:func:`_relu_max_pool_2_stride_1` in one compiled pass over a channels-last tensor (exact)."""
     import o3d_fluidsurf.kernels.network as _network
 
-    as_int = _INT_VIEW[x.dtype]
+    as_int = INT_VIEW[x.dtype]
     cl = x.permute(0, 2, 3, 4, 1).contiguous()  # no copy when x is channels-last
     b, X, Y, Z, c = cl.shape
     out = torch.empty((b, X - 1, Y - 1, Z - 1, c), dtype=as_int)
@@ -245,13 +266,13 @@ def dense_macs(
     }
 
 
-_INT_VIEW = {torch.float32: torch.int32, torch.bfloat16: torch.int16, torch.float16: torch.int16}
+INT_VIEW = {torch.float32: torch.int32, torch.bfloat16: torch.int16, torch.float16: torch.int16}
 
 
 def _relu_(x: torch.Tensor) -> torch.Tensor:
     """In-place ReLU on the integer view (exact, as in :func:`_relu_max_pool_2_stride_1`;
     ~2.7× cheaper than a bfloat16 ``relu_`` on the CPU, measured)."""
-    as_int = _INT_VIEW.get(x.dtype)
+    as_int = INT_VIEW.get(x.dtype)
     if as_int is None:  # pragma: no cover - float64 models
         return F.relu_(x)
     x.view(as_int).clamp_(min=0)
@@ -266,7 +287,7 @@ def _relu_max_pool_2_stride_1(x: torch.Tensor) -> torch.Tensor:
     the integers is the same as over the floats (no NaN in features). Integer maxima
     are plain SIMD ops, ~2× cheaper on the CPU than bfloat16 ones (measured).
     """
-    as_int = _INT_VIEW.get(x.dtype)
+    as_int = INT_VIEW.get(x.dtype)
     if as_int is None:  # pragma: no cover - float64 models
         return F.relu(_max_pool_2_stride_1(x))
     v = _max_pool_2_stride_1(x.view(as_int))

@@ -55,53 +55,62 @@ class ModelEntry:
     description: str
 
 
+#: Widths ``(channels, hidden)`` of the members: the paper's, three quarters and half of them.
+REFERENCE_WIDTHS = ((16, 32, 32, 64), (64, 32))
+W12_WIDTHS = ((12, 24, 24, 48), (48, 24))
+HALF_WIDTHS = ((8, 16, 16, 32), (32, 16))
+
+_V2 = "v2 family, {}: data_specs/v2_small.yaml{} (training/MODEL_CARD.md)"
+
+
+def _member(
+    name: str, widths: tuple[tuple[int, int, int, int], tuple[int, int]], sha256: str, description: str
+) -> ModelEntry:
+    """The entry of member ``name`` (weight file ``NAME.pt``, the first model's ``default.pt``)."""
+    file = "default.pt" if name == "v1" else f"{name}.pt"
+    return ModelEntry(name, file, widths[0], widths[1], sha256, description)
+
+
 #: The members, in order from the reference widths to the cheapest.
 MODELS: dict[str, ModelEntry] = {
-    "v1": ModelEntry(
-        name="v1",
-        file="default.pt",
-        channels=(16, 32, 32, 64),
-        hidden=(64, 32),
-        sha256="2a5f561f8dc68999d344afbcc2dad95971167465d61160366a7890da096ebfbe",
-        description="the first shipped model: reference widths trained on data_specs/cpu_small.yaml "
-        "(about 15 % of the paper's data; training/MODEL_CARD.md)",
-    ),
-    "v2-reference": ModelEntry(
-        name="v2-reference",
-        file="v2-reference.pt",
-        channels=(16, 32, 32, 64),
-        hidden=(64, 32),
-        sha256="f400fa8213030a4debda6cc6a3a8fd4ae31723d683c88ce300da50e0fc8cf4d5",
-        description="v2 family, reference widths: data_specs/v2_small.yaml (deformed, thin and sparse "
-        "strategies added), 3,000 steps, cosine from 1e-3, seed 0 (training/MODEL_CARD.md)",
-    ),
-    "v2-ft": ModelEntry(
-        name="v2-ft",
-        file="v2-ft.pt",
-        channels=(16, 32, 32, 64),
-        hidden=(64, 32),
-        sha256="27da29e2ba66d4b0fa82710d760ee44c852860dcf3680ce63349bb2f7f1fd7fc",
-        description="v2 family, reference widths: v1 fine-tuned on data_specs/v2_small.yaml, 6,000 steps, "
-        "cosine from 3e-4, seed 1 (training/MODEL_CARD.md)",
-    ),
-    "v2-half": ModelEntry(
-        name="v2-half",
-        file="v2-half.pt",
-        channels=(8, 16, 16, 32),
-        hidden=(32, 16),
-        sha256="beb7a3ed3eacf4e9d8af7d3299bebb7e7e9d1d918258377c432d184545aa6f90",
-        description="v2 family, half widths: data_specs/v2_small.yaml, 7,500 steps, cosine from 1e-3, "
-        "seed 0 (training/MODEL_CARD.md)",
-    ),
-    "v2-w12": ModelEntry(
-        name="v2-w12",
-        file="v2-w12.pt",
-        channels=(12, 24, 24, 48),
-        hidden=(48, 24),
-        sha256="5243e3247c16685a1ca1c9c5d9c3ab175621a50671aae920c4c595bb1bfabbc4",
-        description="v2 family, three-quarter widths: data_specs/v2_small.yaml, 4,500 steps, cosine from "
-        "1e-3, seed 0 (training/MODEL_CARD.md)",
-    ),
+    e.name: e
+    for e in (
+        _member(
+            "v1",
+            REFERENCE_WIDTHS,
+            "2a5f561f8dc68999d344afbcc2dad95971167465d61160366a7890da096ebfbe",
+            "the first shipped model: reference widths trained on data_specs/cpu_small.yaml "
+            "(about 15 % of the paper's data; training/MODEL_CARD.md)",
+        ),
+        _member(
+            "v2-reference",
+            REFERENCE_WIDTHS,
+            "f400fa8213030a4debda6cc6a3a8fd4ae31723d683c88ce300da50e0fc8cf4d5",
+            _V2.format(
+                "reference widths",
+                " (deformed, thin and sparse strategies added), 3,000 steps, cosine from 1e-3, seed 0",
+            ),
+        ),
+        _member(
+            "v2-ft",
+            REFERENCE_WIDTHS,
+            "27da29e2ba66d4b0fa82710d760ee44c852860dcf3680ce63349bb2f7f1fd7fc",
+            "v2 family, reference widths: v1 fine-tuned on data_specs/v2_small.yaml, 6,000 steps, "
+            "cosine from 3e-4, seed 1 (training/MODEL_CARD.md)",
+        ),
+        _member(
+            "v2-half",
+            HALF_WIDTHS,
+            "beb7a3ed3eacf4e9d8af7d3299bebb7e7e9d1d918258377c432d184545aa6f90",
+            _V2.format("half widths", ", 7,500 steps, cosine from 1e-3, seed 0"),
+        ),
+        _member(
+            "v2-w12",
+            W12_WIDTHS,
+            "5243e3247c16685a1ca1c9c5d9c3ab175621a50671aae920c4c595bb1bfabbc4",
+            _V2.format("three-quarter widths", ", 4,500 steps, cosine from 1e-3, seed 0"),
+        ),
+    )
 }
 
 #: Role names → members. "reference" is the paper's widths trained on the v2 data (the

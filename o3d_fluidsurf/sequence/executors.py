@@ -17,9 +17,9 @@ import numpy as np
 
 from o3d_fluidsurf._types import Device
 from o3d_fluidsurf.errors import InputError, InputTypeError
-from o3d_fluidsurf.formats.mesh_options import MeshOptions
 from o3d_fluidsurf.formats.particle_files import read_particle_data, read_particles
 from o3d_fluidsurf.kernels.runtime import thread_env
+from o3d_fluidsurf.ops.mesh_options import MeshOptions
 from o3d_fluidsurf.params import ReconstructionParams
 from o3d_fluidsurf.sequence.frames import Frame, FrameResult
 
@@ -28,7 +28,7 @@ if TYPE_CHECKING:  # pragma: no cover
 
 
 @dataclasses.dataclass(frozen=True)
-class _ModelRef:
+class ModelRef:
     """A model that workers can load: None (the default member), a shipped name, a path, or serialised weights."""
 
     key: str
@@ -36,7 +36,7 @@ class _ModelRef:
     blob: bytes | None = None
 
     @classmethod
-    def of(cls, model: FluidSDFNet | str | os.PathLike[str] | None) -> _ModelRef:
+    def of(cls, model: FluidSDFNet | str | os.PathLike[str] | None) -> ModelRef:
         from o3d_fluidsurf.model import registry
 
         if model is None:
@@ -78,13 +78,13 @@ class _ModelRef:
 
 
 @dataclasses.dataclass(frozen=True)
-class _FrameTask:
+class FrameTask:
     """Everything a worker needs for one frame (picklable)."""
 
     frame: Frame
     voxel_size: float | None  # None only while planning
     params: ReconstructionParams
-    model: _ModelRef
+    model: ModelRef
     device: Device
     threads: int | None
     vdb: str | None
@@ -117,9 +117,9 @@ def _worker_init(threads: int) -> None:
         # threads run: apply the cap now, before any kernel launches them.
         import numba
 
-        from o3d_fluidsurf.kernels.runtime import _LAYER
+        from o3d_fluidsurf.kernels.runtime import THREADING_LAYER
 
-        os.environ.setdefault("NUMBA_THREADING_LAYER", _LAYER)
+        os.environ.setdefault("NUMBA_THREADING_LAYER", THREADING_LAYER)
         numba.core.config.reload_config()
 
 
@@ -160,7 +160,7 @@ def read_frame(source: Any, attributes: Sequence[str] = (), aabb: Any = None) ->
     return positions, positions
 
 
-def _portable(exc: BaseException) -> BaseException:
+def portable(exc: BaseException) -> BaseException:
     """``exc`` if it survives pickling (to come back from a worker), else a RuntimeError saying what it was."""
     try:
         pickle.loads(pickle.dumps(exc))
@@ -169,7 +169,7 @@ def _portable(exc: BaseException) -> BaseException:
         return RuntimeError(f"{type(exc).__name__}: {exc}")
 
 
-def _process_frame(task: _FrameTask) -> FrameResult:
+def process_frame(task: FrameTask) -> FrameResult:
     """Read, reconstruct and write one frame; every failure becomes a failed result."""
     t0 = time.perf_counter()
     frame = task.frame
@@ -209,7 +209,7 @@ def _process_frame(task: _FrameTask) -> FrameResult:
                 mesh_options=task.mesh_options,
             )
     except Exception as exc:
-        return FrameResult(**base, status="failed", error=_portable(exc), particles=n, seconds=time.perf_counter() - t0)
+        return FrameResult(**base, status="failed", error=portable(exc), particles=n, seconds=time.perf_counter() - t0)
     return FrameResult(
         **base,
         status="done",
@@ -223,7 +223,7 @@ def _process_frame(task: _FrameTask) -> FrameResult:
 
 
 # ------------------------------------------------------------------------- executors
-class _Future(Protocol):
+class Future(Protocol):
     def result(self) -> FrameResult: ...
 
 
@@ -243,11 +243,11 @@ class FrameExecutor:
         self.threads = threads
         self.description = "in this process" + (f", {threads} torch threads" if threads else "")
 
-    def submit(self, fn: Callable[[_FrameTask], FrameResult], task: _FrameTask) -> _Future:
+    def submit(self, fn: Callable[[FrameTask], FrameResult], task: FrameTask) -> Future:
         """Start ``fn(task)``; the inline executor runs it when the result is asked for."""
         return _Deferred(fn, self._with_threads(task))
 
-    def _with_threads(self, task: _FrameTask) -> _FrameTask:
+    def _with_threads(self, task: FrameTask) -> FrameTask:
         """The task with this executor's thread count, unless the task has its own."""
         if task.threads is None and self.threads is not None:
             return dataclasses.replace(task, threads=self.threads)
@@ -264,7 +264,7 @@ class FrameExecutor:
 
 
 class _Deferred:
-    def __init__(self, fn: Callable[[_FrameTask], FrameResult], task: _FrameTask) -> None:
+    def __init__(self, fn: Callable[[FrameTask], FrameResult], task: FrameTask) -> None:
         self.fn, self.task = fn, task
 
     def result(self) -> FrameResult:
@@ -288,7 +288,7 @@ class _ProcessExecutor(FrameExecutor):
         )
         self.description = f"on {jobs} worker processes × {threads} torch thread{'s' if threads > 1 else ''}"
 
-    def submit(self, fn: Callable[[_FrameTask], FrameResult], task: _FrameTask) -> _Future:
+    def submit(self, fn: Callable[[FrameTask], FrameResult], task: FrameTask) -> Future:
         return self.pool.submit(fn, self._with_threads(task))
 
     def close(self, cancel: bool = False) -> None:
@@ -352,7 +352,8 @@ class _DaskExecutor(FrameExecutor):
             self.client = scheduler
             self.own_client = False
             self.workers = max(1, sum(scheduler.nthreads().values()))
-            self.description = f"on the Dask cluster of {scheduler.scheduler.address}: {self.workers} task threads"
+            address = getattr(scheduler.scheduler, "address", "?")  # None before the client connects
+            self.description = f"on the Dask cluster of {address}: {self.workers} task threads"
         else:
             raise InputTypeError(
                 f"scheduler must be an address string or a distributed.Client, got {type(scheduler).__name__}"
@@ -366,7 +367,7 @@ class _DaskExecutor(FrameExecutor):
                     "'Sequences and clusters' section"
                 )
 
-    def submit(self, fn: Callable[[_FrameTask], FrameResult], task: _FrameTask) -> _Future:
+    def submit(self, fn: Callable[[FrameTask], FrameResult], task: FrameTask) -> Future:
         key = f"o3d-fluidsurf-frame-{task.frame.label}-{os.urandom(4).hex()}"
         return self.client.submit(fn, self._with_threads(task), key=key, pure=False)
 
@@ -391,7 +392,7 @@ def make_executor(
     threads : int or None, torch threads per frame; default ``max(1, cores // workers)``
         locally, ``cores // worker threads`` on each Dask worker.
     """
-    _check_executor_args(jobs, scheduler, dask_local, threads)
+    check_executor_args(jobs, scheduler, dask_local, threads)
     if scheduler is not None or dask_local is not None:
         return _DaskExecutor(scheduler, dask_local, threads)
     if jobs > 1:
@@ -399,7 +400,7 @@ def make_executor(
     return FrameExecutor(threads)
 
 
-def _check_executor_args(jobs: Any, scheduler: Any, dask_local: Any, threads: Any) -> None:
+def check_executor_args(jobs: Any, scheduler: Any, dask_local: Any, threads: Any) -> None:
     """The checks of :func:`make_executor`, without starting anything."""
     _check_count(jobs, "jobs")
     if threads is not None:

@@ -51,7 +51,7 @@ class Frame:
         return f"<array of {len(self.source):,} particles>"
 
 
-def _split_pattern(pattern: str | os.PathLike[str], what: str) -> tuple[str, str]:
+def split_pattern(pattern: str | os.PathLike[str], what: str) -> tuple[str, str]:
     if not isinstance(pattern, (str, os.PathLike)):
         raise InputTypeError(f"{what} must be a str or os.PathLike, got {type(pattern).__name__}")
     text = os.fspath(pattern)
@@ -84,7 +84,7 @@ def expand_pattern(pattern: str | os.PathLike[str], start: int | None = None, en
         No or several ``{}``, ``{}`` in a directory name, no matching file, or two files
         with the same frame number (``fluid_7`` and ``fluid_007``).
     """
-    head, tail = _split_pattern(pattern, "input pattern")
+    head, tail = split_pattern(pattern, "input pattern")
     if os.sep in tail or (os.altsep and os.altsep in tail):
         raise InputError(
             f"input pattern {os.fspath(pattern)!r}: {PLACEHOLDER} must be in the file name, not a directory"
@@ -120,12 +120,12 @@ def expand_pattern(pattern: str | os.PathLike[str], start: int | None = None, en
 
 def output_path(pattern: str | os.PathLike[str], frame: Frame | str) -> Path:
     """``pattern`` with ``{}`` replaced by the frame's label (its number as written)."""
-    head, tail = _split_pattern(pattern, "output pattern")
+    head, tail = split_pattern(pattern, "output pattern")
     label = frame.label if isinstance(frame, Frame) else str(frame)
     return Path(head + label + tail)
 
 
-def _as_frames(frames: Any) -> list[Frame]:
+def as_frames(frames: Any) -> list[Frame]:
     """Normalise the ``frames`` argument of :func:`reconstruct_sequence`."""
     from o3d_fluidsurf.structures.particles import as_positions
 
@@ -153,6 +153,30 @@ def _as_frames(frames: Any) -> list[Frame]:
     if not out:
         raise InputError("frames is empty")
     return out
+
+
+@dataclasses.dataclass(frozen=True)
+class SequenceStart:
+    """What a sequence run decided before its first frame: reported to ``on_start``.
+
+    Attributes
+    ----------
+    frames : tuple of Frame, the whole sequence.
+    todo : int, frames to reconstruct (the others have complete outputs, or none to do).
+    removed_temps : tuple of Path, stale temporary files of earlier, killed runs deleted.
+    voxel_size : float or None, the Δx of every frame (None when nothing is to do).
+    voxel_size_from : Frame or None, the frame Δx was suggested from (None: it was given).
+    executor : str or None, where the frames run (None when nothing is to do).
+    warnings : tuple of str, the executor's notes (e.g. threads clamped).
+    """
+
+    frames: tuple[Frame, ...]
+    todo: int
+    removed_temps: tuple[Path, ...] = ()
+    voxel_size: float | None = None
+    voxel_size_from: Frame | None = None
+    executor: str | None = None
+    warnings: tuple[str, ...] = ()
 
 
 # ------------------------------------------------------------------ per-frame function

@@ -5,56 +5,37 @@ from __future__ import annotations
 import collections
 import dataclasses
 import os
-from collections.abc import Generator, Iterable, Iterator, Sequence
+from collections.abc import Callable, Generator, Iterable, Sequence
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
 from o3d_fluidsurf._types import Device
 from o3d_fluidsurf.errors import FluidSurfError, InputError, InputTypeError
 from o3d_fluidsurf.formats.checks import outputs_complete, stale_temp_files
-from o3d_fluidsurf.formats.mesh_options import MeshOptions
+from o3d_fluidsurf.ops.mesh_options import MeshOptions
 from o3d_fluidsurf.params import ReconstructionParams
 from o3d_fluidsurf.sequence.executors import (
     FrameExecutor,
-    _check_executor_args,
-    _FrameTask,
-    _Future,
-    _ModelRef,
-    _portable,
-    _process_frame,
+    FrameTask,
+    Future,
+    ModelRef,
+    check_executor_args,
     make_executor,
+    portable,
+    process_frame,
     read_frame,
 )
 from o3d_fluidsurf.sequence.frames import (
     Frame,
     FrameResult,
-    _as_frames,
-    _split_pattern,
+    SequenceStart,
+    as_frames,
     output_path,
+    split_pattern,
 )
 
 if TYPE_CHECKING:  # pragma: no cover
     from o3d_fluidsurf.model.network import FluidSDFNet
-
-
-_PLY_TYPES = {
-    "char": 1,
-    "int8": 1,
-    "uchar": 1,
-    "uint8": 1,
-    "short": 2,
-    "int16": 2,
-    "ushort": 2,
-    "uint16": 2,
-    "int": 4,
-    "int32": 4,
-    "uint": 4,
-    "uint32": 4,
-    "float": 4,
-    "float32": 4,
-    "double": 8,
-    "float64": 8,
-}
 
 
 # --------------------------------------------------------------------------- running
@@ -66,15 +47,15 @@ class _Plan:
     planning deleted (see :func:`stale_temp_files`).
     """
 
-    items: list[_FrameTask | FrameResult]
+    items: list[FrameTask | FrameResult]
     removed_temps: tuple[Path, ...] = ()
 
     @property
     def todo(self) -> int:
-        return sum(isinstance(i, _FrameTask) for i in self.items)
+        return sum(isinstance(i, FrameTask) for i in self.items)
 
     def with_voxel_size(self, voxel_size: float) -> _Plan:
-        items = [dataclasses.replace(i, voxel_size=voxel_size) if isinstance(i, _FrameTask) else i for i in self.items]
+        items = [dataclasses.replace(i, voxel_size=voxel_size) if isinstance(i, FrameTask) else i for i in self.items]
         return _Plan(items, self.removed_temps)
 
 
@@ -109,7 +90,7 @@ def _plan(
     voxel_size: float | None,
     *,
     params: ReconstructionParams,
-    model: _ModelRef,
+    model: ModelRef,
     device: Device,
     threads: int | None,
     vdb: str | None,
@@ -129,7 +110,7 @@ def _plan(
         v0, m0 = output_path(vdb, frames[0]), output_path(mesh, frames[0])
         if os.path.abspath(v0) == os.path.abspath(m0):
             raise InputError(f"the VDB and the mesh pattern give the same file {v0}")
-    items: list[_FrameTask | FrameResult] = []
+    items: list[FrameTask | FrameResult] = []
     removed: list[Path] = []
     for f in frames:
         v = None if vdb is None else output_path(vdb, f)
@@ -151,7 +132,7 @@ def _plan(
             continue
         absolute = dataclasses.replace(f, source=Path(os.path.abspath(f.source))) if isinstance(f.source, Path) else f
         items.append(
-            _FrameTask(
+            FrameTask(
                 absolute,
                 voxel_size,
                 params,
@@ -173,7 +154,7 @@ def _plan(
 def _run(plan: _Plan, executor: FrameExecutor, *, own: bool) -> Generator[FrameResult, None, None]:
     """Run the plan's tasks on ``executor``; results in frame order."""
     window = 1 if type(executor) is FrameExecutor else 2 * executor.workers
-    pending: collections.deque[tuple[_FrameTask | FrameResult, _Future | None]] = collections.deque()
+    pending: collections.deque[tuple[FrameTask | FrameResult, Future | None]] = collections.deque()
     items = iter(plan.items)
     finished = False
 
@@ -182,7 +163,7 @@ def _run(plan: _Plan, executor: FrameExecutor, *, own: bool) -> Generator[FrameR
             item = next(items, None)
             if item is None:
                 return
-            pending.append((item, executor.submit(_process_frame, item) if isinstance(item, _FrameTask) else None))
+            pending.append((item, executor.submit(process_frame, item) if isinstance(item, FrameTask) else None))
 
     try:
         fill()
@@ -192,7 +173,7 @@ def _run(plan: _Plan, executor: FrameExecutor, *, own: bool) -> Generator[FrameR
                 assert isinstance(item, FrameResult)
                 result = item
             else:
-                assert isinstance(item, _FrameTask)
+                assert isinstance(item, FrameTask)
                 try:
                     result = fut.result()
                     result = dataclasses.replace(
@@ -208,7 +189,7 @@ def _run(plan: _Plan, executor: FrameExecutor, *, own: bool) -> Generator[FrameR
                         f.label,
                         item.given_source or f.describe(),
                         "failed",
-                        error=_portable(exc),
+                        error=portable(exc),
                         voxel_size=item.voxel_size,
                     )
             fill()
@@ -236,7 +217,8 @@ def reconstruct_sequence(
     skip_existing: bool = False,
     keep_surfaces: bool = True,
     mesh_options: MeshOptions | None = None,
-) -> Iterator[FrameResult]:
+    on_start: Callable[[SequenceStart], None] | None = None,
+) -> Generator[FrameResult, None, None]:
     """Reconstruct every frame of a sequence with one voxel size; results in frame order.
 
     >>> for r in reconstruct_sequence("frames/fluid_{}.bgeo", vdb="out/surface_{}.vdb", jobs=2):
@@ -266,6 +248,9 @@ def reconstruct_sequence(
         every frame alike (also to the frame the voxel size is suggested from).
     keep_surfaces : return each FluidSurface in its result (from worker processes it
         is pickled back; pass False when only the files are wanted).
+    on_start : called once with a :class:`SequenceStart` when the run has planned (frames
+        to do, stale temporaries removed, the voxel size and where it came from, the
+        executor), before the first result: what a progress display needs up front.
 
     Returns
     -------
@@ -276,13 +261,13 @@ def reconstruct_sequence(
     """
     from o3d_fluidsurf.structures.particles import check_voxel_size
 
-    frame_list = _as_frames(frames)
+    frame_list = as_frames(frames)
     params = ReconstructionParams() if params is None else params
     if not isinstance(params, ReconstructionParams):
         raise InputTypeError(f"params must be a ReconstructionParams, got {type(params).__name__}")
     if voxel_size is not None:
         voxel_size = check_voxel_size(voxel_size)
-    model_ref = _ModelRef.of(model)
+    model_ref = ModelRef.of(model)
     attrs = _check_attributes(attributes)
     if mesh_options is not None and not isinstance(mesh_options, MeshOptions):
         raise InputTypeError(f"mesh_options must be a MeshOptions, got {type(mesh_options).__name__}")
@@ -290,12 +275,12 @@ def reconstruct_sequence(
     mesh_s = None if mesh is None else os.fspath(mesh)
     for pat, what in ((vdb_s, "vdb"), (mesh_s, "mesh")):
         if pat is not None:
-            _split_pattern(pat, f"{what} pattern")
+            split_pattern(pat, f"{what} pattern")
     # checked now, started lazily (an unused iterator must not leave processes behind)
     make_executor_args = {"jobs": jobs, "scheduler": scheduler, "dask_local": dask_local, "threads": threads}
-    _check_executor_args(jobs, scheduler, dask_local, threads)
+    check_executor_args(jobs, scheduler, dask_local, threads)
 
-    def generate() -> Iterator[FrameResult]:
+    def generate() -> Generator[FrameResult, None, None]:
         plan = _plan(
             frame_list,
             voxel_size,
@@ -310,12 +295,30 @@ def reconstruct_sequence(
             keep_surfaces=keep_surfaces,
             mesh_options=mesh_options,
         )
+        start = SequenceStart(tuple(frame_list), plan.todo, plan.removed_temps)
         if plan.todo == 0:
+            if on_start is not None:
+                on_start(start)
             yield from plan.items  # type: ignore[misc]
             return
-        if voxel_size is None:
-            plan = plan.with_voxel_size(sequence_voxel_size(frame_list, params)[0])
-        yield from _run(plan, make_executor(**make_executor_args), own=True)
+        dx, source = (voxel_size, None) if voxel_size is not None else sequence_voxel_size(frame_list, params)
+        plan = plan.with_voxel_size(dx)
+        executor = make_executor(**make_executor_args)
+        if on_start is not None:
+            try:
+                on_start(
+                    dataclasses.replace(
+                        start,
+                        voxel_size=dx,
+                        voxel_size_from=source,
+                        executor=executor.description,
+                        warnings=tuple(getattr(executor, "warnings", ())),
+                    )
+                )
+            except BaseException:
+                executor.close(cancel=True)
+                raise
+        yield from _run(plan, executor, own=True)
 
     return generate()
 

@@ -11,8 +11,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from o3d_fluidsurf.kernels.pruning import gather_boxes, gather_boxes_serial
-from o3d_fluidsurf.kernels.runtime import KEY_BITS, KEY_OFFSET, use_compiled
+from o3d_fluidsurf.kernels.blocks import KEY_BITS, KEY_OFFSET, gather_boxes, gather_boxes_serial
+from o3d_fluidsurf.kernels.runtime import use_compiled
 
 __all__ = ["BLOCK", "BlockGrid", "pack_keys", "unpack_keys", "column_min", "column_max", "bounding_box", "linear_index"]
 
@@ -210,3 +210,11 @@ class BlockGrid:
             return z, z
         c = self.coords
         return c.min(axis=0) * self.block, (c.max(axis=0) + 1) * self.block
+
+
+def run_starts(sorted_keys: np.ndarray) -> np.ndarray:
+    """Starts of the runs of equal values in ``sorted_keys``, and its length at the end:
+    run ``i`` is ``[starts[i], starts[i + 1])``. (R + 1,) int64."""
+    n = sorted_keys.shape[0]
+    heads = np.flatnonzero(np.r_[True, sorted_keys[1:] != sorted_keys[:-1]]) if n else np.zeros(0, np.int64)
+    return np.append(heads, n).astype(np.int64)

@@ -230,7 +230,7 @@ class ParticleData:
         for name, value in self.attributes.items():
             if not isinstance(name, str) or not name:
                 raise InputError(f"attribute names must be non-empty str, got {name!r}")
-            attrs[name] = _normalise_attribute(value, n, f"attribute {name!r}", InputError)
+            attrs[name] = normalise_attribute(value, n, f"attribute {name!r}", InputError)
         source = None if self.source is None else Path(self.source)
         object.__setattr__(self, "positions", pos)
         object.__setattr__(self, "attributes", MappingProxyType(attrs))
@@ -274,7 +274,7 @@ class ParticleData:
         return f"ParticleData({len(self):,} particles, attributes=[{shown}], source={self.source})"
 
 
-def _normalise_attribute(value: Any, n: int, what: str, error: type[FluidSurfError]) -> np.ndarray:
+def normalise_attribute(value: Any, n: int, what: str, error: type[FluidSurfError]) -> np.ndarray:
     """``value`` as a read-only ``(n,)`` or ``(n, k)`` array of a canonical dtype (see :class:`ParticleData`)."""
     arr = np.asarray(value)
     if arr.ndim == 0 or arr.shape[0] != n:

@@ -20,6 +20,7 @@ relabelling, triangle order and 1e-9·h in positions).
 from __future__ import annotations
 
 import argparse
+import contextlib
 import math
 import os
 import sys
@@ -31,7 +32,8 @@ from pathlib import Path
 import numpy as np
 
 from o3d_fluidsurf.formats.atomic import write_atomic
-from o3d_fluidsurf.formats.meshing import extract_mesh, marching_cubes_band
+from o3d_fluidsurf.kernels.runtime import reference_kernels
+from o3d_fluidsurf.ops.meshing import extract_mesh, marching_cubes_band
 from o3d_fluidsurf.structures.blocks import BlockGrid
 from o3d_fluidsurf.surface import FluidSurface
 
@@ -134,10 +136,13 @@ def same_mesh(va: np.ndarray, fa: np.ndarray, vb: np.ndarray, fb: np.ndarray, at
 
 
 def run(surface: FluidSurface, method: str) -> tuple[dict[str, tuple[float, float]], np.ndarray, np.ndarray]:
-    """Sub-stage (wall, CPU) timings of ``extract_mesh(surface, method=method)``, and its mesh."""
+    """Sub-stage (wall, CPU) timings of ``extract_mesh(surface)`` on the compiled kernels
+    (``method="fast"``) or their references (``"reference"``), and its mesh."""
     t: dict[str, tuple[float, float]] = {}
-    _vf, t["marching cubes + weld"] = _timed(lambda: marching_cubes_band(surface, 0.0, method=method))
-    mesh, whole = _timed(lambda: extract_mesh(surface, 0.0, method=method))
+    backend = reference_kernels() if method == "reference" else contextlib.nullcontext()
+    with backend:
+        _vf, t["marching cubes + weld"] = _timed(lambda: marching_cubes_band(surface, 0.0))
+        mesh, whole = _timed(lambda: extract_mesh(surface, 0.0))
     mc = t["marching cubes + weld"]
     t["clean-up + Open3D"] = (max(whole[0] - mc[0], 0.0), max(whole[1] - mc[1], 0.0))  # a difference: noisy
     t["total"] = whole

@@ -11,7 +11,7 @@ import time
 
 import numpy as np
 
-from o3d_fluidsurf.engine.features import particle_density
+from o3d_fluidsurf.engine.neighbors import particle_density
 
 
 def main(argv: list[str] | None = None) -> int:

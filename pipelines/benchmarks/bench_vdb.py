@@ -4,7 +4,7 @@
 
 One reconstruction of the synthetic dam break (:mod:`pipelines.benchmarks.scenes`), then
 ``--repeat`` writes of its VDB with the parts of :mod:`o3d_fluidsurf.formats.vdb` timed
-(``_sign_violations``, ``_copy_blocks``, ``_verify_and_fix``, ``_write_file``; "rest" is
+(``_sign_violations``, ``_copy_blocks``, ``_verify_and_fix`` and the bindings' ``write``; "rest" is
 the clip and finiteness check of the data, the flood fill, prune, fsync and rename). The
 table gives the fastest of the repeats, each part's seconds and share in it.
 """
@@ -21,7 +21,8 @@ from pathlib import Path
 from typing import Any
 
 #: The writer's functions timed, in the order they run.
-PARTS = ("_sign_violations", "_copy_blocks", "_verify_and_fix", "_write_file")
+PARTS = ("_sign_violations", "_copy_blocks", "_verify_and_fix", "openvdb.write")
+_FUNCTIONS = PARTS[:3]  # the writer's own functions; the last part is the bindings' write
 
 
 @contextmanager
@@ -29,7 +30,7 @@ def timed_parts(seconds: dict[str, float]) -> Iterator[None]:
     """Within the block, every call of a :data:`PARTS` function adds its seconds to ``seconds[name]``."""
     from o3d_fluidsurf.formats import vdb as V
 
-    originals = {name: getattr(V, name) for name in PARTS}
+    originals = {name: getattr(V, name) for name in (*_FUNCTIONS, "import_openvdb")}
 
     def wrap(name: str, f: Callable[..., Any]) -> Callable[..., Any]:
         def timed(*args: Any, **kwargs: Any) -> Any:
@@ -42,8 +43,16 @@ def timed_parts(seconds: dict[str, float]) -> Iterator[None]:
         return timed
 
     try:
-        for name, f in originals.items():
-            setattr(V, name, wrap(name, f))
+        for name in _FUNCTIONS:
+            setattr(V, name, wrap(name, originals[name]))
+        bindings = originals["import_openvdb"]()
+        timed_write = wrap("openvdb.write", bindings.write)
+
+        class Timed:  # the bindings with a timed ``write``
+            def __getattr__(self, attr: str) -> Any:
+                return timed_write if attr == "write" else getattr(bindings, attr)
+
+        V.import_openvdb = lambda: Timed()
         yield
     finally:
         for name, f in originals.items():

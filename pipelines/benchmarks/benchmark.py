@@ -96,6 +96,7 @@ __all__ = [
     "summarise",
     "summarise_cli",
     "write_doc",
+    "write_result",
     "write_xyz_f32",
 ]
 
@@ -407,7 +408,7 @@ def network_rates(tiles: int = 32, tile: int = 8, reps: int = 5) -> dict[str, fl
     """FLOP/s of the shipped model's dense form on ``tiles`` random tiles, per arithmetic and layout.
 
     Variants: float32 (``dense``, the reference); float32 as
-    :func:`o3d_fluidsurf.model.inference.prepare_model` gives it (channels-last, compiled head,
+    :func:`o3d_fluidsurf.model.inference.prepare_network` gives it (channels-last, compiled head,
     ``dense_values``); and where the CPU has bfloat16 units, bfloat16 in the default
     layout and prepared (channels-last, compiled head). Best of ``reps`` calls after one
     warm-up call, on torch's current threads; FLOPs from :func:`dense_flops_per_node`.
@@ -417,7 +418,7 @@ def network_rates(tiles: int = 32, tile: int = 8, reps: int = 5) -> dict[str, fl
     import torch
 
     import o3d_fluidsurf as fs
-    from o3d_fluidsurf.model.inference import cpu_has_native_bf16, prepare_model
+    from o3d_fluidsurf.model.inference import cpu_has_native_bf16, prepare_network
 
     cpu = torch.device("cpu")
     model = fs.load_model().eval()
@@ -426,13 +427,13 @@ def network_rates(tiles: int = 32, tile: int = 8, reps: int = 5) -> dict[str, fl
     xc = x.contiguous(memory_format=torch.channels_last_3d)
     variants = {
         "float32": functools.partial(model.dense, x),
-        "float32 prepared": functools.partial(prepare_model(model, "float32", cpu).dense_values, xc),
+        "float32 prepared": functools.partial(prepare_network(model, "float32", cpu).dense_values, xc),
     }
     if cpu_has_native_bf16():
         xb = x.to(torch.bfloat16)
         variants["bfloat16"] = functools.partial(copy.deepcopy(model).to(torch.bfloat16).dense, xb)
         variants["bfloat16 prepared"] = functools.partial(
-            prepare_model(model, "bfloat16", cpu).dense_values, xb.contiguous(memory_format=torch.channels_last_3d)
+            prepare_network(model, "bfloat16", cpu).dense_values, xb.contiguous(memory_format=torch.channels_last_3d)
         )
     flops = tiles * tile**3 * dense_flops_per_node(model.channels, model.hidden, tile)
     out = {}
@@ -1362,6 +1363,9 @@ def format_cli_scene(entry: Mapping[str, Any]) -> str:
     def row(label: str, fmt: Any, key: str) -> str:
         return f"{label:<34}{fmt(s[f'ours_{key}']):>14}{fmt(s[f'splashsurf_{key}']):>14}"
 
+    def cell(label: str, text: str) -> str:
+        return f"{label:<34}{text:>14}"
+
     def runs(who: str) -> str:
         return ", ".join(_fmt_s(v) for v in s[f"{who}_wall_s_runs"]) or "—"
 
@@ -1380,15 +1384,15 @@ def format_cli_scene(entry: Mapping[str, Any]) -> str:
         f"wall s, each run (in run order): ours {runs('ours')}; splashsurf {runs('splashsurf')}",
         row("wall s, median", _fmt_s, "wall_s"),
         row("wall s, min", _fmt_s, "wall_min_s"),
-        f"{'ratio ours / splashsurf (median)':<34}{_fmt_x(s['ratio']):>14}",
-        f"{'  (min)':<34}{_fmt_x(s['ratio_min']):>14}",
+        cell("ratio ours / splashsurf (median)", _fmt_x(s["ratio"])),
+        cell("  (min)", _fmt_x(s["ratio_min"])),
         f"ratio of each ABBA pair: {', '.join(_fmt_x(v) for v in s['ratio_per_repeat'])}",
-        f"{'ours in-process s (its own report)':<34}{_fmt_s(own):>14}",
+        cell("ours in-process s (its own report)", _fmt_s(own)),
         row("CPU s (user + sys), median", _fmt_s, "cpu_s"),
         row("peak RSS (whole process)", _fmt_b, "rss_peak_bytes"),
         row("mesh vertices", _fmt_n, "mesh_vertices"),
         row("mesh triangles", _fmt_n, "mesh_triangles"),
-        f"{'VDB bytes':<34}{_fmt_n(s['ours_vdb_bytes']):>14}",
+        cell("VDB bytes", _fmt_n(s["ours_vdb_bytes"])),
         row("warm-up run s (not timed)", _fmt_s, "warmup_s"),
     ]
     lines += [f"error: {e}" for e in s.get("errors", [])]
@@ -1414,13 +1418,18 @@ def _cli_main(a: argparse.Namespace, argv: Sequence[str]) -> int:
         result["load_average_1min_at_end"] = os.getloadavg()[0]
     except OSError:
         result["load_average_1min_at_end"] = None
-    if a.json is not None:
+    return write_result(result, a.json)
+
+
+def write_result(result: Mapping[str, Any], path: Path | None) -> int:
+    """Write a run's ``result`` as JSON to ``path`` (atomically, its folder made) unless None; exit status 0."""
+    if path is not None:
         from o3d_fluidsurf.formats.atomic import atomic_output
 
-        a.json.parent.mkdir(parents=True, exist_ok=True)
-        with atomic_output(a.json) as tmp:
+        path.parent.mkdir(parents=True, exist_ok=True)
+        with atomic_output(path) as tmp:
             tmp.write_text(json.dumps(result, indent=1))
-        print(f"\nwrote {a.json}")
+        print(f"\nwrote {path}")
     return 0
 
 
@@ -1591,14 +1600,7 @@ def main(argv: Sequence[str] | None = None) -> int:
         if a.frames:
             result["frames"] = run_frames(a, workdir)
             print("\n" + format_frames(result["frames"]))
-    if a.json is not None:
-        from o3d_fluidsurf.formats.atomic import atomic_output
-
-        a.json.parent.mkdir(parents=True, exist_ok=True)
-        with atomic_output(a.json) as tmp:
-            tmp.write_text(json.dumps(result, indent=1))
-        print(f"\nwrote {a.json}")
-    return 0
+    return write_result(result, a.json)
 
 
 if __name__ == "__main__":

@@ -15,6 +15,7 @@ Conventions used by every experiment (paper §4, docs/method.md §10):
 from __future__ import annotations
 
 import csv
+import functools
 import io as _io
 import json
 import math
@@ -38,6 +39,7 @@ __all__ = [
     "ROOT",
     "SIZES",
     "BumpySphere",
+    "Experiment",
     "MethodRun",
     "blobby_sphere",
     "bumpy_sphere",
@@ -47,18 +49,23 @@ __all__ = [
     "compose_panels",
     "distance_estimate",
     "enright_error",
+    "experiment_main",
     "fibonacci_sphere",
+    "finish_experiment",
     "inside_components",
     "jsonable",
     "largest_component",
     "machine_info",
     "mesh_topology",
+    "method_units",
     "method_identity",
     "model_label",
     "register_models",
     "mesh_volume",
     "nominal_spacing",
+    "panel_file",
     "png_size_ok",
+    "print_progress",
     "ray_extent",
     "read_json",
     "render_panel",
@@ -68,6 +75,7 @@ __all__ = [
     "select_methods",
     "set_single_thread",
     "smooth_fit_residual",
+    "start_experiment",
     "unit",
     "write_csv",
     "write_json",
@@ -397,6 +405,11 @@ def run_method(method: Callable[..., FluidSurface], positions: np.ndarray, h: fl
     return MethodRun(surface, time.perf_counter() - t0)
 
 
+def print_progress(text: str, run: MethodRun) -> None:
+    """Print one reconstruction's progress line: ``text``, the run's seconds, its error if it failed."""
+    print(f"{text} ({run.seconds:.1f}s)" + (f" error: {run.error}" if run.error else ""), flush=True)
+
+
 # --------------------------------------------------------------------------- metrics
 
 
@@ -417,23 +430,16 @@ def distance_estimate(surface: FluidSurface, points: np.ndarray, offset: float =
     -------
     d : (M,) float64, world length units.
     """
-    x = _points(points)
-    h = surface.voxel_size
-    phi = surface.sample(x) - float(offset)
-    grad = np.empty_like(x)
-    for axis in range(3):
-        e = np.zeros(3)
-        e[axis] = h
-        grad[:, axis] = (surface.sample(x + e) - surface.sample(x - e)) / (2.0 * h)
-    g = np.linalg.norm(grad, axis=1)
-    cap = DISTANCE_CAP_H * h
+    phi, g = _phi_and_gradient_norm(surface, points)
+    phi = phi - float(offset)
+    cap = DISTANCE_CAP_H * surface.voxel_size
     with np.errstate(divide="ignore", invalid="ignore"):
         d = np.where(g > 0.0, phi / g, np.sign(phi) * cap)
     return np.clip(d, -cap, cap)
 
 
-def _phi_and_weight(surface: FluidSurface, points: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """φ and ``1/‖∇φ‖`` (0 where the gradient vanishes) at ``points``."""
+def _phi_and_gradient_norm(surface: FluidSurface, points: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """φ and ``‖∇φ‖`` (central differences of one cell ``h`` on each axis) at ``points``."""
     x = _points(points)
     h = surface.voxel_size
     phi = surface.sample(x)
@@ -442,7 +448,12 @@ def _phi_and_weight(surface: FluidSurface, points: np.ndarray) -> tuple[np.ndarr
         e = np.zeros(3)
         e[axis] = h
         grad[:, axis] = (surface.sample(x + e) - surface.sample(x - e)) / (2.0 * h)
-    g = np.linalg.norm(grad, axis=1)
+    return phi, np.linalg.norm(grad, axis=1)
+
+
+def _phi_and_weight(surface: FluidSurface, points: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """φ and ``1/‖∇φ‖`` (0 where the gradient vanishes) at ``points``."""
+    phi, g = _phi_and_gradient_norm(surface, points)
     with np.errstate(divide="ignore"):
         w = np.where(g > 0.0, 1.0 / g, 0.0)
     return phi, w
@@ -806,10 +817,15 @@ def png_size_ok(path: Path) -> bool:
     return Path(path).stat().st_size <= PNG_LIMIT
 
 
-def save_figure(fig: Any, path: Path, dpi: int = 100) -> Path:
-    """Save a matplotlib figure as PNG atomically, close it, keep it under the size limit."""
+def save_figure(fig: Any, path: Path, dpi: int = 100, tight: bool = False) -> Path:
+    """Save a matplotlib figure as PNG atomically, close it, keep it under the size limit.
+
+    ``tight``: lay the figure out with ``fig.tight_layout()`` first.
+    """
     import matplotlib.pyplot as plt
 
+    if tight:
+        fig.tight_layout()
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
     try:
@@ -821,6 +837,11 @@ def save_figure(fig: Any, path: Path, dpi: int = 100) -> Path:
     return path
 
 
+def panel_file(out: Path, name: str | None) -> Path | None:
+    """The picture ``out/panels/<name>`` a unit made, or None where it made none (``name`` empty)."""
+    return Path(out) / "panels" / name if name else None
+
+
 def render_panel(
     mesh: Any,
     path: Path,
@@ -830,8 +851,8 @@ def render_panel(
     panel_px: int = 330,
     max_triangles: int = 60_000,
 ) -> Path | None:
-    """One mesh picture (``o3d_fluidsurf.formats.render``) at ``path``; None (and no file) for no mesh."""
-    from o3d_fluidsurf.formats.render import render_mesh_png
+    """One mesh picture (``o3d_fluidsurf.ops.render``) at ``path``; None (and no file) for no mesh."""
+    from o3d_fluidsurf.formats.images import render_mesh_png
 
     path = Path(path)
     if mesh is None or len(mesh.triangles) == 0:
@@ -920,3 +941,62 @@ def experiment_main(run: Any, doc: str | None, argv: list[str] | None = None) ->
     a = ap.parse_args(argv)
     set_single_thread()
     return 0, run(a.out, a.size, a.methods, a.force)
+
+
+@dataclass(frozen=True)
+class Experiment:
+    """What one experiment's ``run`` works with: its size's configuration, the methods, its folder."""
+
+    cfg: dict[str, Any]
+    methods: dict[str, Callable[..., FluidSurface]]
+    out: Path
+    size: str
+    force: bool
+
+
+def start_experiment(
+    configs: Mapping[str, dict[str, Any]],
+    out_dir: Path,
+    folder: str,
+    size: str,
+    methods: Sequence[str] | None,
+    force: bool,
+) -> Experiment:
+    """The start of every experiment's ``run``: ``configs[size]``, the selected methods and
+    the folder ``out_dir/folder`` with its ``panels/`` made."""
+    cfg = configs[check_size(size)]
+    selected = select_methods(methods)
+    out = Path(out_dir) / folder
+    (out / "panels").mkdir(parents=True, exist_ok=True)
+    return Experiment(cfg, selected, out, size, force)
+
+
+def method_units(
+    exp: Experiment,
+    compute: Callable[[str, Callable[..., FluidSurface], dict[str, Any], Path], dict[str, Any]],
+    extra: Mapping[str, Any],
+    prefix: str = "",
+) -> dict[str, dict[str, Any]]:
+    """``{method: unit result}`` of every selected method (:func:`unit`, stored at ``<prefix><method>.json``).
+
+    The unit's configuration is ``{**exp.cfg, **extra, "method": name}`` plus
+    :func:`method_identity`; ``compute(name, method, exp.cfg, exp.out)`` makes a missing one.
+    """
+    return {
+        name: unit(
+            exp.out / f"{prefix}{name}.json",
+            {**exp.cfg, **extra, "method": name, **method_identity(name)},
+            exp.force,
+            functools.partial(compute, name, fn, exp.cfg, exp.out),
+            exp.out / "panels",
+        )
+        for name, fn in exp.methods.items()
+    }
+
+
+def finish_experiment(exp: Experiment, key: str, results: dict[str, Any]) -> dict[str, Any]:
+    """The end of every experiment's ``run``: its summary ``{"config", "size", key: results}``,
+    written to ``summary.json`` and returned."""
+    summary = {"config": exp.cfg, "size": exp.size, key: results}
+    write_json(exp.out / "summary.json", summary)
+    return summary

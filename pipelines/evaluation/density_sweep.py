@@ -49,16 +49,8 @@ def surface_errors(shape: C.BumpySphere, mesh: Any, h: float, degree: int = 6) -
     mesh, others = C.largest_component(mesh)
     v = np.asarray(mesh.vertices, dtype=np.float64)
     if len(v) == 0:
-        nan = math.nan
-        return {
-            "bias_h": nan,
-            "rms_h": nan,
-            "roughness_h": nan,
-            "normal_deg": nan,
-            "volume_rel": nan,
-            "vertices": 0,
-            "extra_pieces": 0,
-        }
+        nan = dict.fromkeys(("bias_h", "rms_h", "roughness_h", "normal_deg", "volume_rel"), math.nan)
+        return {**nan, "vertices": 0, "extra_pieces": 0}
     d = shape.sdf(v)
     u = v - shape.center
     u /= np.linalg.norm(u, axis=1, keepdims=True)
@@ -96,11 +88,10 @@ def _unit(name: str, method: Any, cfg: dict[str, Any], out: Path) -> dict[str, A
             p = C.render_panel(mesh, out / "panels" / f"{name}_ppc{ppc:g}.png", view=(25.0, -60.0), panel_px=240)
             panels[f"{ppc:g}"] = None if p is None else p.name
         rows.append(row)
-        print(
+        C.print_progress(
             f"  density {name:20s} ppc={ppc:4g} N={len(particles):7d} roughness={row.get('roughness_h', math.nan):.3f}h"
-            f" bias={row.get('bias_h', math.nan):+.3f}h ({run.seconds:.1f}s)"
-            + (f" error: {run.error}" if run.error else ""),
-            flush=True,
+            f" bias={row.get('bias_h', math.nan):+.3f}h",
+            run,
         )
     return {"rows": rows, "panels": panels}
 
@@ -129,26 +120,13 @@ def _plot(per: dict[str, Any], path: Path) -> Path:
     axes[0].legend(fontsize=8)
     axes[2].axhline(0.0, color="0.6", lw=0.8)
     fig.suptitle("Blobby sphere, sampling-density sweep")
-    fig.tight_layout()
-    return C.save_figure(fig, path)
+    return C.save_figure(fig, path, tight=True)
 
 
 def run(out_dir: Path, size: str, methods: Sequence[str] | None = None, force: bool = False) -> dict[str, Any]:
     """Run (or reuse) every method over the densities; write ``density/`` tables, plot, pictures."""
-    cfg = CONFIGS[C.check_size(size)]
-    selected = C.select_methods(methods)
-    out = Path(out_dir) / "density"
-    (out / "panels").mkdir(parents=True, exist_ok=True)
-    per = {
-        name: C.unit(
-            out / f"{name}.json",
-            {**cfg, "measured_on": "largest piece", "method": name, **C.method_identity(name)},
-            force,
-            lambda n=name, f=fn: _unit(n, f, cfg, out),
-            out / "panels",
-        )
-        for name, fn in selected.items()
-    }
+    exp = C.start_experiment(CONFIGS, out_dir, "density", size, methods, force)
+    per = C.method_units(exp, _unit, {"measured_on": "largest piece"})
     rows = [{"method": m, **r} for m, res in per.items() for r in res["rows"]]
     keys = [
         "method",
@@ -164,22 +142,20 @@ def run(out_dir: Path, size: str, methods: Sequence[str] | None = None, force: b
         "seconds",
         "error",
     ]
-    C.write_csv(out / "density.csv", [{k: r.get(k) for k in keys} for r in rows])
-    _plot(per, out / "density.png")
+    C.write_csv(exp.out / "density.csv", [{k: r.get(k) for k in keys} for r in rows])
+    _plot(per, exp.out / "density.png")
     grid = [
         [
             (
                 f"{name}, {ppc:g} ppc",
-                (out / "panels" / res["panels"][f"{ppc:g}"]) if res["panels"].get(f"{ppc:g}") else None,
+                C.panel_file(exp.out, res["panels"].get(f"{ppc:g}")),
             )
-            for ppc in cfg["ppcs"]
+            for ppc in exp.cfg["ppcs"]
         ]
         for name, res in per.items()
     ]
-    C.compose_panels(grid, out / "density_meshes.png", panel_px=240)
-    summary = {"config": cfg, "size": size, "methods": per}
-    C.write_json(out / "summary.json", summary)
-    return summary
+    C.compose_panels(grid, exp.out / "density_meshes.png", panel_px=240)
+    return C.finish_experiment(exp, "methods", per)
 
 
 def main(argv: list[str] | None = None) -> int:

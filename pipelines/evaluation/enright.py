@@ -164,11 +164,7 @@ def _run_unit(shape_name: str, name: str, method: Any, cfg: dict[str, Any], out:
                 panels[str(frame)] = None if p is None else p.name
                 topology[str(frame)] = C.mesh_topology(mesh)
         rows.append(row)
-        print(
-            f"  enright {shape_name:6s} {name:20s} t={t:4.2f} E={row['E_h']:.3f}h ({run.seconds:.1f}s)"
-            + (f" error: {run.error}" if run.error else ""),
-            flush=True,
-        )
+        C.print_progress(f"  enright {shape_name:6s} {name:20s} t={t:4.2f} E={row['E_h']:.3f}h", run)
     e = np.array([r["E_h"] for r in rows], dtype=np.float64)
     result = {
         "config": C.jsonable(unit_cfg),
@@ -207,8 +203,7 @@ def _plot(summary: dict[str, Any], path: Path) -> Path:
         ax.axvline(PERIOD / 2, color="0.8", lw=0.8, zorder=0)
         ax.grid(alpha=0.3)
         ax.legend(fontsize=8)
-    fig.tight_layout()
-    return C.save_figure(fig, path)
+    return C.save_figure(fig, path, tight=True)
 
 
 def run(out_dir: Path, size: str, methods: Sequence[str] | None = None, force: bool = False) -> dict[str, Any]:
@@ -222,13 +217,11 @@ def run(out_dir: Path, size: str, methods: Sequence[str] | None = None, force: b
     -------
     summary : dict, ``{"config", "shapes": {shape: {method: unit result}}}``.
     """
-    cfg = CONFIGS[C.check_size(size)]
-    selected = C.select_methods(methods)
-    out = Path(out_dir) / "enright"
-    (out / "panels").mkdir(parents=True, exist_ok=True)
+    exp = C.start_experiment(CONFIGS, out_dir, "enright", size, methods, force)
+    cfg, out = exp.cfg, exp.out
     shapes: dict[str, dict[str, Any]] = {}
     for s in cfg["shapes"]:
-        shapes[s] = {name: _run_unit(s, name, fn, cfg, out, force) for name, fn in selected.items()}
+        shapes[s] = {name: _run_unit(s, name, fn, cfg, out, force) for name, fn in exp.methods.items()}
     rows = [
         {"shape": s, "method": m, **{k: r[k] for k in ("frame", "t", "E_h", "capped", "seconds")}, "error": r["error"]}
         for s, per in shapes.items()

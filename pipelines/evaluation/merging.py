@@ -14,6 +14,7 @@ variation (standard deviation / mean) away from the ends and edges.
 
 from __future__ import annotations
 
+import functools
 import itertools
 import math
 import sys
@@ -224,59 +225,38 @@ def _plot(per: dict[str, dict[str, Any]], path: Path) -> Path:
         ax.set_title(f"merging {case}")
         ax.grid(alpha=0.3)
         ax.legend(fontsize=8)
-    fig.tight_layout()
-    return C.save_figure(fig, path)
+    return C.save_figure(fig, path, tight=True)
 
 
 def run(out_dir: Path, size: str, methods: Sequence[str] | None = None, force: bool = False) -> dict[str, Any]:
     """Run (or reuse) both cases for every method; write ``merging/`` tables, plot and pictures."""
-    cfg = CONFIGS[C.check_size(size)]
-    selected = C.select_methods(methods)
-    out = Path(out_dir) / "merging"
-    (out / "panels").mkdir(parents=True, exist_ok=True)
-    per: dict[str, dict[str, Any]] = {}
-    for case in CASES:
-        per[case] = {
-            name: C.unit(
-                out / f"{case}_{name}.json",
-                {
-                    **cfg,
-                    "case": case,
-                    "spacing_dx": [SPACING_START_DX, SPACING_END_DX],
-                    "frame_euler_deg": list(_FRAME_EULER_DEG),
-                    "method": name,
-                    **C.method_identity(name),
-                },
-                force,
-                lambda c=case, n=name, f=fn: _unit(c, n, f, cfg, out),
-                out / "panels",
-            )
-            for name, fn in selected.items()
-        }
+    exp = C.start_experiment(CONFIGS, out_dir, "merging", size, methods, force)
+    per = {
+        case: C.method_units(
+            exp,
+            functools.partial(_unit, case),
+            {"case": case, "spacing_dx": [SPACING_START_DX, SPACING_END_DX], "frame_euler_deg": list(_FRAME_EULER_DEG)},
+            prefix=f"{case}_",
+        )
+        for case in CASES
+    }
     rows = [
         {"case": case, "method": m, **{k: r[k] for k in ("frame", "spacing_dx", "components", "seconds", "error")}}
         for case, pm in per.items()
         for m, res in pm.items()
         for r in res["rows"]
     ]
-    C.write_csv(out / "merging.csv", rows)
-    _plot(per, out / "merging.png")
+    C.write_csv(exp.out / "merging.csv", rows)
+    _plot(per, exp.out / "merging.png")
     grid, labels = [], []
     for case, pm in per.items():
         any_res = next(iter(pm.values()))
-        for k, when in ((any_res["mid_frame"], "merging"), (cfg["frames"] - 1, "last frame")):
-            grid.append(
-                [
-                    (m, (out / "panels" / res["panels"][str(k)]) if res["panels"].get(str(k)) else None)
-                    for m, res in pm.items()
-                ]
-            )
+        for k, when in ((any_res["mid_frame"], "merging"), (exp.cfg["frames"] - 1, "last frame")):
+            grid.append([(m, C.panel_file(exp.out, res["panels"].get(str(k)))) for m, res in pm.items()])
             sp = any_res["rows"][k]["spacing_dx"]
             labels.append(f"{case}, {when} ({sp:.2f}Δx)")
-    C.compose_panels(grid, out / "merging_meshes.png", row_labels=labels, panel_px=260)
-    summary = {"config": cfg, "size": size, "cases": per}
-    C.write_json(out / "summary.json", summary)
-    return summary
+    C.compose_panels(grid, exp.out / "merging_meshes.png", row_labels=labels, panel_px=260)
+    return C.finish_experiment(exp, "cases", per)
 
 
 def main(argv: list[str] | None = None) -> int:

@@ -116,11 +116,7 @@ def _unit(name: str, method: Any, cfg: dict[str, Any], out: Path) -> dict[str, A
                 )
                 panels[_stem(path)] = None if p is None else p.name
         rows.append(row)
-        print(
-            f"  real {_stem(path):40s} {name:20s} V/Vp={row['volume_ratio']:.3f} ({run.seconds:.1f}s)"
-            + (f" error: {run.error}" if run.error else ""),
-            flush=True,
-        )
+        C.print_progress(f"  real {_stem(path):40s} {name:20s} V/Vp={row['volume_ratio']:.3f}", run)
     return {"rows": rows, "panels": panels}
 
 
@@ -144,40 +140,23 @@ def _plot(per: dict[str, Any], path: Path) -> Path:
     ax.set_title("Real frames: reconstructed volume relative to N·Δx³/2")
     ax.legend(fontsize=8)
     ax.grid(alpha=0.3, axis="y")
-    fig.tight_layout()
-    return C.save_figure(fig, path)
+    return C.save_figure(fig, path, tight=True)
 
 
 def run(out_dir: Path, size: str, methods: Sequence[str] | None = None, force: bool = False) -> dict[str, Any]:
     """Run (or reuse) every frame for every method; write ``real/`` tables, plot and pictures."""
-    cfg = CONFIGS[C.check_size(size)]
-    selected = C.select_methods(methods)
-    out = Path(out_dir) / "real"
-    (out / "panels").mkdir(parents=True, exist_ok=True)
-    per = {
-        name: C.unit(
-            out / f"{name}.json",
-            {**cfg, "ppc": PPC, "method": name, **C.method_identity(name)},
-            force,
-            lambda n=name, f=fn: _unit(n, f, cfg, out),
-            out / "panels",
-        )
-        for name, fn in selected.items()
-    }
+    exp = C.start_experiment(CONFIGS, out_dir, "real", size, methods, force)
+    per = C.method_units(exp, _unit, {"ppc": PPC})
     rows = [{"method": m, **r} for m, res in per.items() for r in res["rows"]]
-    C.write_csv(out / "real.csv", rows)
-    _plot(per, out / "real_volume.png")
-    for pic in cfg["pictures"]:
+    C.write_csv(exp.out / "real.csv", rows)
+    _plot(per, exp.out / "real_volume.png")
+    for pic in exp.cfg["pictures"]:
         stem = pic.split(".")[0]
-        cells = [
-            (m, (out / "panels" / res["panels"][stem]) if res["panels"].get(stem) else None) for m, res in per.items()
-        ]
+        cells = [(m, C.panel_file(exp.out, res["panels"].get(stem))) for m, res in per.items()]
         C.compose_panels(
-            [cells[i : i + 3] for i in range(0, len(cells), 3)], out / f"{stem}.png", title=stem, panel_px=320
+            [cells[i : i + 3] for i in range(0, len(cells), 3)], exp.out / f"{stem}.png", title=stem, panel_px=320
         )
-    summary = {"config": cfg, "size": size, "methods": per}
-    C.write_json(out / "summary.json", summary)
-    return summary
+    return C.finish_experiment(exp, "methods", per)
 
 
 def main(argv: list[str] | None = None) -> int:

@@ -20,6 +20,7 @@ import os
 import sys
 import time
 from collections.abc import Callable, Sequence
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
@@ -97,7 +98,7 @@ def _f(v: Any, fmt: str = ".3f") -> str:
 def _table(header: Sequence[str], rows: Sequence[Sequence[Any]]) -> str:
     lines = ["| " + " | ".join(header) + " |", "|" + "|".join("---" for _ in header) + "|"]
     lines += ["| " + " | ".join(str(c) for c in r) + " |" for r in rows]
-    return "\n".join(lines)
+    return "\n".join(lines) + "\n"
 
 
 def _img(md_dir: Path, path: Path, alt: str) -> str:
@@ -226,12 +227,14 @@ def write_report(
             ],
             rows,
         )
-        + "\n"
     )
 
     closing: dict[str, Any] = {}
     for name, summary in results.items():
-        L.extend(_SECTIONS[name](summary, out, md_dir, size, methods, closing))
+        part = _Part(out / name, md_dir, size, _command(EXPERIMENTS[name], size, out, methods), closing)
+        heading, section = _SECTIONS[name]
+        L.append(f"## {heading}\n")
+        L.extend(section(summary, part))
     fails = _failures(results, list(params))
     if fails:
         L.append("## Failed reconstructions\n")
@@ -243,7 +246,6 @@ def write_report(
             _table(
                 ["experiment", "method", "reconstructions", "error"], [[e, m, n, f"`{msg}`"] for e, m, msg, n in fails]
             )
-            + "\n"
         )
     L.extend(_closing(closing, out, md_dir))
     text = "\n".join(L) + "\n"
@@ -262,13 +264,42 @@ def _cfg_line(cfg: dict[str, Any]) -> str:
     return "Parameters: " + ", ".join(f"`{k}` = {_fmt_value(v)}" for k, v in cfg.items()) + "."
 
 
-def _section_enright(s: dict[str, Any], out: Path, md_dir: Path, size: str, methods: Any, closing: dict) -> list[str]:
+def _section_intro(text: str, s: dict[str, Any] | None = None, note: str = "") -> list[str]:
+    """A section's first paragraphs: what it measures, then the parameters of its summary ``s``
+    (:func:`_cfg_line`, ``note`` after them; none without ``s``)."""
+    return [text] + ([] if s is None else [_cfg_line(s["config"]) + note + "\n"])
+
+
+@dataclass(frozen=True)
+class _Part:
+    """What one section reads besides its experiment's summary."""
+
+    d: Path  # the experiment's folder (``<out>/<experiment>``)
+    md_dir: Path  # the report's folder: pictures are linked relative to it
+    size: str
+    command: str  # the experiment's own command line (:func:`_command`)
+    closing: dict[str, Any]  # what the section leaves for the closing note
+
+
+def _section_tail(at: _Part, pictures: Sequence[tuple[str, str]], note: str = "") -> list[str]:
+    """A section's last lines: its pictures, its raw numbers and the command that made them.
+
+    ``pictures``: ``(file in at.d, alt text)``, the first shown always, the others where
+    they exist; the raw numbers are ``<experiment>.csv`` in ``at.d``, ``note`` said after its name.
+    """
+    (first, alt), rest = pictures[0], pictures[1:]
+    lines = [_img(at.md_dir, at.d / first, alt) + "\n"]
+    lines += [_img(at.md_dir, at.d / name, text) + "\n" for name, text in rest if (at.d / name).is_file()]
+    lines.append(f"Raw numbers: `{os.path.relpath(at.d / f'{at.d.name}.csv', ROOT)}`{note}. Command: `{at.command}`\n")
+    return lines
+
+
+def _section_enright(s: dict[str, Any], at: _Part) -> list[str]:
     from pipelines.evaluation import enright as E
 
     cfg = s["config"]
-    d = out / "enright"
-    L = ["## 1. Enright test (sphere and bumpy sphere)\n"]
-    L.append(
+    frames = E.frame_list(cfg)
+    L = _section_intro(
         "Volume particles (2 per cell Δx = 2h) and surface markers of a sphere (r = 0.15 at (0.35, 0.35, 0.35)) "
         "and of a bumpy sphere (same centre and mean radius, bumps of ±10 % of l = 3, 4 harmonics) are advected "
         f"with SSP-RK3 (Δt = {E.FRAME_DT:g} s) through Enright's field with T = {E.PERIOD:g} s (docs/method.md §10); at "
@@ -276,18 +307,15 @@ def _section_enright(s: dict[str, Any], out: Path, md_dir: Path, size: str, meth
         "`E = (1/N) Σ |φ(x_i) − c| / ‖∇φ(x_i)‖` over the N markers, in units of h, where `c` is the "
         "method's iso offset that minimises E at t = 0 (the weighted median of φ at the markers, weights "
         "1/‖∇φ‖) and is then kept for the whole run; each term is capped at "
-        f"{C.DISTANCE_CAP_H:g}h.\n"
-    )
-    frames = E.frame_list(cfg)
-    L.append(
-        _cfg_line(cfg) + f" Frames evaluated: every {cfg['stride']}th 0.01 s frame up to t = {cfg['t_end']:g} "
+        f"{C.DISTANCE_CAP_H:g}h.\n",
+        s,
+        f" Frames evaluated: every {cfg['stride']}th 0.01 s frame up to t = {cfg['t_end']:g} "
         f"({len(frames)} frames, t = {', '.join(f'{f * E.FRAME_DT:g}' for f in frames)})"
         + (
             " — a reduction from the paper's every frame, for run time on this 2-core machine."
-            if size == "full"
+            if at.size == "full"
             else "."
-        )
-        + "\n"
+        ),
     )
     rows = []
     table: dict[str, dict[str, Any]] = {}
@@ -314,7 +342,7 @@ def _section_enright(s: dict[str, Any], out: Path, md_dir: Path, size: str, meth
                 ]
             )
             table.setdefault(m, {})[shape] = res.get("E_mean_h")
-    closing["enright"] = table
+    at.closing["enright"] = table
     L.append(
         _table(
             [
@@ -333,35 +361,24 @@ def _section_enright(s: dict[str, Any], out: Path, md_dir: Path, size: str, meth
             ],
             rows,
         )
-        + "\n"
     )
-    L.append(_img(md_dir, d / "enright_E.png", "Enright error over time") + "\n")
-    for shape in s["shapes"]:
-        p = d / f"{shape}_meshes.png"
-        if p.is_file():
-            L.append(_img(md_dir, p, f"Enright {shape} meshes") + "\n")
-    L.append(
-        f"Raw numbers: `{os.path.relpath(d / 'enright.csv', ROOT)}` (per frame), per-method JSON in the same "
-        f"folder. Command: `{_command('enright', size, out, methods)}`\n"
-    )
-    return L
+    pictures = [("enright_E.png", "Enright error over time")]
+    pictures += [(f"{shape}_meshes.png", f"Enright {shape} meshes") for shape in s["shapes"]]
+    return L + _section_tail(at, pictures, " (per frame), per-method JSON in the same folder")
 
 
-def _section_density(s: dict[str, Any], out: Path, md_dir: Path, size: str, methods: Any, closing: dict) -> list[str]:
-    cfg = s["config"]
-    d = out / "density"
-    L = ["## 2. Sampling-density sweep (blobby sphere)\n"]
-    L.append(
+def _section_density(s: dict[str, Any], at: _Part) -> list[str]:
+    L = _section_intro(
         "A blobby sphere (R = 0.15, lobes of ±15 % of l = 2, 3 harmonics) is sampled at 1, 2, 4, 8, 16 particles "
         "per cell Δx = 2h and meshed (iso 0) by each method. **Metrics:** the signed distance d of the vertices "
         "of the mesh's largest connected piece (the outer surface; other pieces are counted in the last table) "
         "to the analytic surface gives the deviation (mean = bias, RMS); the **roughness** is the RMS "
         "residual of d after a least-squares fit by polynomials of degree ≤ 6 in the direction from the centre "
         "(all harmonics l ≤ 6, wavelengths ≳ 2πR/6), i.e. the bumpiness with offsets, shrinkage and smoothed "
-        "lobes removed; normal error is the RMS angle between mesh and analytic normals.\n"
+        "lobes removed; normal error is the RMS angle between mesh and analytic normals.\n",
+        s,
     )
-    L.append(_cfg_line(cfg) + "\n")
-    ppcs = cfg["ppcs"]
+    ppcs = s["config"]["ppcs"]
     for key, title in (
         ("roughness_h", "Roughness / h"),
         ("rms_h", "RMS distance to the analytic surface / h"),
@@ -383,27 +400,17 @@ def _section_density(s: dict[str, Any], out: Path, md_dir: Path, size: str, meth
                 ]
             )
             if key == "roughness_h":
-                closing.setdefault("roughness", {})[m] = vals
+                at.closing.setdefault("roughness", {})[m] = vals
         L.append(f"**{title}**\n")
-        L.append(_table(["method"] + [f"{p:g} ppc" for p in ppcs], rows) + "\n")
-    closing["roughness_ppcs"] = ppcs
-    L.append(_img(md_dir, d / "density.png", "density sweep") + "\n")
-    if (d / "density_meshes.png").is_file():
-        L.append(_img(md_dir, d / "density_meshes.png", "density sweep meshes") + "\n")
-    L.append(
-        f"Raw numbers: `{os.path.relpath(d / 'density.csv', ROOT)}`. Command: "
-        f"`{_command('density_sweep', size, out, methods)}`\n"
-    )
-    return L
+        L.append(_table(["method"] + [f"{p:g} ppc" for p in ppcs], rows))
+    at.closing["roughness_ppcs"] = ppcs
+    return L + _section_tail(at, [("density.png", "density sweep"), ("density_meshes.png", "density sweep meshes")])
 
 
-def _section_rigid(s: dict[str, Any], out: Path, md_dir: Path, size: str, methods: Any, closing: dict) -> list[str]:
+def _section_rigid(s: dict[str, Any], at: _Part) -> list[str]:
     from pipelines.evaluation import rigid_motion as R
 
-    cfg = s["config"]
-    d = out / "rigid"
-    L = ["## 3. Rigid translation and rotation (temporal coherence)\n"]
-    L.append(
+    L = _section_intro(
         "The particles of a bumpy sphere (R = 0.15) move rigidly, by "
         f"{R.CASES['translate']['translation_dx']} Δx per frame (translation) or by "
         f"{R.CASES['rotate']['degrees']:g}° per frame about the axis {R.ROTATION_AXIS} through the centre "
@@ -411,9 +418,9 @@ def _section_rigid(s: dict[str, Any], out: Path, md_dir: Path, size: str, method
         "the analytic surface are carried by the same motion; the temporal change of frame k is the RMS over "
         "them of `d_k − d_{k−1}` (`d = φ/‖∇φ‖`), i.e. the change of φ once the motion is undone (0 for a "
         "reconstruction that moves exactly with the particles). The volume drift is the mesh volume relative "
-        "to frame 0.\n"
+        "to frame 0.\n",
+        s,
     )
-    L.append(_cfg_line(cfg) + "\n")
     rows = []
     for case, per in s["cases"].items():
         for m, res in per.items():
@@ -428,7 +435,7 @@ def _section_rigid(s: dict[str, Any], out: Path, md_dir: Path, size: str, method
                     _f(float(np.nanstd(dr)) * 100 if np.isfinite(dr).any() else None, ".3f"),
                 ]
             )
-            closing.setdefault("rigid", {}).setdefault(m, {})[case] = res.get("change_mean_h")
+            at.closing.setdefault("rigid", {}).setdefault(m, {})[case] = res.get("change_mean_h")
     L.append(
         _table(
             [
@@ -441,26 +448,16 @@ def _section_rigid(s: dict[str, Any], out: Path, md_dir: Path, size: str, method
             ],
             rows,
         )
-        + "\n"
     )
-    L.append(_img(md_dir, d / "rigid.png", "temporal coherence") + "\n")
-    closing["rigid_png"] = d / "rigid.png"
-    if (d / "rigid_meshes.png").is_file():
-        L.append(_img(md_dir, d / "rigid_meshes.png", "rigid meshes") + "\n")
-    L.append(
-        f"Raw numbers: `{os.path.relpath(d / 'rigid.csv', ROOT)}`. Command: "
-        f"`{_command('rigid_motion', size, out, methods)}`\n"
-    )
-    return L
+    at.closing["rigid_png"] = at.d / "rigid.png"
+    return L + _section_tail(at, [("rigid.png", "temporal coherence"), ("rigid_meshes.png", "rigid meshes")])
 
 
-def _section_merging(s: dict[str, Any], out: Path, md_dir: Path, size: str, methods: Any, closing: dict) -> list[str]:
+def _section_merging(s: dict[str, Any], at: _Part) -> list[str]:
     from pipelines.evaluation import merging as M
 
     cfg = s["config"]
-    d = out / "merging"
-    L = ["## 4. Merging line and plane of particles\n"]
-    L.append(
+    L = _section_intro(
         f"A line of {cfg['line_particles']} equally spaced particles and a plane of {cfg['plane_particles']} "
         f"uniformly random particles contract about their centre, the mean spacing going linearly from "
         f"{M.SPACING_START_DX:g}Δx to {M.SPACING_END_DX:g}Δx over {cfg['frames']} frames (Δx = 2h); every "
@@ -469,9 +466,9 @@ def _section_merging(s: dict[str, Any], out: Path, md_dir: Path, size: str, meth
         "last frame, the filament's diameter (rays from the line every h/2 in "
         f"{cfg['rays']} directions) and the sheet's thickness (rays up and down every h/2), each with its "
         "coefficient of variation (std/mean) over the middle 60 %, the largest diameter near the line's ends "
-        "relative to the middle's (end bulge), and the fraction of the sheet's middle that is a hole.\n"
+        "relative to the middle's (end bulge), and the fraction of the sheet's middle that is a hole.\n",
+        s,
     )
-    L.append(_cfg_line(cfg) + "\n")
     rows = []
     for m in s["cases"]["line"]:
         ln, pl = s["cases"]["line"][m], s["cases"]["plane"][m]
@@ -508,7 +505,6 @@ def _section_merging(s: dict[str, Any], out: Path, md_dir: Path, size: str, meth
             ],
             rows,
         )
-        + "\n"
     )
     L.append("Components per frame:\n")
     crow = [
@@ -516,32 +512,22 @@ def _section_merging(s: dict[str, Any], out: Path, md_dir: Path, size: str, meth
         for case, per in s["cases"].items()
         for m, res in per.items()
     ]
-    L.append(_table(["case", "method", "components, first → last frame"], crow) + "\n")
-    L.append(_img(md_dir, d / "merging.png", "components per frame") + "\n")
-    if (d / "merging_meshes.png").is_file():
-        L.append(_img(md_dir, d / "merging_meshes.png", "merging meshes") + "\n")
-    L.append(
-        f"Raw numbers: `{os.path.relpath(d / 'merging.csv', ROOT)}`. Command: "
-        f"`{_command('merging', size, out, methods)}`\n"
-    )
-    return L
+    L.append(_table(["case", "method", "components, first → last frame"], crow))
+    return L + _section_tail(at, [("merging.png", "components per frame"), ("merging_meshes.png", "merging meshes")])
 
 
-def _section_sharp(s: dict[str, Any], out: Path, md_dir: Path, size: str, methods: Any, closing: dict) -> list[str]:
+def _section_sharp(s: dict[str, Any], at: _Part) -> list[str]:
     from pipelines.evaluation import sharp_edges as S
 
-    cfg = s["config"]
-    d = out / "sharp"
-    L = ["## 5. Sharp-edged solids (box and cylinder)\n"]
-    L.append(
+    L = _section_intro(
         "A box (half extents 0.14, 0.10, 0.07) and a capped cylinder (r = 0.09, half height 0.11), both turned by "
         "a generic rotation, are sampled at 2 ppc and meshed (iso 0). **Metric:** the exact signed distance of "
         f"the vertices of the mesh's largest piece to the solid, averaged separately over vertices within {S.EDGE_WIDTH_DX:g}Δx of two "
         "faces (edges, corners, the cylinder's rims) and over the rest (faces); the **edge bulge** is the edge "
         "mean minus the face mean, so each method's global offset cancels: > 0 the surface swells outward at "
-        "the edges, < 0 it rounds them off.\n"
+        "the edges, < 0 it rounds them off.\n",
+        s,
     )
-    L.append(_cfg_line(cfg) + "\n")
     rows = []
     for m, res in s["methods"].items():
         rows.append(
@@ -562,7 +548,6 @@ def _section_sharp(s: dict[str, Any], out: Path, md_dir: Path, size: str, method
             ],
             rows,
         )
-        + "\n"
     )
     extra = {m: [res[sol].get("extra_pieces") for sol in S.SOLIDS] for m, res in s["methods"].items()}
     if any(v for vals in extra.values() for v in vals):
@@ -573,25 +558,15 @@ def _section_sharp(s: dict[str, Any], out: Path, md_dir: Path, size: str, method
             )
             + ".\n"
         )
-    L.append(_img(md_dir, d / "sharp_sections.png", "sections") + "\n")
-    if (d / "sharp_meshes.png").is_file():
-        L.append(_img(md_dir, d / "sharp_meshes.png", "sharp meshes") + "\n")
-    L.append(
-        f"Raw numbers: `{os.path.relpath(d / 'sharp.csv', ROOT)}`. Command: "
-        f"`{_command('sharp_edges', size, out, methods)}`\n"
-    )
-    return L
+    return L + _section_tail(at, [("sharp_sections.png", "sections"), ("sharp_meshes.png", "sharp meshes")])
 
 
-def _section_real(s: dict[str, Any], out: Path, md_dir: Path, size: str, methods: Any, closing: dict) -> list[str]:
-    cfg = s["config"]
-    d = out / "real"
-    L = ["## 6. Real frames (SPlisHSPlasH, from splashsurf's test data)\n"]
-    L.append(
+def _section_real(s: dict[str, Any], at: _Part) -> list[str]:
+    L = _section_intro(
         "Each frame is reconstructed at h = Δx/2 with Δx the cell holding about 2 particles "
         "(`suggest_voxel_size`). **Metric:** mesh volume (iso 0) divided by the particle volume `N·Δx³/2`, the "
         "volume per particle from the same 32-nearest-neighbour density estimate (so 1 is the volume the "
-        "particles represent).\n"
+        "particles represent).\n",
     )
     per = s["methods"]
     names = list(per)
@@ -602,7 +577,7 @@ def _section_real(s: dict[str, Any], out: Path, md_dir: Path, size: str, methods
         rows.append(
             [f, r0["particles"], _f(r0["h"], ".4g")] + [_f(per[m]["rows"][i].get("volume_ratio")) for m in names]
         )
-    L.append(_table(["frame", "particles", "h"] + [f"{m} V/V_p" for m in names], rows) + "\n")
+    L.append(_table(["frame", "particles", "h"] + [f"{m} V/V_p" for m in names], rows))
     # Which method's volume is closest to the particles' on each frame (free particles left out:
     # scattered particles have no volume of a fluid body to match).
     closest: dict[str, int] = {m: 0 for m in names}
@@ -618,33 +593,28 @@ def _section_real(s: dict[str, Any], out: Path, md_dir: Path, size: str, methods
         if errs:
             closest[min(errs, key=errs.get)] += 1
             counted += 1
-    closing["real_closest"] = (closest, counted)
+    at.closing["real_closest"] = (closest, counted)
     L.append(
         "Volume closest to the particle volume (|log V/V_p| smallest; free particles left out): "
         + ", ".join(f"{m} on {k} of {counted} frames" for m, k in closest.items() if k)
         + ".\n"
     )
     trow = [[m, _f(float(np.nansum(_series(per[m]["rows"], "seconds"))), ".1f")] for m in names]
-    L.append(_table(["method", "total reconstruction time (s)"], trow) + "\n")
-    L.append(_img(md_dir, d / "real_volume.png", "volume ratios") + "\n")
-    for pic in cfg["pictures"]:
-        p = d / f"{pic.split('.')[0]}.png"
-        if p.is_file():
-            L.append(_img(md_dir, p, pic) + "\n")
-    L.append(
-        f"Raw numbers: `{os.path.relpath(d / 'real.csv', ROOT)}`. Command: "
-        f"`{_command('real_frames', size, out, methods)}`\n"
-    )
-    return L
+    L.append(_table(["method", "total reconstruction time (s)"], trow))
+    pictures = [("real_volume.png", "volume ratios")] + [
+        (f"{pic.split('.')[0]}.png", pic) for pic in s["config"]["pictures"]
+    ]
+    return L + _section_tail(at, pictures)
 
 
-_SECTIONS = {
-    "enright": _section_enright,
-    "density": _section_density,
-    "rigid": _section_rigid,
-    "merging": _section_merging,
-    "sharp": _section_sharp,
-    "real": _section_real,
+#: Each experiment's section: its heading and what writes the rest.
+_SECTIONS: dict[str, tuple[str, Callable[[dict[str, Any], _Part], list[str]]]] = {
+    "enright": ("1. Enright test (sphere and bumpy sphere)", _section_enright),
+    "density": ("2. Sampling-density sweep (blobby sphere)", _section_density),
+    "rigid": ("3. Rigid translation and rotation (temporal coherence)", _section_rigid),
+    "merging": ("4. Merging line and plane of particles", _section_merging),
+    "sharp": ("5. Sharp-edged solids (box and cylinder)", _section_sharp),
+    "real": ("6. Real frames (SPlisHSPlasH, from splashsurf's test data)", _section_real),
 }
 
 
@@ -688,7 +658,7 @@ def _closing(c: dict[str, Any], out: Path, md_dir: Path) -> list[str]:
         shapes = list(dict.fromkeys(s for v in c["enright"].values() for s in v))
         rows = [[m] + [_f(v.get(s)) for s in shapes] for m, v in c["enright"].items()]
         L.append("**Enright mean E / h** (all evaluated frames, calibrated offset):\n")
-        L.append(_table(["method"] + shapes, rows) + "\n")
+        L.append(_table(["method"] + shapes, rows))
         for s in shapes:
             facts.append(_rank_sentence({m: v.get(s) for m, v in c["enright"].items()}, f"Enright mean E ({s})"))
     if "roughness" in c:
@@ -697,7 +667,7 @@ def _closing(c: dict[str, Any], out: Path, md_dir: Path) -> list[str]:
         L.append(
             "**Roughness / h of the blobby sphere vs. particles per cell** (RMS residual after the degree-6 fit):\n"
         )
-        L.append(_table(["method"] + [f"{p:g} ppc" for p in ppcs], rows) + "\n")
+        L.append(_table(["method"] + [f"{p:g} ppc" for p in ppcs], rows))
         for p in ppcs:
             facts.append(_rank_sentence({m: v.get(p) for m, v in c["roughness"].items()}, f"roughness at {p:g} ppc"))
     if "rigid" in c:

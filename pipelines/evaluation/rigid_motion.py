@@ -13,6 +13,7 @@ The volume drift is the mesh volume relative to frame 0.
 
 from __future__ import annotations
 
+import functools
 import math
 import sys
 from collections.abc import Callable, Sequence
@@ -170,28 +171,16 @@ def _plot(per: dict[str, dict[str, Any]], path: Path) -> Path:
             ax.set_xlabel("frame")
             ax.grid(alpha=0.3)
     axes[0, 0].legend(fontsize=8)
-    fig.tight_layout()
-    return C.save_figure(fig, path)
+    return C.save_figure(fig, path, tight=True)
 
 
 def run(out_dir: Path, size: str, methods: Sequence[str] | None = None, force: bool = False) -> dict[str, Any]:
     """Run (or reuse) both cases for every method; write ``rigid/`` tables, plot and pictures."""
-    cfg = CONFIGS[C.check_size(size)]
-    selected = C.select_methods(methods)
-    out = Path(out_dir) / "rigid"
-    (out / "panels").mkdir(parents=True, exist_ok=True)
-    per: dict[str, dict[str, Any]] = {}
-    for case, case_motion in CASES.items():
-        per[case] = {
-            name: C.unit(
-                out / f"{case}_{name}.json",
-                {**cfg, "case": case, "motion": case_motion, "method": name, **C.method_identity(name)},
-                force,
-                lambda c=case, n=name, f=fn: _unit(c, n, f, cfg, out),
-                out / "panels",
-            )
-            for name, fn in selected.items()
-        }
+    exp = C.start_experiment(CONFIGS, out_dir, "rigid", size, methods, force)
+    per = {
+        case: C.method_units(exp, functools.partial(_unit, case), {"case": case, "motion": case_motion}, f"{case}_")
+        for case, case_motion in CASES.items()
+    }
     rows = [
         {
             "case": case,
@@ -202,18 +191,16 @@ def run(out_dir: Path, size: str, methods: Sequence[str] | None = None, force: b
         for m, res in pm.items()
         for r in res["rows"]
     ]
-    C.write_csv(out / "rigid.csv", rows)
-    _plot(per, out / "rigid.png")
-    cells = [(m, (out / "panels" / res["panel"]) if res.get("panel") else None) for m, res in per["rotate"].items()]
+    C.write_csv(exp.out / "rigid.csv", rows)
+    _plot(per, exp.out / "rigid.png")
+    cells = [(m, C.panel_file(exp.out, res.get("panel"))) for m, res in per["rotate"].items()]
     C.compose_panels(
         [cells[i : i + 3] for i in range(0, len(cells), 3)],
-        out / "rigid_meshes.png",
+        exp.out / "rigid_meshes.png",
         panel_px=280,
-        title=f"bumpy sphere after {cfg['frames'] - 1} rotation steps of {CASES['rotate']['degrees']:g}°",
+        title=f"bumpy sphere after {exp.cfg['frames'] - 1} rotation steps of {CASES['rotate']['degrees']:g}°",
     )
-    summary = {"config": cfg, "size": size, "cases": per}
-    C.write_json(out / "summary.json", summary)
-    return summary
+    return C.finish_experiment(exp, "cases", per)
 
 
 def main(argv: list[str] | None = None) -> int:

@@ -161,10 +161,9 @@ def _unit(name: str, method: Any, cfg: dict[str, Any], out: Path) -> dict[str, A
                 with atomic_output(sec) as tmp:
                     np.save(tmp, values)
                 r[key] = sec.name
-        print(
-            f"  sharp {s:8s} {name:20s} bulge={r.get('bulge_h', math.nan):+.3f}h face={r.get('face_mean_h', math.nan):+.3f}h"
-            f" ({run.seconds:.1f}s)" + (f" error: {run.error}" if run.error else ""),
-            flush=True,
+        C.print_progress(
+            f"  sharp {s:8s} {name:20s} bulge={r.get('bulge_h', math.nan):+.3f}h face={r.get('face_mean_h', math.nan):+.3f}h",
+            run,
         )
         result[s] = r
     return result
@@ -201,32 +200,13 @@ def _plot(per: dict[str, Any], path: Path, h: float) -> Path:
                 ax.set_yticks(b[0] + h * np.arange(round((b[-1] - b[0]) / h) + 1), minor=True)
                 ax.grid(which="minor", alpha=0.25)
             ax.legend(fontsize=7, loc="lower left")
-    fig.tight_layout()
-    return C.save_figure(fig, path)
+    return C.save_figure(fig, path, tight=True)
 
 
 def run(out_dir: Path, size: str, methods: Sequence[str] | None = None, force: bool = False) -> dict[str, Any]:
     """Run (or reuse) both solids for every method; write ``sharp/`` tables, plot and pictures."""
-    cfg = CONFIGS[C.check_size(size)]
-    selected = C.select_methods(methods)
-    out = Path(out_dir) / "sharp"
-    (out / "panels").mkdir(parents=True, exist_ok=True)
-    per = {
-        name: C.unit(
-            out / f"{name}.json",
-            {
-                **cfg,
-                "edge_width_dx": EDGE_WIDTH_DX,
-                "measured_on": "largest piece",
-                "method": name,
-                **C.method_identity(name),
-            },
-            force,
-            lambda n=name, f=fn: _unit(n, f, cfg, out),
-            out / "panels",
-        )
-        for name, fn in selected.items()
-    }
+    exp = C.start_experiment(CONFIGS, out_dir, "sharp", size, methods, force)
+    per = C.method_units(exp, _unit, {"edge_width_dx": EDGE_WIDTH_DX, "measured_on": "largest piece"})
     keys = (
         "face_mean_h",
         "edge_mean_h",
@@ -240,16 +220,11 @@ def run(out_dir: Path, size: str, methods: Sequence[str] | None = None, force: b
         "error",
     )
     rows = [{"solid": s, "method": m, **{k: res[s].get(k) for k in keys}} for s in SOLIDS for m, res in per.items()]
-    C.write_csv(out / "sharp.csv", rows)
-    _plot(per, out / "sharp_sections.png", cfg["h"])
-    grid = [
-        [(m, (out / "panels" / res[s]["panel"]) if res[s].get("panel") else None) for m, res in per.items()]
-        for s in SOLIDS
-    ]
-    C.compose_panels(grid, out / "sharp_meshes.png", row_labels=list(SOLIDS), panel_px=280)
-    summary = {"config": cfg, "size": size, "methods": per}
-    C.write_json(out / "summary.json", summary)
-    return summary
+    C.write_csv(exp.out / "sharp.csv", rows)
+    _plot(per, exp.out / "sharp_sections.png", exp.cfg["h"])
+    grid = [[(m, C.panel_file(exp.out, res[s].get("panel"))) for m, res in per.items()] for s in SOLIDS]
+    C.compose_panels(grid, exp.out / "sharp_meshes.png", row_labels=list(SOLIDS), panel_px=280)
+    return C.finish_experiment(exp, "methods", per)
 
 
 def main(argv: list[str] | None = None) -> int:

@@ -11,9 +11,9 @@ import time
 from pathlib import Path
 
 import o3d_fluidsurf as fs
+from o3d_fluidsurf.formats.images import render_mesh_png
 from o3d_fluidsurf.formats.mesh_files import write_mesh
 from o3d_fluidsurf.formats.particle_files import read_particles
-from o3d_fluidsurf.formats.render import render_mesh_png
 
 ROOT = Path(__file__).resolve().parents[2]
 DEFAULT = ROOT / "tests" / "data" / "dam_break_frame_23_24389_particles.bgeo"

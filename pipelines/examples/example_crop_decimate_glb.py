@@ -9,7 +9,7 @@
 3. ``o3d_fluidsurf.reconstruct`` the cropped cloud;
 4. decimate the mesh with ``simplify_quadric_decimation``;
 5. colour its vertices by the speed interpolated from the particles
-   (``o3d_fluidsurf.formats.attributes.interpolate``, SPH kernel of radius 3Δx);
+   (``o3d_fluidsurf.ops.attributes.interpolate``, SPH kernel of radius 3Δx);
 6. write a binary glTF (``.glb``) for any web viewer or Blender.
 """
 
@@ -24,9 +24,9 @@ import numpy as np
 import open3d as o3d
 
 import o3d_fluidsurf as fs
-from o3d_fluidsurf.formats.attributes import default_radius, interpolate
 from o3d_fluidsurf.formats.mesh_files import write_mesh
 from o3d_fluidsurf.formats.particle_files import read_particle_data
+from o3d_fluidsurf.ops.attributes import default_radius, interpolate
 
 ROOT = Path(__file__).resolve().parents[2]
 DEFAULT = ROOT / "tests" / "data" / "dam_break_frame_9_6859_particles.bgeo"

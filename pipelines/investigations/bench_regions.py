@@ -20,7 +20,7 @@ import numpy as np
 import torch
 
 import o3d_fluidsurf as fs
-from o3d_fluidsurf.model.inference import prepare_model, resolve_precision, run_dense, torch_threads
+from o3d_fluidsurf.model.inference import prepare_network, resolve_precision, run_dense, torch_threads
 
 # (nodes per edge, regions per call): about 16 K nodes per call, the default batch
 SIZES = [(8, 32), (16, 4), (24, 2)]
@@ -38,7 +38,7 @@ def main(argv: list[str] | None = None) -> int:
 def _run(a: argparse.Namespace) -> int:
     device = torch.device("cpu")
     precision = resolve_precision(a.precision, device)
-    net = prepare_model(fs.load_model(), precision, device)
+    net = prepare_network(fs.load_model(), precision, device)
     rng = np.random.default_rng(0)
     data = {}
     for edge, count in SIZES:
@@ -46,12 +46,12 @@ def _run(a: argparse.Namespace) -> int:
         cells = rng.uniform(0.0, 1.2, (count, L, L, L)).astype(np.float32)
         mask = rng.uniform(size=(count, edge, edge, edge)) < 0.73
         data[edge] = (cells, mask)
-        run_dense(net, cells, device=device, precision=precision, mask=mask)  # warm-up
+        run_dense(net.net, cells, device=device, precision=precision, mask=mask, head=net.head)  # warm-up
     times: dict[int, list[float]] = {edge: [] for edge, _ in SIZES}
     for _ in range(a.repeat):
         for edge, (cells, mask) in data.items():
             t0 = time.perf_counter()
-            run_dense(net, cells, device=device, precision=precision, mask=mask)
+            run_dense(net.net, cells, device=device, precision=precision, mask=mask, head=net.head)
             times[edge].append((time.perf_counter() - t0) / mask.size)
     base = float(np.median(times[SIZES[0][0]]))
     print(f"inference form, {precision}, one thread, median of {a.repeat}")

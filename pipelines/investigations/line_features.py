@@ -22,6 +22,8 @@ from pathlib import Path
 
 import numpy as np
 
+from pipelines.investigations.output import emit_markdown
+
 SPACINGS = (1.5, 2.0, 2.3, 2.5, 3.0, 3.5, 4.0)
 RADII = (0.0, 0.5, 1.0, 1.5, 2.0)
 LINE_PARTICLES = 41
@@ -29,7 +31,8 @@ LINE_PARTICLES = 41
 
 def feature_profile(s: float, radii: tuple[float, ...] = RADII) -> tuple[np.ndarray, np.ndarray]:
     """``m`` through a particle and through a midpoint at each radius → two ``(len(radii),)`` arrays."""
-    from o3d_fluidsurf.engine.features import particle_density, poly6
+    from o3d_fluidsurf.engine.features import poly6
+    from o3d_fluidsurf.engine.neighbors import particle_density
 
     n = LINE_PARTICLES
     u = np.zeros((n, 3))
@@ -83,12 +86,7 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--md", type=Path, default=None, help="also write the tables here")
     a = ap.parse_args(argv)
     text = report([m for m in a.models.split(",") if m])
-    print(text)
-    if a.md is not None:
-        from o3d_fluidsurf.formats.atomic import write_atomic
-
-        write_atomic(a.md, lambda tmp: Path(tmp).write_text(text, encoding="utf-8"))
-    return 0
+    return emit_markdown(text, a.md)
 
 
 if __name__ == "__main__":

@@ -16,6 +16,8 @@ import sys
 import time
 from pathlib import Path
 
+from pipelines.investigations.output import emit_markdown
+
 BASELINES = ("splashsurf", "zhu_bridson")
 
 
@@ -104,12 +106,7 @@ def main(argv: list[str] | None = None) -> int:
         ),
         a.particles,
     )
-    print(text)
-    if a.md is not None:
-        from o3d_fluidsurf.formats.atomic import write_atomic
-
-        write_atomic(a.md, lambda tmp: Path(tmp).write_text(text, encoding="utf-8"))
-    return 0
+    return emit_markdown(text, a.md)
 
 
 if __name__ == "__main__":

@@ -4,7 +4,7 @@
 ``--normals``, smoothing, decimation, ``--check-mesh``); :func:`apply_mesh_options` runs
 them on a mesh of a level set, in this order:
 
-1. marching cubes of the ``iso`` level (:func:`o3d_fluidsurf.formats.meshing.extract_mesh`);
+1. marching cubes of the ``iso`` level (:func:`o3d_fluidsurf.ops.meshing.extract_mesh`);
 2. quadric decimation to ``decimate`` triangles (Open3D's ``simplify_quadric_decimation``);
 3. ``smooth_iters`` iterations of Taubin smoothing (λ = 0.5, μ = −0.53, Open3D's
    ``filter_smooth_taubin``: a low-pass filter that, unlike plain Laplacian smoothing,
@@ -28,6 +28,8 @@ from typing import TYPE_CHECKING, Any
 import numpy as np
 
 from o3d_fluidsurf.errors import InputError, InputTypeError, MeshError
+from o3d_fluidsurf.kernels.memory import small_pages
+from o3d_fluidsurf.ops.meshing import extract_mesh
 from o3d_fluidsurf.params import check_aabb
 from o3d_fluidsurf.structures.level_set import LevelSet
 
@@ -35,6 +37,7 @@ if TYPE_CHECKING:  # pragma: no cover
     import open3d as o3d
 
 __all__ = [
+    "mesh_level_set",
     "MeshOptions",
     "MeshCheck",
     "apply_mesh_options",
@@ -377,3 +380,35 @@ def describe_report(report: dict[str, Any]) -> str:
         parts.append("cut to the mesh AABB (open at the cut)")
     extra = f" ({'; '.join(parts)})" if parts else ""
     return f"mesh {report.get('triangles', 0):,} triangles{extra}"
+
+
+def mesh_level_set(
+    level: LevelSet, *, iso: float | None = None, clean: bool = True, options: MeshOptions | None = None
+) -> "o3d.geometry.TriangleMesh":
+    """Marching cubes of the ``iso`` level of ``level`` over its band, then ``options``.
+
+    Parameters
+    ----------
+    level : LevelSet, φ on its band (a :class:`~o3d_fluidsurf.surface.FluidSurface` is one).
+    iso : float or None, world units, the level to mesh (default ``options.iso``, 0).
+    clean : bool, see :func:`o3d_fluidsurf.ops.meshing.extract_mesh`.
+    options : MeshOptions or None: decimation, smoothing, a box cut, ∇φ normals and
+        checks (:func:`apply_mesh_options`). What they did (triangle counts, the
+        smoothing's volume change, the check) is in ``level.stats["mesh"]`` afterwards.
+
+    Raises
+    ------
+    MeshError
+        ``iso`` outside the band; the mesh AABB removes every triangle.
+    """
+    if options is not None and not isinstance(options, MeshOptions):
+        raise InputTypeError(f"options must be a MeshOptions, got {type(options).__name__}")
+    at = (options.iso if options is not None else 0.0) if iso is None else iso
+    with small_pages():  # see there: fresh huge pages cost more than they save here
+        mesh = extract_mesh(level, iso=at, clean=clean)
+        if options is None:
+            return mesh
+        report: dict[str, Any] = {}
+        mesh = apply_mesh_options(mesh, level, options, report)
+        level.stats["mesh"] = report
+        return mesh

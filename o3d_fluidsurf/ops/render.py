@@ -1,4 +1,4 @@
-"""A picture of a mesh as a PNG, with no display and no GPU (matplotlib, Agg).
+"""A picture of a mesh, with no display and no GPU (matplotlib, Agg); writing it: :mod:`o3d_fluidsurf.formats.images`.
 
 Open3D's offscreen renderer needs Vulkan/EGL and its first frame can take minutes on
 a CPU-only machine; a shaded matplotlib projection is enough for demos and reports.
@@ -6,18 +6,15 @@ a CPU-only machine; a shaded matplotlib projection is enough for demos and repor
 
 from __future__ import annotations
 
-import os
-from pathlib import Path
 from typing import Any
 
 import numpy as np
 
-__all__ = ["render_mesh_png"]
+__all__ = ["render_mesh_image"]
 
 
-def render_mesh_png(
+def render_mesh_image(
     mesh: Any,
-    path: str | os.PathLike[str],
     *,
     title: str | None = None,
     view: tuple[float, float] = (25.0, -60.0),
@@ -25,14 +22,18 @@ def render_mesh_png(
     size_px: int = 900,
     color: tuple[float, float, float] = (0.35, 0.6, 0.9),
     up: str = "z",
-) -> Path:
-    """Render an ``open3d.geometry.TriangleMesh`` with Lambert shading to ``path`` (atomically).
+) -> np.ndarray:
+    """Render an ``open3d.geometry.TriangleMesh`` with Lambert shading.
 
     Parameters
     ----------
     view : (elevation, azimuth) in degrees.
     max_triangles : meshes above this are decimated (quadric) for the picture only.
     up : "z" or "y", the world axis drawn vertical (SPlisHSPlasH and Houdini are y-up).
+
+    Returns
+    -------
+    (size_px, size_px, 4) uint8, the RGBA picture.
     """
     import matplotlib
 
@@ -70,13 +71,8 @@ def render_mesh_png(
     if title:
         ax.set_title(title)
     fig.subplots_adjust(0, 0, 1, 1)
-    from o3d_fluidsurf.formats.atomic import atomic_output
-
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
     try:
-        with atomic_output(path) as tmp:
-            fig.savefig(tmp)
+        fig.canvas.draw()
+        return np.array(fig.canvas.buffer_rgba(), dtype=np.uint8)  # type: ignore[attr-defined]
     finally:
         plt.close(fig)
-    return path

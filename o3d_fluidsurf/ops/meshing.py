@@ -11,12 +11,12 @@ ambiguous cases, inside one cell), so a vertex is identified by that edge (lower
 axis) and its position computed in float64 from the two node values. Two blocks that
 meet at a seam therefore produce the very same vertex, with no distance tolerance.
 
-Two implementations give the same mesh (``method=``): ``"fast"`` (default) runs compiled
-kernels (:mod:`._mc_kernels`) over all blocks at once, numbering each crossing edge's
-vertex in the block that owns the edge while meshing, so there is nothing left to weld,
-and replaces the pymeshlab clean-up by exact checks that it would change nothing
-(:func:`_clean_fast`); ``"reference"`` calls scikit-image per box, welds by sorting
-edge keys, and always runs pymeshlab.
+Two implementations give the same mesh, chosen once per call by the kernels' switch
+(:func:`_compiled_kernels`): the compiled kernels (:mod:`o3d_fluidsurf.kernels.meshing`)
+run over all blocks at once, numbering each crossing edge's vertex in the block that
+owns the edge while meshing, so there is nothing left to weld, and replace the pymeshlab
+clean-up by exact checks that it would change nothing (:func:`_clean_fast`); the
+reference calls scikit-image per box, welds by sorting edge keys, and always runs pymeshlab.
 """
 
 from __future__ import annotations
@@ -32,6 +32,7 @@ from o3d_fluidsurf.errors import InputError, InputTypeError, MeshError
 from o3d_fluidsurf.kernels.runtime import use_compiled
 from o3d_fluidsurf.structures.blocks import pack_keys, unpack_keys
 from o3d_fluidsurf.structures.level_set import LevelSet
+from o3d_fluidsurf.structures.timings import add_seconds
 
 if TYPE_CHECKING:  # pragma: no cover
     import open3d as o3d
@@ -108,12 +109,12 @@ def _condition(values: np.ndarray, low_nodes: np.ndarray, iso: float, delta: flo
 
 
 def _compiled_kernels() -> ModuleType | None:
-    """The compiled marching-cubes kernels, or None where the reference runs (the one switch)."""
+    """The compiled marching-cubes kernels, or None where the reference runs: the stage's one backend choice."""
     if not use_compiled():
         return None
-    from o3d_fluidsurf.kernels import meshing as _mc_kernels
+    from o3d_fluidsurf.kernels import meshing as mc_kernels
 
-    return _mc_kernels
+    return mc_kernels
 
 
 def _candidates(surface: "LevelSet", iso: float) -> tuple[np.ndarray, np.ndarray]:
@@ -148,7 +149,7 @@ def _candidates(surface: "LevelSet", iso: float) -> tuple[np.ndarray, np.ndarray
     return cand[keep], src[keep]
 
 
-def marching_cubes_band(surface: "LevelSet", iso: float = 0.0, method: str = "fast") -> tuple[np.ndarray, np.ndarray]:
+def marching_cubes_band(surface: "LevelSet", iso: float = 0.0) -> tuple[np.ndarray, np.ndarray]:
     """Welded marching-cubes triangles of the ``iso`` level of ``surface``.
 
     Node values are conditioned first (:func:`_condition`): a fixed pattern of
@@ -159,9 +160,11 @@ def marching_cubes_band(surface: "LevelSet", iso: float = 0.0, method: str = "fa
     ----------
     surface : FluidSurface.
     iso : float, world units.
-    method : "fast" (compiled, all blocks at once, vertices keyed by grid edge while
-        meshing) or "reference" (scikit-image per 9³ box, then welded); the two give the
-        same triangles over the same vertices (positions equal up to float rounding).
+
+    The compiled kernels (all blocks at once, vertices keyed by grid edge while meshing)
+    or, under :func:`~o3d_fluidsurf.kernels.runtime.reference_kernels`, the reference
+    (scikit-image per 9³ box, then welded) give the same triangles over the same
+    vertices (positions equal up to float rounding).
 
     Returns
     -------
@@ -170,18 +173,17 @@ def marching_cubes_band(surface: "LevelSet", iso: float = 0.0, method: str = "fa
     triangles : (F, 3) int64, vertex indices, counter-clockwise seen from outside
         (right-hand normals point towards increasing φ).
     """
-    if method == "fast":
-        vertices, faces, _flags = _marching_cubes_band_fast(surface, iso)
-        return vertices, faces
-    if method == "reference":
+    mck = _compiled_kernels()
+    if mck is None:
         return _marching_cubes_band_reference(surface, iso)
-    raise InputError(f"method must be 'fast' or 'reference', got {method!r}")
+    vertices, faces, _flags = _marching_cubes_band_fast(surface, iso, mck)
+    return vertices, faces
 
 
 def _marching_cubes_band_fast(
-    surface: "LevelSet", iso: float, timings: dict[str, float] | None = None
+    surface: "LevelSet", iso: float, mck: ModuleType
 ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """:func:`marching_cubes_band` by the compiled kernels of :mod:`._mc_kernels`.
+    """:func:`marching_cubes_band` by the compiled kernels ``mck`` (:mod:`o3d_fluidsurf.kernels.meshing`).
 
     Three parallel passes over the candidate blocks: condition their 9³ boxes; number the
     sign-changing edges each block owns (those whose lower node it holds) and count its
@@ -189,32 +191,29 @@ def _marching_cubes_band_fast(
     edge vertex is found in the owner block's numbering, so vertices shared across
     blocks are one vertex from the start: nothing to weld.
 
-    Parameters
-    ----------
-    timings : dict or None; if given, gets the seconds of each pass (for benchmarks).
+    Each pass is a :func:`~o3d_fluidsurf.structures.timings.scope` ("marching cubes: candidates",
+    "…: condition", "…: count", "…: emit", "…: check") for benchmarks.
 
     Returns
     -------
     vertices : (V, 3) float64; triangles : (F, 3) int64, as :func:`marching_cubes_band`.
-    flags : (F,) uint8, ``_mc_kernels.TRI_IN_FACE`` / ``TRI_HAS_CENTRE``: which triangles
+    flags : (F,) uint8, ``mck.TRI_IN_FACE`` / ``TRI_HAS_CENTRE``: which triangles
         the clean-up has to look at (:func:`_clean_fast`).
     """
     empty = np.zeros((0, 3), np.float64), np.zeros((0, 3), np.int64), np.zeros(0, np.uint8)
     sgrid = surface.grid
     if len(sgrid) == 0:
         return empty
-    mck = _compiled_kernels()
-    if mck is None or sgrid.block != 8:  # the kernels hard-code 8³ blocks (OpenVDB's leaves)
+    if sgrid.block != 8:  # the kernels hard-code 8³ blocks (OpenVDB's leaves)
         vertices, faces = _marching_cubes_band_reference(surface, iso)
         return vertices, faces, np.full(faces.shape[0], 3, np.uint8)  # every check applies
     band = float(surface.band)
     delta = min(_ISO_MARGIN_H * float(surface.voxel_size), 1e-2 * band)
     clock = [time.perf_counter()]
 
-    def lap(name: str) -> None:
+    def lap(name: str) -> None:  # the pass that just ended, into the active profile
         now = time.perf_counter()
-        if timings is not None:
-            timings[name] = timings.get(name, 0.0) + now - clock[0]
+        add_seconds(f"marching cubes: {name}", now - clock[0])
         clock[0] = now
 
     cand, src = _candidates(surface, iso)
@@ -227,26 +226,16 @@ def _marching_cubes_band_fast(
     boxes = np.empty((n, 9, 9, 9), np.float32)
     straddle = np.empty(n, np.bool_)
     # The fill in the grid's dtype, as BlockGrid.gather_boxes hands it to the reference.
-    mck.condition_boxes(
-        data,
-        data.dtype.type(sgrid.fill),
-        np.ascontiguousarray(src),
-        np.ascontiguousarray(cand),
-        origin,
-        band,
-        iso,
-        delta,
-        _TIE_BREAK * band,
-        boxes,
-        straddle,
-    )
+    grid = (data, data.dtype.type(sgrid.fill), np.ascontiguousarray(src))
+    levels = (band, iso, delta, _TIE_BREAK * band)
+    mck.condition_boxes(grid, np.ascontiguousarray(cand), origin, levels, (boxes, straddle))
     lap("condition")
     edge_rank = np.empty((n, 8, 8, 8, 3), np.int16)  # ≤ 1536 edges per block
     cell_row = np.empty((n, 512), np.int16)  # < 4,096 tiling rows
     n_edge = np.empty(n, np.int64)
     n_tri = np.empty(n, np.int64)
     n_centre = np.empty(n, np.int64)
-    mck.count_cells(boxes, straddle, iso, edge_rank, cell_row, n_edge, n_tri, n_centre)
+    mck.count_cells(boxes, straddle, iso, (edge_rank, cell_row, n_edge, n_tri, n_centre))
     lap("count")
     e_base = np.concatenate([[0], np.cumsum(n_edge)])
     c_base = np.concatenate([[0], np.cumsum(n_centre)]) + e_base[-1]
@@ -262,24 +251,8 @@ def _marching_cubes_band_fast(
     faces = np.empty((int(t_base[-1]), 3), np.int64)
     flags = np.empty(int(t_base[-1]), np.uint8)
     errors = np.zeros(n, np.int64)
-    mck.emit_mesh(
-        boxes,
-        straddle,
-        cand,
-        nbr,
-        edge_rank,
-        cell_row,
-        e_base,
-        t_base,
-        c_base,
-        iso,
-        origin,
-        float(surface.voxel_size),
-        vertices,
-        faces,
-        flags,
-        errors,
-    )
+    blocks = (boxes, cand, nbr, edge_rank, cell_row, e_base, t_base, c_base)
+    mck.emit_mesh(straddle, blocks, iso, origin, float(surface.voxel_size), (vertices, faces, flags, errors))
     lap("emit")
     if errors.any():
         raise MeshError("internal error: a marching-cubes triangle uses a grid edge that does not cross iso")
@@ -431,7 +404,7 @@ def _clean(vertices: np.ndarray, faces: np.ndarray) -> tuple[np.ndarray, np.ndar
 
 
 def _clean_fast(
-    vertices: np.ndarray, faces: np.ndarray, flags: np.ndarray | None = None
+    vertices: np.ndarray, faces: np.ndarray, flags: np.ndarray | None, mck: ModuleType
 ) -> tuple[np.ndarray, np.ndarray]:
     """:func:`_clean` for marching-cubes output, without pymeshlab when it has nothing to do.
 
@@ -454,11 +427,8 @@ def _clean_fast(
     Parameters
     ----------
     vertices : (V, 3) float64; faces : (F, 3) int64; flags : (F,) uint8 or None, from
-        :func:`_marching_cubes_band_fast`.
+        :func:`_marching_cubes_band_fast`; mck : the compiled kernels.
     """
-    mck = _compiled_kernels()
-    if mck is None:  # pragma: no cover - numba is a dependency
-        return _clean(vertices, faces)
     if faces.shape[0] == 0:
         return vertices, faces
     suspect = faces if flags is None else faces[(flags & mck.TRI_IN_FACE) != 0]
@@ -478,9 +448,7 @@ def _clean_fast(
     return vertices, faces
 
 
-def extract_mesh(
-    surface: "LevelSet", iso: float = 0.0, clean: bool = True, method: str = "fast"
-) -> "o3d.geometry.TriangleMesh":
+def extract_mesh(surface: "LevelSet", iso: float = 0.0, clean: bool = True) -> "o3d.geometry.TriangleMesh":
     """Mesh the ``iso`` level of ``surface`` (marching cubes over the narrow band).
 
     Parameters
@@ -489,9 +457,8 @@ def extract_mesh(
     iso : float, world units, the level to mesh; must lie strictly inside ``(-band, band)``.
     clean : bool, run the pymeshlab clean-up (duplicates, zero-area faces, unreferenced
         vertices) without letting it open the mesh. The fast path first checks whether
-        it would change anything (:func:`_clean_fast`) and calls pymeshlab only then.
-    method : "fast" or "reference", see :func:`marching_cubes_band`; the reference
-        always runs pymeshlab.
+        it would change anything (:func:`_clean_fast`) and calls pymeshlab only then;
+        the reference (:func:`~o3d_fluidsurf.kernels.runtime.reference_kernels`) always runs it.
 
     Returns
     -------
@@ -504,7 +471,7 @@ def extract_mesh(
     MeshError
         ``iso`` is outside the band, or the clean-up library is missing where needed.
     InputError
-        ``iso`` is not a real number, or ``method`` is unknown.
+        ``iso`` is not a real number.
     InputTypeError
         ``surface`` is not a FluidSurface.
     """
@@ -518,18 +485,16 @@ def extract_mesh(
     band = float(surface.band)
     if not math.isfinite(iso) or not (-band < iso < band):
         raise MeshError(f"iso={iso:g} lies outside the narrow band (-{band:g}, {band:g}); φ is clamped there")
-    if method == "fast":
-        vertices, faces, flags = _marching_cubes_band_fast(surface, iso)
-    elif method == "reference":
-        vertices, faces = _marching_cubes_band_reference(surface, iso)
-        flags = None
+    mck = _compiled_kernels()
+    if mck is not None:
+        vertices, faces, flags = _marching_cubes_band_fast(surface, iso, mck)
     else:
-        raise InputError(f"method must be 'fast' or 'reference', got {method!r}")
+        vertices, faces = _marching_cubes_band_reference(surface, iso)
     mesh = o3d.geometry.TriangleMesh()
     if faces.shape[0] == 0:
         return mesh
     if clean:
-        vertices, faces = _clean_fast(vertices, faces, flags) if method == "fast" else _clean(vertices, faces)
+        vertices, faces = _clean_fast(vertices, faces, flags, mck) if mck is not None else _clean(vertices, faces)
     mesh.vertices = o3d.utility.Vector3dVector(np.ascontiguousarray(vertices, dtype=np.float64))
     mesh.triangles = o3d.utility.Vector3iVector(np.ascontiguousarray(faces, dtype=np.int32))
     mesh.compute_vertex_normals()

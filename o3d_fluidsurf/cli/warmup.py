@@ -1,4 +1,4 @@
-"""Fill numba's on-disk cache ahead of the first reconstruction (``python -m o3d_fluidsurf.engine.warmup``).
+"""Fill numba's on-disk cache ahead of the first reconstruction (``o3d-fluidsurf warmup``).
 
 Every compiled kernel is built with ``cache=True``: the first call in a fresh install
 compiles it (about a minute for all of them) and stores the build next to the module
@@ -20,8 +20,6 @@ another CPU model, compiles again once.
 
 from __future__ import annotations
 
-import argparse
-import sys
 import tempfile
 import time
 from collections.abc import Iterator
@@ -33,19 +31,16 @@ import numpy as np
 
 from o3d_fluidsurf.params import ReconstructionParams
 
-__all__ = ["cached_kernels", "compile_report", "warm_up", "main"]
+__all__ = ["cached_kernels", "compile_report", "warm_up"]
 
-#: Kernels that only the tests call (not reached here, not a gap).
-TEST_ONLY = frozenset({"network.tanh32_array"})
 
-#: The modules that hold ``cache=True`` kernels.
-KERNEL_MODULES = (
-    "o3d_fluidsurf.kernels.assembly",
-    "o3d_fluidsurf.kernels.features",
-    "o3d_fluidsurf.kernels.meshing",
-    "o3d_fluidsurf.kernels.network",
-    "o3d_fluidsurf.kernels.pruning",
-)
+def kernel_modules() -> list[str]:
+    """The modules that can hold ``cache=True`` kernels: every module of ``o3d_fluidsurf.kernels``."""
+    import pkgutil
+
+    import o3d_fluidsurf.kernels as kernels
+
+    return sorted(f"{kernels.__name__}.{m.name}" for m in pkgutil.iter_modules(kernels.__path__))
 
 
 def _dispatcher(obj: Any) -> Any:
@@ -66,7 +61,7 @@ def cached_kernels() -> dict[str, Any]:
     import importlib
 
     out: dict[str, Any] = {}
-    for name in KERNEL_MODULES:
+    for name in kernel_modules():
         module: ModuleType = importlib.import_module(name)
         for attr, obj in vars(module).items():
             d = _dispatcher(obj)
@@ -85,7 +80,7 @@ def compile_report() -> dict[str, dict[str, int]]:
     return report
 
 
-def _scene(seed: int = 0) -> np.ndarray:
+def scene(seed: int = 0) -> np.ndarray:
     """A small fluid: a jittered block, a ball above it and a few scattered drops (Δx = 1)."""
     rng = np.random.default_rng(seed)
     g = np.arange(0.25, 10.0, 0.7)
@@ -127,7 +122,7 @@ def warm_up(verbose: bool = True) -> dict[str, dict[str, int]]:
         if verbose:
             print(f"warmup: {msg}", flush=True)
 
-    points = _scene()
+    points = scene()
     t0 = time.perf_counter()
     surface = None
     for what, params, threads in _variants():
@@ -144,7 +139,7 @@ def warm_up(verbose: bool = True) -> dict[str, dict[str, int]]:
         t = time.perf_counter()
         try:
             surface.to_mesh()
-            from o3d_fluidsurf.formats.mesh_options import MeshOptions
+            from o3d_fluidsurf.ops.mesh_options import MeshOptions
 
             surface.to_mesh(options=MeshOptions(normals=True, smooth_iters=1, check=True))
         except Exception as exc:  # noqa: BLE001
@@ -159,9 +154,7 @@ def warm_up(verbose: bool = True) -> dict[str, dict[str, int]]:
             say(f"VDB: skipped ({type(exc).__name__}: {exc})")
     report = compile_report()
     # helpers (leading underscore) are compiled into their callers: a cached caller never calls them
-    unreached = sorted(
-        k for k, v in report.items() if v["hits"] + v["misses"] == 0 and k not in TEST_ONLY and "._" not in k
-    )
+    unreached = sorted(k for k, v in report.items() if v["hits"] + v["misses"] == 0 and "._" not in k)
     compiled = sum(v["misses"] for v in report.values())
     loaded = sum(v["hits"] for v in report.values())
     say(
@@ -171,23 +164,3 @@ def warm_up(verbose: bool = True) -> dict[str, dict[str, int]]:
     if unreached:
         say("not reached (they compile on first use): " + ", ".join(unreached))
     return report
-
-
-def main(argv: list[str] | None = None) -> int:
-    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("--quiet", action="store_true")
-    ap.add_argument(
-        "--check", action="store_true", help="exit 1 if anything compiled (the cache was not ready: for tests)"
-    )
-    a = ap.parse_args(argv)
-    report = warm_up(verbose=not a.quiet)
-    if a.check:
-        missed = {k: v["misses"] for k, v in report.items() if v["misses"]}
-        if missed:
-            print(f"warmup: compiled in this process: {missed}", file=sys.stderr)
-            return 1
-    return 0
-
-
-if __name__ == "__main__":
-    sys.exit(main())

@@ -1,0 +1,263 @@
+"""Command line: ``o3d-fluidsurf reconstruct INPUT [-o OUT.vdb] [--mesh OUT.ply]`` and
+``o3d-fluidsurf sequence 'frames/fluid_{}.bgeo' -o 'out/surface_{}.vdb' [...]``.
+
+Exit codes: 0 success (``sequence``: every frame done or skipped), 1 some frames of a
+sequence failed (each named on stderr, the others written), 2 bad input or usage (one ``o3d-fluidsurf: error: ...`` line on
+stderr, no output file left behind), 3 ``--check-mesh`` found a mesh not closed,
+not manifold, not consistently oriented or self-intersecting (the files are written),
+1 unexpected failure (also one line; set ``O3D_FLUIDSURF_DEBUG=1`` for the traceback),
+130 interrupted.
+
+Startup is kept cheap (``--help`` in well under 0.3 s): this module imports only the
+standard library at the top; numpy, torch, Open3D and OpenVDB are imported inside the
+commands.
+"""
+
+from __future__ import annotations
+
+import argparse
+import os
+import time
+from collections.abc import Sequence
+from pathlib import Path
+
+from o3d_fluidsurf.cli.options import (
+    DEBUG_ENV,
+    EXIT_CODES,
+    EXIT_MESH_CHECK,
+    PROG,
+    Parser,
+    ParserExit,
+    UsageError,
+    add_domain_and_mesh_options,
+    check_normals_format,
+    model_arg,
+    model_help,
+    package_version,
+    parse_options,
+    positive_float,
+    positive_int,
+    print_error,
+)
+from o3d_fluidsurf.cli.sequence import add_sequence_parser
+from o3d_fluidsurf.errors import FluidSurfError
+
+__all__ = ["main", "build_parser", "DEBUG_ENV"]
+
+
+def build_parser() -> argparse.ArgumentParser:
+    """The argument parser (exposed for documentation tools)."""
+    from o3d_fluidsurf.formats.extensions import MESH_EXTENSIONS, PARTICLE_EXTENSIONS
+
+    parser = Parser(
+        prog=PROG,
+        description="Smooth fluid surfaces from particles: a narrow-band SDF (OpenVDB) and optionally a mesh.",
+    )
+    parser.add_argument("--version", action="version", version=f"{PROG} {package_version()}")
+    sub = parser.add_subparsers(dest="command", metavar="COMMAND", parser_class=Parser)
+    sub.required = True
+
+    rec = sub.add_parser(
+        "reconstruct",
+        help="particles → OpenVDB level set (and mesh)",
+        description="Reconstruct the fluid surface of a particle file.",
+        epilog=f"Particle formats: {' '.join(PARTICLE_EXTENSIONS)}. Mesh formats: {' '.join(MESH_EXTENSIONS)}. "
+        + EXIT_CODES,
+    )
+    rec.add_argument("input", metavar="INPUT", type=Path, help="particle file")
+    rec.add_argument(
+        "-o",
+        "--output",
+        metavar="OUT.vdb",
+        type=Path,
+        help="OpenVDB file to write (default: <INPUT stem>.vdb in the current directory)",
+    )
+    rec.add_argument("--mesh", metavar="OUT.ply", type=Path, help="also write a triangle mesh (.ply, .obj, ...)")
+    rec.add_argument(
+        "--voxel-size",
+        metavar="DX",
+        type=positive_float,
+        help="feature cell size Δx in world units (default: about 2 particles per cell); the output spacing is Δx/2",
+    )
+    rec.add_argument("--threads", metavar="N", type=positive_int, help="CPU threads for the network")
+    rec.add_argument("--model", metavar="NAME|PATH", type=model_arg, help=model_help())
+    rec.add_argument("--device", choices=("auto", "cpu", "cuda"), default="auto", help="where the network runs")
+    rec.add_argument("--no-progress", action="store_true", help="no progress bar on stderr")
+    rec.add_argument(
+        "--attributes",
+        metavar="NAME[,NAME]",
+        help="per-particle attributes (e.g. velocity,density; aliases like vel work) to interpolate onto the mesh "
+        "vertices (--mesh .ply/.vtk/.vtu) and to write as extra VDB grids (velocity as 'vel')",
+    )
+    add_domain_and_mesh_options(rec, "")
+    rec.set_defaults(func=_cmd_reconstruct)
+    add_sequence_parser(sub)
+    warm = sub.add_parser(
+        "warmup",
+        help="compile every kernel into numba's on-disk cache (the set-up runs it)",
+        description="Fill numba's on-disk cache so that the first reconstruction, and every fresh process "
+        "of this install, loads the kernels instead of compiling them (about a minute, once per install and CPU).",
+    )
+    warm.add_argument("--quiet", action="store_true", help="print nothing")
+    warm.add_argument(
+        "--check", action="store_true", help="exit 1 if anything compiled (the cache was not ready: for tests)"
+    )
+    warm.set_defaults(func=_cmd_warmup)
+    return parser
+
+
+def _cmd_warmup(args: argparse.Namespace) -> int:
+    from o3d_fluidsurf.cli.warmup import warm_up
+
+    report = warm_up(verbose=not args.quiet)
+    missed = {k: v["misses"] for k, v in report.items() if v["misses"]}
+    if args.check and missed:
+        print_error(f"warmup: compiled in this process: {missed}")
+        return 1
+    return 0
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    """Run the command line; returns the exit status instead of exiting."""
+    debug = os.environ.get(DEBUG_ENV, "") not in ("", "0")
+    try:
+        parser = build_parser()
+        try:
+            args = parser.parse_args(argv)
+        except ParserExit as done:
+            return done.status
+        return args.func(args)
+    except UsageError as exc:
+        print_error(str(exc))
+        return 2
+    except (FluidSurfError, OSError) as exc:
+        if debug:
+            raise
+        print_error(_describe(exc))
+        return 2
+    except KeyboardInterrupt:
+        if debug:
+            raise
+        print_error("interrupted")
+        return 130
+    except Exception as exc:
+        if debug:
+            raise
+        print_error(f"unexpected {type(exc).__name__}: {_describe(exc)} (set {DEBUG_ENV}=1 for a traceback)")
+        return 1
+
+
+def _describe(exc: BaseException) -> str:
+    if isinstance(exc, OSError) and exc.strerror:
+        where = exc.filename if exc.filename is not None else ""
+        return f"{where}: {exc.strerror}" if where else exc.strerror
+    return str(exc) or type(exc).__name__
+
+
+def _default_output(input_path: Path) -> Path:
+    from o3d_fluidsurf.formats.particle_files import particle_extension
+
+    ext = particle_extension(input_path)
+    name = input_path.name
+    stem = name[: -len(ext)] if ext else input_path.stem
+    return Path(stem + ".vdb")
+
+
+def _check_outputs(input_path: Path, vdb: Path, mesh: Path | None) -> None:
+    """Refuse output paths that cannot work before the (long) reconstruction runs."""
+    from o3d_fluidsurf.errors import InputError
+    from o3d_fluidsurf.formats.mesh_files import MESH_EXTENSIONS
+
+    if vdb.suffix.lower() != ".vdb":
+        raise InputError(f"output {vdb} must end in .vdb (use --mesh for a mesh file)")
+    if mesh is not None and mesh.suffix.lower() not in MESH_EXTENSIONS:
+        raise InputError(
+            f"--mesh {mesh}: unsupported mesh extension {mesh.suffix or '(none)'!r}; "
+            f"supported: {', '.join(MESH_EXTENSIONS)}"
+        )
+    outputs = [vdb] + ([mesh] if mesh is not None else [])
+    for out in outputs:
+        if not out.parent.is_dir():
+            raise InputError(f"output directory {out.parent} does not exist (for {out})")
+        if out.is_dir():
+            raise InputError(f"output {out} is a directory")
+        if input_path.exists() and out.exists() and os.path.samefile(out, input_path):
+            raise InputError(f"output {out} would overwrite the input file")
+    if mesh is not None and os.path.abspath(mesh) == os.path.abspath(vdb):
+        raise InputError(f"the VDB and the mesh output are the same file {vdb}")
+
+
+def _cmd_reconstruct(args: argparse.Namespace) -> int:
+    from o3d_fluidsurf.formats.particle_files import read_particles
+
+    t0 = time.perf_counter()
+    vdb_path: Path = args.output if args.output is not None else _default_output(args.input)
+    params, mesh_options = parse_options(args, args.mesh is not None)
+    _check_outputs(args.input, vdb_path, args.mesh)
+    if args.mesh is not None:
+        check_normals_format(args.mesh, mesh_options)
+
+    from o3d_fluidsurf.errors import InputError
+    from o3d_fluidsurf.formats.frame import check_attributes, write_frame
+    from o3d_fluidsurf.formats.particle_files import read_particle_data
+
+    names = [] if args.attributes is None else [n.strip() for n in args.attributes.split(",") if n.strip()]
+    if args.attributes is not None and not names:
+        raise InputError("--attributes: no attribute names given (e.g. --attributes velocity)")
+    box = params.particle_aabb
+    particles = read_particle_data(args.input, names, aabb=box) if names else None
+    # A missing attribute or a mesh format without attributes fails here, before the reconstruction.
+    check_attributes(particles, names, vdb_path=vdb_path, mesh_path=args.mesh)
+    if particles is not None:
+        positions = particles.positions
+    else:  # with a particle domain, non-finite particles are dropped, not refused
+        positions = read_particles(args.input, finite=box is None)
+    from o3d_fluidsurf.engine.reconstruct import reconstruct  # torch is imported only once there is work to do
+
+    surface = reconstruct(
+        positions,
+        args.voxel_size,
+        params=params,
+        model=args.model,
+        device=args.device,
+        threads=args.threads,
+        progress=not args.no_progress,
+    )
+    # Both files are staged next to their targets and moved into place together at
+    # the end, so a failure in meshing or writing leaves neither behind.
+    write_frame(
+        surface,
+        vdb_path=vdb_path,
+        mesh_path=args.mesh,
+        particles=particles,
+        attributes=names,
+        mesh_options=mesh_options,
+    )
+    elapsed = time.perf_counter() - t0
+
+    print(f"wrote {vdb_path}")
+    if args.mesh is not None:
+        print(f"wrote {args.mesh}")
+    dx = surface.stats.get("feature_voxel_size")
+    dx_text = f"voxel size {dx:g}" if isinstance(dx, (int, float)) else "voxel size ?"
+    if args.voxel_size is None:
+        dx_text += " (suggested)"
+    dropped = int(surface.stats.get("particles_dropped", 0) or 0)
+    kept = positions.shape[0] - dropped
+    dropped += particles.dropped if particles is not None else 0
+    dropped_text = f" ({dropped:,} outside --particle-aabb dropped)" if params.particle_aabb is not None else ""
+    print(
+        f"{kept:,} particles{dropped_text}, {dx_text}, grid spacing {surface.voxel_size:g}, "
+        f"{len(surface.grid):,} blocks, {elapsed:.2f} s"
+    )
+    report = surface.stats.get("mesh") if mesh_options is not None else None
+    if isinstance(report, dict):
+        from o3d_fluidsurf.ops.mesh_options import describe_report
+
+        print(describe_report(report))
+        check = report.get("check")
+        if check is not None:
+            print(check.line())
+            if not check.ok:
+                return EXIT_MESH_CHECK
+    return 0

@@ -1,0 +1,1 @@
+"""Surface operations on level sets and meshes: marching cubes, mesh options, smoothing, attribute transfer, rendering."""
