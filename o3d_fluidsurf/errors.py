@@ -39,6 +39,34 @@ class ParticleFileError(FluidSurfError, ValueError):
     """A particle file cannot be read (unknown format, corrupt or empty)."""
 
 
+class OutputError(FluidSurfError, OSError):
+    """An output could not be written completely: no space, a quota, an I/O error, a
+    folder that is not writable, or a written file that its check refused. Nothing
+    was published (the command line exits 4)."""
+
+    def __init__(self, message: str, code: int | None = None) -> None:
+        super().__init__(message)
+        self.errno = code  # type: ignore[misc]  # OSError's attribute, set after the one-argument init
+
+
+class OutputBusyError(FluidSurfError, RuntimeError):
+    """Another live process holds the lock of an output folder (the command line exits 5)."""
+
+
+class Interrupted(KeyboardInterrupt):
+    """SIGINT or SIGTERM arrived: raised in the main thread, so every staged output is
+    removed on the way out (the command line exits 128 + the signal number)."""
+
+    def __init__(self, signum: int) -> None:
+        super().__init__(signum)
+        self.signum = signum
+
+
+class InputWarning(UserWarning):
+    """An argument is valid but cannot give a useful result (e.g. a voxel size as large as the fluid).
+    The command line turns it into an error."""
+
+
 def first_line(exc: BaseException) -> str:
     """The first line of an exception's message ('' for an empty one), for one-line errors."""
     text = str(exc).strip()

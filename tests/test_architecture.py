@@ -40,8 +40,6 @@ LONG_FUNCTIONS = {
     "ops/meshing.py:_marching_cubes_band_fast": 110,
     # the VDB reader: one pass over the file's grids, each kind checked where it is read
     "formats/vdb_read.py:read_vdb": 95,
-    # the sequence's argument checks, then its lazy generator: one reads as the other's contract
-    "sequence/run.py:reconstruct_sequence": 90,
 }
 
 #: The stage modules that choose compiled or reference kernels: each asks ``use_compiled`` in one place.

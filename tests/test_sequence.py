@@ -212,20 +212,32 @@ def test_mesh_check_rejects_non_triangles_and_empty(tmp_path):
     assert check_mesh_file(ok) is None
 
 
+def _dead_pid() -> int:
+    """The PID of a process that has exited."""
+    proc = subprocess.Popen([sys.executable, "-c", "pass"])
+    proc.wait()
+    return proc.pid
+
+
 def test_stale_temp_names(tmp_path):
     target = tmp_path / "surface_7.vdb"
     from o3d_fluidsurf.formats.atomic import atomic_output
 
     with pytest.raises(RuntimeError), atomic_output(target) as tmp:
         name = tmp.name
-        # while it is being written, the writer's own temporary matches the pattern
-        assert stale_temp_files(target) == [tmp]
+        # a live process's temporary (here ours) is never stale
+        assert name.startswith(f".surface_7.tmp{os.getpid()}-") and stale_temp_files(target) == []
         raise RuntimeError
-    assert name.startswith(".surface_7.tmp") and not (tmp_path / name).exists()
-    (tmp_path / ".surface_7.tmpABCD1234.vdb").write_bytes(b"")
+    assert not (tmp_path / name).exists()
+    dead = tmp_path / f".surface_7.tmp{_dead_pid()}-0123abcd.vdb"
+    legacy = tmp_path / ".surface_7.tmpABCD1234.vdb"  # earlier versions: no PID
+    nested = tmp_path / "..surface_7.tmpABCD1234.tmpEFGH5678.vdb"  # earlier versions' nested staging
+    live = tmp_path / f".surface_7.tmp{os.getppid()}-0123abcd.vdb"
+    for f in (dead, legacy, nested, live):
+        f.write_bytes(b"")
     (tmp_path / ".surface_70.tmpABCD1234.vdb").write_bytes(b"")  # another frame's
     (tmp_path / ".surface_7.tmpABCD1234.ply").write_bytes(b"")  # another output's
-    assert stale_temp_files(target) == [tmp_path / ".surface_7.tmpABCD1234.vdb"]
+    assert stale_temp_files(target) == sorted([dead, legacy, nested])
 
 
 # ------------------------------------------------------------- reconstruct_sequence

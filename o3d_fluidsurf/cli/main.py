@@ -2,11 +2,14 @@
 ``o3d-fluidsurf sequence 'frames/fluid_{}.bgeo' -o 'out/surface_{}.vdb' [...]``.
 
 Exit codes: 0 success (``sequence``: every frame done or skipped), 1 some frames of a
-sequence failed (each named on stderr, the others written), 2 bad input or usage (one ``o3d-fluidsurf: error: ...`` line on
-stderr, no output file left behind), 3 ``--check-mesh`` found a mesh not closed,
-not manifold, not consistently oriented or self-intersecting (the files are written),
-1 unexpected failure (also one line; set ``O3D_FLUIDSURF_DEBUG=1`` for the traceback),
-130 interrupted.
+sequence failed (each named on stderr, the others written) or an unexpected failure
+(also one line; set ``O3D_FLUIDSURF_DEBUG=1`` for the traceback), 2 bad input or usage
+(one ``o3d-fluidsurf: error: ...`` line on stderr, no output file left behind), 3
+``--check-mesh`` found a mesh not closed, not manifold, not consistently oriented or
+self-intersecting (the files are written), 4 an output could not be written (no space,
+quota, I/O error, a folder that is not writable; nothing partial is left), 5 another
+sequence holds an output folder, 130 / 143 interrupted by SIGINT / SIGTERM (the staged
+outputs removed).
 
 Startup is kept cheap (``--help`` in well under 0.3 s): this module imports only the
 standard library at the top; numpy, torch, Open3D and OpenVDB are imported inside the
@@ -17,13 +20,18 @@ from __future__ import annotations
 
 import argparse
 import os
+import signal
 import time
+import warnings
 from collections.abc import Sequence
 from pathlib import Path
+from typing import Any
 
 from o3d_fluidsurf.cli.options import (
     DEBUG_ENV,
+    EXIT_BUSY,
     EXIT_CODES,
+    EXIT_IO,
     EXIT_MESH_CHECK,
     PROG,
     Parser,
@@ -39,8 +47,16 @@ from o3d_fluidsurf.cli.options import (
     positive_int,
     print_error,
 )
+from o3d_fluidsurf.cli.safety import (
+    check_output_folders,
+    cli_words,
+    interrupts_as_exceptions,
+    is_io_error,
+    one_line_warnings,
+    warn_free_space,
+)
 from o3d_fluidsurf.cli.sequence import add_sequence_parser
-from o3d_fluidsurf.errors import FluidSurfError
+from o3d_fluidsurf.errors import FluidSurfError, InputWarning, Interrupted, OutputBusyError
 
 __all__ = ["main", "build_parser", "DEBUG_ENV"]
 
@@ -119,6 +135,11 @@ def _cmd_warmup(args: argparse.Namespace) -> int:
 
 def main(argv: Sequence[str] | None = None) -> int:
     """Run the command line; returns the exit status instead of exiting."""
+    with interrupts_as_exceptions(), one_line_warnings():
+        return _run(argv)
+
+
+def _run(argv: Sequence[str] | None) -> int:
     debug = os.environ.get(DEBUG_ENV, "") not in ("", "0")
     try:
         parser = build_parser()
@@ -126,20 +147,30 @@ def main(argv: Sequence[str] | None = None) -> int:
             args = parser.parse_args(argv)
         except ParserExit as done:
             return done.status
-        return args.func(args)
+        return int(args.func(args))
     except UsageError as exc:
         print_error(str(exc))
         return 2
-    except (FluidSurfError, OSError) as exc:
+    except Interrupted as exc:
         if debug:
             raise
-        print_error(_describe(exc))
-        return 2
+        name = signal.Signals(exc.signum).name
+        print_error(
+            f"{'interrupted' if exc.signum == signal.SIGINT else 'terminated'} ({name}); no partial output left"
+        )
+        return 128 + exc.signum
     except KeyboardInterrupt:
         if debug:
             raise
-        print_error("interrupted")
+        print_error("interrupted; no partial output left")
         return 130
+    except (FluidSurfError, OSError) as exc:
+        if debug:
+            raise
+        print_error(cli_words(_describe(exc)))
+        if isinstance(exc, OutputBusyError):
+            return EXIT_BUSY
+        return EXIT_IO if is_io_error(exc) else 2
     except Exception as exc:
         if debug:
             raise
@@ -166,6 +197,7 @@ def _default_output(input_path: Path) -> Path:
 def _check_outputs(input_path: Path, vdb: Path, mesh: Path | None) -> None:
     """Refuse output paths that cannot work before the (long) reconstruction runs."""
     from o3d_fluidsurf.errors import InputError
+    from o3d_fluidsurf.formats.checks import remove_stale_temp_files
     from o3d_fluidsurf.formats.mesh_files import MESH_EXTENSIONS
 
     if vdb.suffix.lower() != ".vdb":
@@ -176,15 +208,41 @@ def _check_outputs(input_path: Path, vdb: Path, mesh: Path | None) -> None:
             f"supported: {', '.join(MESH_EXTENSIONS)}"
         )
     outputs = [vdb] + ([mesh] if mesh is not None else [])
+    check_output_folders(outputs)  # missing: exit 2; not writable: exit 4; both before any work
     for out in outputs:
-        if not out.parent.is_dir():
-            raise InputError(f"output directory {out.parent} does not exist (for {out})")
         if out.is_dir():
             raise InputError(f"output {out} is a directory")
         if input_path.exists() and out.exists() and os.path.samefile(out, input_path):
             raise InputError(f"output {out} would overwrite the input file")
     if mesh is not None and os.path.abspath(mesh) == os.path.abspath(vdb):
         raise InputError(f"the VDB and the mesh output are the same file {vdb}")
+    # what a killed run left (temporaries of dead processes only; a live run's stay)
+    remove_stale_temp_files(outputs)
+
+
+def _check_voxel_size(args: argparse.Namespace, positions: Any, params: Any) -> None:
+    """The voxel size against the particles, in one line naming the file, before any work."""
+    from o3d_fluidsurf.engine.budget import check_voxel_range
+    from o3d_fluidsurf.errors import InputError, MemoryBudgetError
+
+    n = len(positions)
+    if args.voxel_size is None and n < 2:
+        raise InputError(
+            f"{args.input}: {n} particle{'' if n == 1 else 's'}: give --voxel-size (it is suggested from the "
+            "spacing of at least 2 particles)"
+        )
+    if args.voxel_size is None or n == 0:
+        return
+    if params.particle_aabb is not None:  # the particles the reconstruction keeps
+        from o3d_fluidsurf.structures.particles import crop_to_aabb
+
+        positions, _dropped = crop_to_aabb(positions, *params.particle_aabb)
+        if len(positions) == 0:
+            return  # the reconstruction says it, with the box
+    try:
+        check_voxel_range(positions, args.voxel_size, doubling=params.doubling, name="voxel_size")
+    except (InputError, MemoryBudgetError) as exc:
+        raise type(exc)(f"{args.input}: {exc}") from None
 
 
 def _cmd_reconstruct(args: argparse.Namespace) -> int:
@@ -212,17 +270,21 @@ def _cmd_reconstruct(args: argparse.Namespace) -> int:
         positions = particles.positions
     else:  # with a particle domain, non-finite particles are dropped, not refused
         positions = read_particles(args.input, finite=box is None)
+    _check_voxel_size(args, positions, params)
+    warn_free_space([vdb_path] + ([args.mesh] if args.mesh is not None else []), len(positions))
     from o3d_fluidsurf.engine.reconstruct import reconstruct  # torch is imported only once there is work to do
 
-    surface = reconstruct(
-        positions,
-        args.voxel_size,
-        params=params,
-        model=args.model,
-        device=args.device,
-        threads=args.threads,
-        progress=not args.no_progress,
-    )
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", InputWarning)  # said once, by _check_voxel_size
+        surface = reconstruct(
+            positions,
+            args.voxel_size,
+            params=params,
+            model=args.model,
+            device=args.device,
+            threads=args.threads,
+            progress=not args.no_progress,
+        )
     # Both files are staged next to their targets and moved into place together at
     # the end, so a failure in meshing or writing leaves neither behind.
     write_frame(

@@ -10,18 +10,36 @@ from collections.abc import Callable
 from pathlib import Path
 from typing import Any, NoReturn
 
-__all__ = ["PROG", "DEBUG_ENV", "EXIT_MESH_CHECK", "EXIT_CODES", "Parser", "parse_options", "print_error"]
+__all__ = [
+    "PROG",
+    "DEBUG_ENV",
+    "EXIT_BUSY",
+    "EXIT_CODES",
+    "EXIT_IO",
+    "EXIT_MESH_CHECK",
+    "Parser",
+    "parse_options",
+    "print_error",
+]
 
 PROG = "o3d-fluidsurf"
 DEBUG_ENV = "O3D_FLUIDSURF_DEBUG"
 #: Exit status when --check-mesh finds a problem (the outputs are still written).
 EXIT_MESH_CHECK = 3
+#: Exit status when an output could not be written (no space, quota, I/O error, a folder
+#: that is not writable): distinct from bad input (2).
+EXIT_IO = 4
+#: Exit status when another run holds an output folder's lock.
+EXIT_BUSY = 5
 
 EXIT_CODES = (
     "Exit status: 0 success; 1 unexpected failure (or, for sequence, some frames failed); "
     "2 bad input or usage (one error line, no output written); "
     f"{EXIT_MESH_CHECK} --check-mesh found a mesh that is not closed, not manifold, not consistently "
-    "oriented or self-intersecting (the outputs are written); 130 interrupted."
+    f"oriented or self-intersecting (the outputs are written); {EXIT_IO} an output could not be written "
+    "(no space, quota, I/O error, folder not writable; for sequence, a frame's write failed): nothing partial "
+    f"is left; {EXIT_BUSY} another o3d-fluidsurf sequence holds an output folder; "
+    "130 interrupted (SIGINT), 143 terminated (SIGTERM), their temporaries removed."
 )
 
 
@@ -222,6 +240,13 @@ def model_help() -> str:
     )
 
 
+def printable(text: str) -> str:
+    """``text`` with control and other non-printable characters escaped (``\\x00``, ``\\u200b``)."""
+    return "".join(c if c.isprintable() else c.encode("unicode_escape").decode("ascii") for c in text)
+
+
 def print_error(message: str) -> None:
+    """One ``o3d-fluidsurf: error: ...`` line on stderr, non-printable characters escaped."""
+    text = printable(" ".join(message.split()))
     sys.stderr.flush()
-    sys.stderr.write(f"{PROG}: error: {' '.join(message.split())}\n")
+    sys.stderr.write(f"{PROG}: error: {text}\n")

@@ -12,6 +12,7 @@ from typing import Any
 
 from o3d_fluidsurf.cli.options import (
     EXIT_CODES,
+    EXIT_IO,
     EXIT_MESH_CHECK,
     PROG,
     add_domain_and_mesh_options,
@@ -23,6 +24,7 @@ from o3d_fluidsurf.cli.options import (
     positive_int,
     print_error,
 )
+from o3d_fluidsurf.cli.safety import cli_words, is_io_error
 
 __all__ = ["add_sequence_parser", "cmd_sequence", "bar_postfix"]
 
@@ -118,6 +120,8 @@ def cmd_sequence(args: argparse.Namespace) -> int:
         for r in results:
             report.frame(r)
     report.summary(time.perf_counter() - t0, mesh_options is not None and mesh_options.check)
+    if report.io_failed:
+        return EXIT_IO  # a rerun redoes the frames whose outputs could not be written
     if report.counts["failed"]:
         return 1
     return EXIT_MESH_CHECK if report.checks_failed else 0
@@ -134,6 +138,7 @@ class _Report:
         self.boxed = boxed
         self.counts = {"done": 0, "skipped": 0, "failed": 0}
         self.checks_failed = 0
+        self.io_failed = 0  # frames whose outputs could not be written (exit 4)
         self.frame_seconds = 0.0
         self.removed_temps = 0
         self.dx: float | None = args.voxel_size  # the run's Δx, once known
@@ -193,7 +198,8 @@ class _Report:
         else:
             self.log(f"frame {r.label}: FAILED ({r.source}; skipped, reason on stderr)")
             self.bar.clear()
-            print_error(f"frame {r.label}: {r.message}")
+            self.io_failed += r.error is not None and is_io_error(r.error)
+            print_error(f"frame {r.label}: {cli_words(r.message)}")
         self.bar.set_postfix_str(bar_postfix(self.counts, self.frame_seconds), refresh=False)
         self.bar.update(1)
 

@@ -22,7 +22,7 @@ import torch
 from o3d_fluidsurf._types import Device
 from o3d_fluidsurf.engine import band_skip, pruning
 from o3d_fluidsurf.engine.assemble import Assembled, assemble
-from o3d_fluidsurf.engine.budget import check_budget, estimate_memory
+from o3d_fluidsurf.engine.budget import check_budget, check_voxel_range, estimate_memory
 from o3d_fluidsurf.engine.features import StaggeredFeatures, cell_features, stagger_features
 from o3d_fluidsurf.engine.infer import Inference, Inferred, feature_margin, infer, initial_values
 from o3d_fluidsurf.engine.neighbors import densities, feature_blocks
@@ -84,6 +84,7 @@ def reconstruct(
         points, dropped = crop_to_aabb(points, *params.particle_aabb)
     positions = as_positions(points)
     dx = suggest_voxel_size(positions) if voxel_size is None else check_voxel_size(voxel_size)
+    check_voxel_range(positions, dx, doubling=params.doubling)
     torch_device = resolve_device(device)
     precision = resolve_precision(params.precision, torch_device)
     with torch_threads(threads), kernel_threads(threads), small_pages():

@@ -118,7 +118,7 @@ def check_vdb_file(path: str | os.PathLike[str]) -> str | None:
 
 def vdb_feature_voxel_size(path: str | os.PathLike[str]) -> float | None:
     """The ``feature_voxel_size`` (Δx) metadata of the first grid of an o3d_fluidsurf VDB, or None."""
-    from o3d_fluidsurf.formats.vdb import META_FEATURE_VOXEL_SIZE
+    from o3d_fluidsurf.formats.vdb_read import META_FEATURE_VOXEL_SIZE
 
     try:
         with open(path, "rb") as fh:
@@ -161,7 +161,8 @@ def check_mesh_file(path: str | os.PathLike[str]) -> str | None:
     Binary PLY (what :func:`o3d_fluidsurf.formats.mesh_files.write_mesh` writes) and binary STL are
     checked from their headers: the file size must be exactly what the header's
     counts imply for a triangle mesh, and every PLY face must have three corners.
-    Other formats are loaded with Open3D and must hold at least one triangle.
+    Other formats are read back (Open3D; meshio for VTK/VTU; the glTF's own counts)
+    and must hold at least one triangle.
 
     Returns
     -------
@@ -237,28 +238,174 @@ def _check_binary_ply(p: Path, head: bytes, size: int) -> str | None:
 
 
 def _check_mesh_open3d(p: Path) -> str | None:
-    import open3d as o3d
+    """The file read back (Open3D; meshio for VTK/VTU; our glTF walk) holds a triangle."""
+    try:
+        count = _read_triangle_count(p, p.suffix.lower())
+    except Exception as exc:  # a cut file can fail the reader in any way
+        return f"cannot be read back ({type(exc).__name__}: {exc})"
+    return None if count > 0 else "no triangles"
 
-    with o3d.utility.VerbosityContextManager(o3d.utility.VerbosityLevel.Error):
-        mesh = o3d.io.read_triangle_mesh(os.fspath(p))  # type: ignore[arg-type]  # Open3D takes str too
-    if len(mesh.triangles) == 0:
-        return "Open3D reads no triangles"
+
+def check_written_mesh(path: str | os.PathLike[str], n_triangles: int) -> str | None:
+    """Whether a mesh file just written holds all ``n_triangles`` triangles: the header
+    walk of :func:`check_mesh_file` for binary PLY and STL, else the file read back
+    (meshio for VTK/VTU, Open3D for the others) and its triangles counted.
+
+    Returns
+    -------
+    reason : None if complete, else why not (one line).
+    """
+    p = Path(path)
+    ext = p.suffix.lower()
+    try:
+        with open(p, "rb") as fh:
+            head = fh.read(4096)
+    except OSError as exc:
+        return f"cannot read ({exc.strerror or exc})"
+    binary_ply = ext == ".ply" and b"binary_little_endian" in head.split(b"end_header")[0]
+    binary_stl = ext == ".stl" and not head[:5].lower().startswith(b"solid")
+    if binary_ply or binary_stl:
+        reason = check_mesh_file(p)
+        if reason is not None:
+            return reason
+        count = _ply_faces(head) if binary_ply else struct.unpack_from("<I", head, 80)[0]
+    else:
+        try:
+            count = _read_triangle_count(p, ext)
+        except Exception as exc:  # a cut file can fail the reader in any way
+            return f"cannot be read back ({type(exc).__name__}: {exc})"
+    if count != n_triangles:
+        return f"holds {count:,} of {n_triangles:,} triangles"
     return None
 
 
-def stale_temp_files(target: str | os.PathLike[str]) -> list[Path]:
-    """Temporary files :func:`o3d_fluidsurf.formats.atomic.atomic_output` may have left for ``target``.
+def _ply_faces(head: bytes) -> int:
+    for line in head.split(b"end_header")[0].decode("ascii", errors="replace").splitlines():
+        w = line.split()
+        if len(w) == 3 and w[0] == "element" and w[1] == "face":
+            return int(w[2])
+    return 0
 
-    The atomic writer stages ``dir/name.ext`` as ``dir/.name.tmpXXXXXXXX.ext`` (mkstemp's
-    eight random characters); a killed run leaves such files behind.
+
+def _gltf_triangles(p: Path) -> int:
+    """Triangles of a glTF/GLB as Open3D writes it (one mesh, buffers embedded as data
+    URIs); a cut file fails its JSON, its GLB length or its buffers' lengths. Open3D's
+    own reader cannot read back the GLB it writes."""
+    import base64
+    import json
+
+    raw = p.read_bytes()
+    if raw[:4] == b"glTF":
+        (total,) = struct.unpack_from("<I", raw, 8)
+        if total != len(raw):
+            raise ValueError(f"GLB header says {total:,} bytes, the file has {len(raw):,}")
+        (length,) = struct.unpack_from("<I", raw, 12)
+        doc = json.loads(raw[20 : 20 + length])
+    else:
+        doc = json.loads(raw)
+    for buf in doc.get("buffers", []):
+        uri = buf.get("uri", "")
+        if uri.startswith("data:") and len(base64.b64decode(uri.split(",", 1)[1])) != buf["byteLength"]:
+            raise ValueError("an embedded buffer is shorter than its byteLength")
+    accessors = doc["accessors"]
+    return sum(accessors[prim["indices"]]["count"] // 3 for m in doc["meshes"] for prim in m["primitives"])
+
+
+def _read_triangle_count(p: Path, ext: str) -> int:
+    if ext in (".gltf", ".glb"):
+        return _gltf_triangles(p)
+    if ext in (".vtk", ".vtu"):
+        import meshio
+
+        mesh = meshio.read(os.fspath(p))
+        return int(sum(len(c.data) for c in mesh.cells if c.type == "triangle"))
+    import open3d as o3d
+
+    with o3d.utility.VerbosityContextManager(o3d.utility.VerbosityLevel.Error):
+        return len(o3d.io.read_triangle_mesh(os.fspath(p)).triangles)  # type: ignore[arg-type]
+
+
+def check_png_file(path: str | os.PathLike[str]) -> str | None:
+    """Whether ``path`` is a PNG file that ends in its IEND chunk (a cut file does not)."""
+    try:
+        size = os.path.getsize(path)
+        with open(path, "rb") as fh:
+            head = fh.read(8)
+            fh.seek(max(size - 12, 0))
+            tail = fh.read(12)
+    except OSError as exc:
+        return f"cannot read ({exc.strerror or exc})"
+    if head != b"\x89PNG\r\n\x1a\n":
+        return "no PNG signature"
+    if tail[4:8] != b"IEND":
+        return "no IEND chunk at the end"
+    return None
+
+
+def check_zip_file(path: str | os.PathLike[str]) -> str | None:
+    """Whether ``path`` is a complete zip archive (a torch checkpoint is one): the
+    central directory at its end is read and every member's CRC checked."""
+    import zipfile
+
+    try:
+        with zipfile.ZipFile(path) as z:
+            bad = z.testzip()
+    except (OSError, zipfile.BadZipFile) as exc:
+        return f"not a complete zip archive ({exc})"
+    return None if bad is None else f"member {bad} is damaged"
+
+
+def _pid_alive(pid: int) -> bool:
+    if pid == os.getpid():
+        return True
+    try:
+        os.kill(pid, 0)
+    except ProcessLookupError:
+        return False
+    except PermissionError:  # someone else's live process
+        return True
+    return True
+
+
+def stale_temp_files(target: str | os.PathLike[str]) -> list[Path]:
+    """Temporary files a dead run of :func:`o3d_fluidsurf.formats.atomic.atomic_output` left for ``target``.
+
+    The atomic writer stages ``dir/name.ext`` as ``dir/.name.tmp<pid>-<8 hex>.ext``; a
+    killed run leaves such files behind. Listed: those whose PID is no live process, and
+    the names of earlier versions without a PID (``.name.tmpXXXXXXXX.ext``, and the nested
+    ``..name.tmpXXXXXXXX.tmpYYYYYYYY.ext`` they could leave). A live process's temporaries
+    are never listed.
     """
     t = Path(target)
-    rx = re.compile(re.escape(f".{t.stem}.tmp") + r"[A-Za-z0-9_]{8}" + re.escape(t.suffix))
+    rx = re.compile(
+        r"\.{1,2}"
+        + re.escape(t.stem)
+        + r"\.tmp(?:(?P<pid>\d+)-[0-9a-f]{8}|[A-Za-z0-9_]{8})(?:\.tmp[A-Za-z0-9_-]+)*"
+        + re.escape(t.suffix)
+    )
     try:
         names = os.listdir(t.parent)
     except OSError:
         return []
-    return sorted(t.parent / n for n in names if rx.fullmatch(n))
+    stale = []
+    for n in names:
+        m = rx.fullmatch(n)
+        if m is not None and (m["pid"] is None or not _pid_alive(int(m["pid"]))):
+            stale.append(t.parent / n)
+    return sorted(stale)
+
+
+def remove_stale_temp_files(targets: Sequence[str | os.PathLike[str]]) -> list[Path]:
+    """Remove :func:`stale_temp_files` of every target; returns the files removed."""
+    removed = []
+    for target in targets:
+        for tmp in stale_temp_files(target):
+            try:
+                tmp.unlink()
+            except FileNotFoundError:  # another run removed it first
+                continue
+            removed.append(tmp)
+    return removed
 
 
 def outputs_complete(paths: Sequence[Path]) -> str | None:

@@ -10,6 +10,7 @@ import numpy as np
 
 from o3d_fluidsurf.errors import InputError
 from o3d_fluidsurf.formats.atomic import atomic_output
+from o3d_fluidsurf.formats.checks import check_png_file
 from o3d_fluidsurf.ops.render import render_mesh_image
 
 __all__ = ["write_png", "render_mesh_png"]
@@ -27,7 +28,7 @@ def write_png(image: np.ndarray, path: str | os.PathLike[str]) -> Path:
 
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
-    with atomic_output(path) as tmp:
+    with atomic_output(path, verify=check_png_file, expected_bytes=image.nbytes) as tmp:
         matplotlib.image.imsave(tmp, image, format="png")
     return path
 

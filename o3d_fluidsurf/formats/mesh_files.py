@@ -1,9 +1,13 @@
-"""Mesh files out: PLY, OBJ, STL, OFF, glTF/GLB through Open3D; VTK/VTU through meshio."""
+"""Mesh files out: PLY ours; OBJ, STL, OFF, glTF/GLB through Open3D; VTK/VTU through meshio.
+
+Every file is verified before it is published (:mod:`o3d_fluidsurf.formats.atomic`): its
+triangles are counted from the header (binary PLY and STL) or by reading it back.
+"""
 
 from __future__ import annotations
 
 import os
-from collections.abc import Mapping
+from collections.abc import Callable, Mapping
 from pathlib import Path
 from typing import Any
 
@@ -11,6 +15,7 @@ import numpy as np
 
 from o3d_fluidsurf.errors import InputError, InputTypeError, MeshError
 from o3d_fluidsurf.formats.atomic import write_atomic
+from o3d_fluidsurf.formats.checks import check_written_mesh
 from o3d_fluidsurf.formats.extensions import ATTRIBUTE_MESH_EXTENSIONS, MESH_EXTENSIONS
 
 __all__ = ["ATTRIBUTE_MESH_EXTENSIONS", "MESH_EXTENSIONS", "write_mesh"]
@@ -39,7 +44,7 @@ def write_mesh(
     ========  ===========================  =========================================
     ext       writer                        kept besides vertices and triangles
     ========  ===========================  =========================================
-    .ply      Open3D; ours with attributes  normals, colours, **attributes**
+    .ply      ours                          normals, colours, **attributes**
     .vtk      meshio, legacy VTK 4.2        normals, colours, **attributes**
     .vtu      meshio, VTK XML (zlib)        normals, colours, **attributes**
     .obj      Open3D                        normals, colours
@@ -81,9 +86,12 @@ def write_mesh(
     InputTypeError
         ``mesh`` is not an Open3D triangle mesh.
     MeshError
-        Open3D refused to write the mesh (for example an empty mesh as PLY).
+        The writer refused the mesh (for example an empty mesh as PLY).
+    OutputError
+        The file could not be written completely (no space, quota, I/O error, a folder
+        that is not writable); nothing is left at ``path`` but what was there before.
     OSError
-        The directory does not exist or is not writable.
+        The directory does not exist.
     """
     import open3d as o3d
 
@@ -116,10 +124,27 @@ def write_mesh(
             f"{target}: {ext} keeps no per-vertex attributes (asked for {', '.join(checked)}); "
             f"use one of {', '.join(ATTRIBUTE_MESH_EXTENSIONS)}"
         )
+    n_triangles = len(mesh.triangles)
+    # what a binary PLY of it takes: positions and normals as doubles, colours, faces
+    expected = n_vertices * (48 + 3 + 8 * len(checked)) + 13 * n_triangles + 1024
+
+    def verify(tmp: Path) -> str | None:  # C++ writers report no short write: count what is there
+        return check_written_mesh(tmp, n_triangles)
+
+    def save(writer: Callable[[str], None]) -> Path:
+        return write_atomic(target, writer, verify=verify, expected_bytes=expected)
+
     if ext in (".vtk", ".vtu"):
-        return write_atomic(target, lambda tmp: _write_meshio(tmp, mesh, checked, ext, write_ascii))
-    if ext == ".ply" and checked:
-        return write_atomic(target, lambda tmp: _write_ply(tmp, mesh, checked, write_ascii))
+        return save(lambda tmp: _write_meshio(tmp, mesh, checked, ext, write_ascii))
+    if ext == ".ply":
+        if n_vertices == 0 or n_triangles == 0:
+            raise MeshError(
+                f"{target}: could not write the mesh ({n_vertices} vertices, {n_triangles} triangles) as .ply: "
+                "a PLY mesh needs triangles"
+            )
+        # ours, not Open3D's: a short write raises here (Open3D's prints a line per
+        # failed vertex and returns success), and it does not need open3d's writer
+        return save(lambda tmp: _write_ply(tmp, mesh, checked, write_ascii))
     if ext == ".stl" and not mesh.has_triangle_normals():
         mesh = o3d.geometry.TriangleMesh(mesh)  # Open3D's STL writer needs face normals; leave the caller's mesh alone
         mesh.compute_triangle_normals()
@@ -133,7 +158,7 @@ def write_mesh(
                 f"{len(mesh.triangles)} triangles) as {ext}"
             )
 
-    return write_atomic(target, _write)
+    return save(_write)
 
 
 # Vertex columns of our PLY writer that attribute names must not shadow.

@@ -9,7 +9,8 @@ from typing import Any
 
 import numpy as np
 
-from o3d_fluidsurf.errors import InputError, InputTypeError, VDBError
+from o3d_fluidsurf.errors import InputError, InputTypeError, OutputError, VDBError
+from o3d_fluidsurf.formats.checks import check_vdb_file
 from o3d_fluidsurf.formats.vdb_read import (
     COORD_LIMIT,
     META_BAND,
@@ -24,6 +25,9 @@ from o3d_fluidsurf.formats.vdb_read import (
 from o3d_fluidsurf.params import DEFAULT_MEMORY_BUDGET_BYTES
 from o3d_fluidsurf.structures.blocks import BLOCK, BlockGrid
 from o3d_fluidsurf.structures.level_set import LevelSet
+
+#: Bytes a written leaf takes, about (for the "needed" of a full disk and free-space checks).
+VDB_BYTES_PER_LEAF = 1400
 
 _COPY_GROUP = 4  # blocks per axis in one copyFromArray call (32³ voxels)
 
@@ -408,7 +412,10 @@ def write_vdb(
     ------
     VDBError
         Bindings missing, the directory does not exist, ``path`` is a directory, or
-        writing failed.
+        OpenVDB failed.
+    OutputError
+        The file could not be written completely (no space, quota, I/O error, a folder
+        that is not writable); nothing is left at ``path`` but what was there before.
     InputError
         ``name`` is empty or not a string; an extra grid's name is empty, repeats
         ``name``, or its values have the wrong shape or are not finite.
@@ -443,12 +450,13 @@ def write_vdb(
         for extra_name, spec in extras.items():
             values = _extra_values(extra_name, spec, nodes, h)
             grids.append(_build_extra_grid(vdb, extra_name, nodes, values, h))
+    # ~1.4 kB a leaf per grid, compressed (measured: 1.77 MB for 1,296 leaves)
+    expected = VDB_BYTES_PER_LEAF * max(len(surface.grid), 1) * len(grids)
     try:
-        with atomic_output(fspath) as tmp:
+        # OpenVDB reports no short write: the header walk of check_vdb_file finds a cut file
+        with atomic_output(fspath, verify=check_vdb_file, expected_bytes=expected) as tmp:
             vdb.write(os.fspath(tmp), grids)
-            with open(tmp, "rb") as fh:  # on disk before it replaces the old file
-                os.fsync(fh.fileno())
-    except VDBError:
+    except (VDBError, OutputError):
         raise
     except Exception as exc:
         raise VDBError(f"writing {fspath!r} failed: {exc}") from exc

@@ -5,6 +5,8 @@ from __future__ import annotations
 import importlib
 import math
 import os
+import signal
+import sys
 from typing import Any
 
 import numpy as np
@@ -51,6 +53,20 @@ VELOCITY_GRID_NAMES = ("vel", "v", "velocity")
 COORD_LIMIT = 2**31 - 1
 
 
+def _import_quietly(name: str) -> Any:
+    """Import ``name`` with SIGINT and SIGTERM held: a Python signal handler that runs in
+    the extension's initialisation leaves it half made ("SystemError: initialization of
+    pyopenvdb raised unreported exception"). A held signal arrives right after."""
+    if name in sys.modules:
+        return sys.modules[name]
+    held = {signal.SIGINT, signal.SIGTERM}
+    old = signal.pthread_sigmask(signal.SIG_BLOCK, held)
+    try:
+        return importlib.import_module(name)
+    finally:
+        signal.pthread_sigmask(signal.SIG_SETMASK, old)
+
+
 def import_openvdb() -> Any:
     """The OpenVDB Python module: ``openvdb`` (OpenVDB ≥ 11) or ``pyopenvdb`` (≤ 10).
 
@@ -62,7 +78,7 @@ def import_openvdb() -> Any:
     errors = []
     for mod_name in ("openvdb", "pyopenvdb"):
         try:
-            mod = importlib.import_module(mod_name)
+            mod = _import_quietly(mod_name)
         except ImportError as exc:  # also covers a broken extension module
             errors.append(f"{mod_name}: {exc}")
             continue

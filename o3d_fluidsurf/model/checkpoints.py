@@ -33,9 +33,10 @@ def save_checkpoint(
         "state_dict": {k: v.detach().cpu().clone() for k, v in model.state_dict().items()},
     }
     from o3d_fluidsurf.formats.atomic import atomic_output
+    from o3d_fluidsurf.formats.checks import check_zip_file
 
     path.parent.mkdir(parents=True, exist_ok=True)
-    with atomic_output(path) as tmp:
+    with atomic_output(path, verify=check_zip_file) as tmp:  # torch.save writes a zip archive
         torch.save(payload, tmp)
     return path
 

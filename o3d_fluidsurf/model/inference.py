@@ -6,7 +6,6 @@ import contextlib
 import copy
 import functools
 import os
-import warnings
 from collections.abc import Iterator, Sequence
 from dataclasses import dataclass
 
@@ -31,7 +30,8 @@ __all__ = [
 
 
 def resolve_device(device: Device | str) -> torch.device:
-    """``"auto"`` → CUDA when available, else CPU; ``"cuda"`` without CUDA falls back to CPU with a warning."""
+    """``"auto"`` → CUDA when available, else CPU; ``"cuda"`` without CUDA is an InputError
+    (a run meant for a GPU should not quietly take hours on the CPU)."""
     if device not in ("auto", "cpu", "cuda"):
         raise InputError(f"device must be 'auto', 'cpu' or 'cuda', got {device!r}")
     if device == "cpu":
@@ -39,7 +39,9 @@ def resolve_device(device: Device | str) -> torch.device:
     if torch.cuda.is_available():
         return torch.device("cuda")
     if device == "cuda":
-        warnings.warn("device='cuda' asked for but CUDA is not available: running on the CPU", stacklevel=3)
+        raise InputError(
+            "device 'cuda': this torch sees no CUDA device (torch.cuda.is_available() is False); use 'auto' or 'cpu'"
+        )
     return torch.device("cpu")
 
 

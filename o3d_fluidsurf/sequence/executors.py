@@ -7,8 +7,10 @@ import hashlib
 import io as _io
 import os
 import pickle
+import signal
 import sys
 import time
+import warnings
 from collections.abc import Callable, Sequence
 from pathlib import Path
 from typing import TYPE_CHECKING, Any, Protocol
@@ -16,12 +18,13 @@ from typing import TYPE_CHECKING, Any, Protocol
 import numpy as np
 
 from o3d_fluidsurf._types import Device
-from o3d_fluidsurf.errors import InputError, InputTypeError
+from o3d_fluidsurf.errors import InputError, InputTypeError, InputWarning, Interrupted
 from o3d_fluidsurf.formats.particle_files import read_particle_data, read_particles
 from o3d_fluidsurf.kernels.runtime import thread_env
 from o3d_fluidsurf.ops.mesh_options import MeshOptions
 from o3d_fluidsurf.params import ReconstructionParams
 from o3d_fluidsurf.sequence.frames import Frame, FrameResult
+from o3d_fluidsurf.sequence.watchdog import die_with_parent
 
 if TYPE_CHECKING:  # pragma: no cover
     from o3d_fluidsurf.model.network import FluidSDFNet
@@ -106,10 +109,39 @@ _MODELS: dict[str, FluidSDFNet] = {}
 _WORKER_THREADS: int | None = None
 
 
+# In a worker process: whether a frame is running (SIGTERM then unwinds it, removing its
+# staged outputs, before the worker exits; between frames it exits at once).
+_IN_WORKER = [False]
+_IN_FRAME = [False]
+
+
+def _on_sigterm(signum: int, _frame: Any) -> None:
+    if _IN_FRAME[0]:
+        _IN_FRAME[0] = False  # a second signal exits at once
+        raise Interrupted(signum)
+    os._exit(128 + signum)
+
+
+def _one_line_warning(
+    message: Any, category: type, filename: str, lineno: int, file: Any = None, line: Any = None
+) -> None:
+    """A worker's warnings as the command line's: one line on stderr."""
+    sys.stderr.write(f"o3d-fluidsurf: warning: {' '.join(str(message).split())}\n")
+
+
 def _worker_init(threads: int) -> None:
-    """Initializer of spawned worker processes: cap every thread pool before it starts."""
+    """Initializer of spawned worker processes: cap every thread pool before it starts;
+    end with the parent; SIGTERM removes the frame's staged outputs and exits."""
     global _WORKER_THREADS
     _WORKER_THREADS = threads
+    _IN_WORKER[0] = True
+    # the parent checked the voxel size against the first frame and said what there was to say
+    warnings.simplefilter("ignore", InputWarning)
+    warnings.showwarning = _one_line_warning
+    # Ctrl-C reaches the whole process group: the parent decides, and stops the workers
+    signal.signal(signal.SIGINT, signal.SIG_IGN)
+    signal.signal(signal.SIGTERM, _on_sigterm)
+    die_with_parent()
     os.environ.update(thread_env(threads))
     if "numba" in sys.modules:
         # Importing this initializer imported numba with the default thread count. numba
@@ -181,6 +213,7 @@ def process_frame(task: FrameTask) -> FrameResult:
         "voxel_size": task.voxel_size,
     }
     n: int | None = None
+    _IN_FRAME[0] = _IN_WORKER[0]
     try:
         positions, particles = read_frame(frame.source, task.attributes, task.params.particle_aabb)
         n = int(positions.shape[0])
@@ -195,9 +228,12 @@ def process_frame(task: FrameTask) -> FrameResult:
         if net is None:
             net = _MODELS[task.model.key] = task.model.load()
         threads = task.threads if task.threads is not None else _default_threads()
-        surface = reconstruct(
-            positions, task.voxel_size, params=task.params, model=net, device=task.device, threads=threads
-        )
+        with warnings.catch_warnings():
+            # the sequence checked its voxel size on the first frame and warned there, once
+            warnings.simplefilter("ignore", InputWarning)
+            surface = reconstruct(
+                positions, task.voxel_size, params=task.params, model=net, device=task.device, threads=threads
+            )
         written: list[Path] = []
         if task.vdb is not None or task.mesh is not None:
             written = write_frame(
@@ -208,8 +244,14 @@ def process_frame(task: FrameTask) -> FrameResult:
                 attributes=task.attributes,
                 mesh_options=task.mesh_options,
             )
+    except Interrupted as exc:
+        if _IN_WORKER[0]:  # the staged outputs are gone (the with-blocks unwound): leave
+            os._exit(128 + exc.signum)
+        raise
     except Exception as exc:
         return FrameResult(**base, status="failed", error=portable(exc), particles=n, seconds=time.perf_counter() - t0)
+    finally:
+        _IN_FRAME[0] = False
     return FrameResult(
         **base,
         status="done",
@@ -329,6 +371,8 @@ class _DaskExecutor(FrameExecutor):
             # mmap, and a reconstruction ran 1.6-2x slower here (README, "Sequences").
             with dask.config.set({_DASK_TRIM_KEY: None}):
                 self.cluster = distributed.LocalCluster(
+                    # each worker ends with this process (sequence/watchdog.py), also after kill -9
+                    preload=["o3d_fluidsurf.sequence.watchdog"],
                     n_workers=n_local,
                     threads_per_worker=1,
                     processes=True,

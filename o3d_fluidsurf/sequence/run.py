@@ -11,7 +11,8 @@ from typing import TYPE_CHECKING, Any
 
 from o3d_fluidsurf._types import Device
 from o3d_fluidsurf.errors import FluidSurfError, InputError, InputTypeError
-from o3d_fluidsurf.formats.checks import outputs_complete, stale_temp_files
+from o3d_fluidsurf.formats.checks import outputs_complete, remove_stale_temp_files
+from o3d_fluidsurf.formats.lock import output_lock
 from o3d_fluidsurf.ops.mesh_options import MeshOptions
 from o3d_fluidsurf.params import ReconstructionParams
 from o3d_fluidsurf.sequence.executors import (
@@ -35,6 +36,8 @@ from o3d_fluidsurf.sequence.frames import (
 )
 
 if TYPE_CHECKING:  # pragma: no cover
+    import numpy as np
+
     from o3d_fluidsurf.model.network import FluidSDFNet
 
 
@@ -44,7 +47,7 @@ class _Plan:
     """The sequence's frames, each a task to run or an already complete result.
 
     ``removed_temps`` are the stale temporary files of earlier, killed runs that
-    planning deleted (see :func:`stale_temp_files`).
+    planning deleted (see :func:`~o3d_fluidsurf.formats.checks.stale_temp_files`).
     """
 
     items: list[FrameTask | FrameResult]
@@ -69,20 +72,36 @@ def sequence_voxel_size(frames: Sequence[Frame], params: ReconstructionParams | 
     -------
     voxel_size : float, and the frame it was suggested from.
     """
-    from o3d_fluidsurf.structures.particles import crop_to_aabb, suggest_voxel_size
+    from o3d_fluidsurf.structures.particles import suggest_voxel_size
+
+    positions, frame = first_positions(frames, params, "suggest a voxel size from")
+    return suggest_voxel_size(positions), frame
+
+
+def first_positions(frames: Sequence[Frame], params: ReconstructionParams | None, why: str) -> tuple[np.ndarray, Frame]:
+    """The positions ``(N, 3) float64`` of the first readable frame (inside the particle
+    domain, if any), and that frame; ``why`` completes the error when none is readable."""
+    from o3d_fluidsurf.structures.particles import crop_to_aabb
 
     box = None if params is None else params.particle_aabb
-
     first_error: BaseException | None = None
     for frame in frames:
         try:
             positions, _ = read_frame(frame.source, aabb=box)
             if box is not None:
                 positions, _dropped = crop_to_aabb(positions, *box)
-            return suggest_voxel_size(positions), frame
+            return positions, frame
         except (FluidSurfError, OSError) as exc:
             first_error = first_error or exc
-    raise InputError(f"no frame is readable to suggest a voxel size from (first error: {first_error})")
+    raise InputError(f"no frame is readable to {why} (first error: {first_error})")
+
+
+def _output_folders(frames: Sequence[Frame], patterns: Sequence[str | None]) -> list[Path]:
+    """The folders the outputs go to, created."""
+    folders = {output_path(p, f).parent for f in frames for p in patterns if p is not None}
+    for folder in folders:
+        folder.mkdir(parents=True, exist_ok=True)
+    return sorted(folders)
 
 
 def _plan(
@@ -120,13 +139,8 @@ def _plan(
             if isinstance(f.source, Path) and out.exists() and os.path.samefile(out, f.source):
                 raise InputError(f"output {out} would overwrite the input file of frame {f.label}")
             out.parent.mkdir(parents=True, exist_ok=True)
-            # Only a run killed mid-write leaves these; nothing else uses the names.
-            for tmp in stale_temp_files(out):
-                try:
-                    tmp.unlink()
-                    removed.append(tmp)
-                except FileNotFoundError:
-                    pass
+            # Only a run killed mid-write leaves these (a live run's carry its PID and stay).
+            removed += remove_stale_temp_files([out])
         if skip_existing and outs and outputs_complete(outs) is None:
             items.append(FrameResult(f.index, f.number, f.label, f.describe(), "skipped", outputs=tuple(outs)))
             continue
@@ -280,47 +294,71 @@ def reconstruct_sequence(
     make_executor_args = {"jobs": jobs, "scheduler": scheduler, "dask_local": dask_local, "threads": threads}
     check_executor_args(jobs, scheduler, dask_local, threads)
 
-    def generate() -> Generator[FrameResult, None, None]:
-        plan = _plan(
-            frame_list,
-            voxel_size,
-            params=params,
-            model=model_ref,
-            device=device,
-            threads=threads,
-            vdb=vdb_s,
-            mesh=mesh_s,
-            attributes=attrs,
-            skip_existing=skip_existing,
-            keep_surfaces=keep_surfaces,
-            mesh_options=mesh_options,
-        )
-        start = SequenceStart(tuple(frame_list), plan.todo, plan.removed_temps)
-        if plan.todo == 0:
-            if on_start is not None:
-                on_start(start)
-            yield from plan.items  # type: ignore[misc]
-            return
-        dx, source = (voxel_size, None) if voxel_size is not None else sequence_voxel_size(frame_list, params)
-        plan = plan.with_voxel_size(dx)
-        executor = make_executor(**make_executor_args)
-        if on_start is not None:
-            try:
-                on_start(
-                    dataclasses.replace(
-                        start,
-                        voxel_size=dx,
-                        voxel_size_from=source,
-                        executor=executor.description,
-                        warnings=tuple(getattr(executor, "warnings", ())),
-                    )
-                )
-            except BaseException:
-                executor.close(cancel=True)
-                raise
-        yield from _run(plan, executor, own=True)
+    plan_args = {
+        "params": params,
+        "model": model_ref,
+        "device": device,
+        "threads": threads,
+        "vdb": vdb_s,
+        "mesh": mesh_s,
+        "attributes": attrs,
+        "skip_existing": skip_existing,
+        "keep_surfaces": keep_surfaces,
+        "mesh_options": mesh_options,
+    }
+    return _generate(frame_list, voxel_size, plan_args, make_executor_args, on_start)
 
-    return generate()
+
+def _generate(
+    frame_list: list[Frame],
+    voxel_size: float | None,
+    plan_args: dict[str, Any],
+    executor_args: dict[str, Any],
+    on_start: Callable[[SequenceStart], None] | None,
+) -> Generator[FrameResult, None, None]:
+    """:func:`reconstruct_sequence`'s results. One run per output folder: a second one
+    is refused, and stale temporaries are only removed while this run holds the lock."""
+    with output_lock(_output_folders(frame_list, (plan_args["vdb"], plan_args["mesh"])), "sequence"):
+        yield from _planned(frame_list, voxel_size, plan_args, executor_args, on_start)
+
+
+def _planned(
+    frame_list: list[Frame],
+    voxel_size: float | None,
+    plan_args: dict[str, Any],
+    executor_args: dict[str, Any],
+    on_start: Callable[[SequenceStart], None] | None,
+) -> Generator[FrameResult, None, None]:
+    params: ReconstructionParams = plan_args["params"]
+    plan = _plan(frame_list, voxel_size, **plan_args)
+    start = SequenceStart(tuple(frame_list), plan.todo, plan.removed_temps)
+    if plan.todo == 0:
+        if on_start is not None:
+            on_start(start)
+        yield from plan.items  # type: ignore[misc]
+        return
+    dx, source = (voxel_size, None) if voxel_size is not None else sequence_voxel_size(frame_list, params)
+    # a voxel size the grid cannot hold fails now, once, not in every frame
+    from o3d_fluidsurf.engine.budget import check_voxel_range  # the engine loads torch: not at import
+
+    check_voxel_range(first_positions(frame_list, params, "check the voxel size on")[0], dx, doubling=params.doubling)
+    plan = plan.with_voxel_size(dx)
+    executor = make_executor(**executor_args)
+    if on_start is not None:
+        try:
+            on_start(
+                dataclasses.replace(
+                    start,
+                    voxel_size=dx,
+                    voxel_size_from=source,
+                    executor=executor.description,
+                    warnings=tuple(getattr(executor, "warnings", ())),
+                )
+            )
+        except BaseException:
+            executor.close(cancel=True)
+            raise
+    yield from _run(plan, executor, own=True)
 
 
 def _check_attributes(attributes: Sequence[str]) -> tuple[str, ...]:

@@ -1,0 +1,139 @@
+"""What keeps the command line from losing data silently: signals as exceptions (so staged
+outputs are removed), one-line warnings, checks of the output folders before the work,
+and messages in the command line's words (standard library only: ``--help`` stays cheap)."""
+
+from __future__ import annotations
+
+import contextlib
+import errno
+import os
+import shutil
+import signal
+import sys
+import threading
+import warnings
+from collections.abc import Iterator, Sequence
+from pathlib import Path
+from types import FrameType
+from typing import Any
+
+from o3d_fluidsurf.cli.options import PROG, printable
+
+__all__ = [
+    "BYTES_PER_PARTICLE",
+    "check_output_folders",
+    "cli_words",
+    "interrupts_as_exceptions",
+    "is_io_error",
+    "one_line_warnings",
+    "warn_free_space",
+]
+
+#: Output bytes per particle, measured on a 24 K-particle SPlisHSPlasH frame (1.77 MB
+#: VDB, 2.49 MB binary PLY with normals): for the free-space warning.
+BYTES_PER_PARTICLE = {"vdb": 73, "mesh": 102}
+
+_NO_SPACE = {errno.ENOSPC, errno.EDQUOT, errno.EFBIG, errno.EIO}
+_READ_ONLY = {errno.EACCES, errno.EPERM, errno.EROFS}
+
+
+@contextlib.contextmanager
+def interrupts_as_exceptions() -> Iterator[None]:
+    """SIGINT and SIGTERM raise :class:`~o3d_fluidsurf.errors.Interrupted` in the main
+    thread, so the ``with`` blocks of the staged outputs remove them on the way out. A
+    second signal while the first unwinds is ignored (the clean-up finishes)."""
+    from o3d_fluidsurf.errors import Interrupted
+
+    if threading.current_thread() is not threading.main_thread():
+        yield
+        return
+    fired = [False]
+
+    def handler(signum: int, _frame: FrameType | None) -> None:
+        if fired[0]:
+            return
+        fired[0] = True
+        raise Interrupted(signum)
+
+    old = {s: signal.signal(s, handler) for s in (signal.SIGINT, signal.SIGTERM)}
+    try:
+        yield
+    finally:
+        for s, h in old.items():
+            signal.signal(s, h)
+
+
+@contextlib.contextmanager
+def one_line_warnings() -> Iterator[None]:
+    """Every Python warning is one ``o3d-fluidsurf: warning: ...`` line on stderr (no
+    source line, no file name); numpy's floating-point warnings are off (the checks
+    before the work refuse what would overflow)."""
+
+    def show(message: Any, category: type, filename: str, lineno: int, file: Any = None, line: Any = None) -> None:
+        sys.stderr.write(f"{PROG}: warning: {printable(' '.join(str(message).split()))}\n")
+
+    with warnings.catch_warnings():
+        warnings.showwarning = show
+        warnings.simplefilter("default")
+        warnings.filterwarnings("ignore", category=RuntimeWarning, module="numpy")
+        yield
+
+
+#: Library words → the command line's options, in error messages.
+_CLI_WORDS = (
+    (", or ReconstructionParams(particle_aabb=...))", ")"),
+    ("voxel_size=", "--voxel-size "),
+    ("pass voxel_size explicitly", "give --voxel-size"),
+    ("suggest_voxel_size needs", "suggesting a voxel size needs"),
+    ("voxel_size", "--voxel-size"),
+    ("ReconstructionParams.memory_budget_bytes", "the memory budget"),
+    ("ReconstructionParams(particle_aabb=...)", "--particle-aabb-min/--particle-aabb-max"),
+)
+
+
+def cli_words(message: str) -> str:
+    """A library message with its argument names replaced by the command line's options."""
+    for lib, cli in _CLI_WORDS:
+        message = message.replace(lib, cli)
+    return message
+
+
+def is_io_error(exc: BaseException) -> bool:
+    """Whether ``exc`` is an output failure (exit status 4), not bad input."""
+    from o3d_fluidsurf.errors import OutputError
+
+    if isinstance(exc, OutputError):
+        return True
+    return isinstance(exc, OSError) and exc.errno in (_NO_SPACE | _READ_ONLY) and not isinstance(exc, FileNotFoundError)
+
+
+def check_output_folders(outputs: Sequence[Path]) -> None:
+    """Before any work: every output's folder exists (else InputError, exit 2) and is
+    writable (else OutputError, exit 4); each message names the output."""
+    from o3d_fluidsurf.errors import InputError, OutputError
+
+    for out in outputs:
+        folder = out.parent if str(out.parent) else Path(".")
+        if not folder.is_dir():
+            raise InputError(f"output directory {folder} does not exist (for {out})")
+        if not os.access(folder, os.W_OK | os.X_OK):
+            raise OutputError(f"cannot write {out}: the folder {folder} is not writable", errno.EACCES)
+
+
+def warn_free_space(outputs: Sequence[Path], n_particles: int, frames: int = 1) -> None:
+    """One warning line per file system whose free space is below the outputs' expected
+    size (:data:`BYTES_PER_PARTICLE`, times ``frames``); the write itself still decides."""
+    need: dict[Path, int] = {}
+    for out in outputs:
+        kind = "vdb" if out.suffix.lower() == ".vdb" else "mesh"
+        folder = out.parent if str(out.parent) else Path(".")
+        need[folder] = need.get(folder, 0) + BYTES_PER_PARTICLE[kind] * n_particles * frames
+    for folder, n in need.items():
+        try:
+            free = shutil.disk_usage(folder).free
+        except OSError:
+            continue
+        if free < n:
+            sys.stderr.write(
+                f"{PROG}: warning: {folder} has {free / 1e6:.1f} MB free; the outputs need about {n / 1e6:.1f} MB\n"
+            )
