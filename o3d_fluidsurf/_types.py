@@ -22,3 +22,8 @@ Precision = Literal["auto", "float32", "bfloat16"]
 
 #: Mesh file formats the CLI writes.
 MeshFormat = Literal["ply", "obj"]
+
+#: Smoothing of ``MeshOptions.smooth_iters``: ``"field"`` volume-preserving mean-curvature
+#: flow of φ on the narrow band before marching cubes (cannot fold the mesh),
+#: ``"taubin"`` Open3D's Taubin mesh filter, ``"laplacian"`` a guarded Laplacian mesh filter.
+SmoothMethod = Literal["field", "taubin", "laplacian"]
