@@ -4,11 +4,16 @@
 ``--normals``, smoothing, decimation, ``--check-mesh``); :func:`apply_mesh_options` runs
 them on a mesh of a level set, in this order:
 
+0. with ``smooth_method="field"`` (the default), ``smooth_iters`` iterations of
+   volume-preserving mean-curvature flow of φ on the band
+   (:func:`o3d_fluidsurf.ops.smoothing.smooth_level_set`, :func:`prepare_level_set`):
+   the mesh of a smoothed field cannot fold;
 1. marching cubes of the ``iso`` level (:func:`o3d_fluidsurf.ops.meshing.extract_mesh`);
 2. quadric decimation to ``decimate`` triangles (Open3D's ``simplify_quadric_decimation``);
-3. ``smooth_iters`` iterations of Taubin smoothing (λ = 0.5, μ = −0.53, Open3D's
-   ``filter_smooth_taubin``: a low-pass filter that, unlike plain Laplacian smoothing,
-   does not shrink the mesh; the volume change is reported);
+3. with ``smooth_method="taubin"``, ``smooth_iters`` iterations of Taubin smoothing
+   (λ = 0.5, μ = −0.53, Open3D's ``filter_smooth_taubin``; it can fold thin sheets), with
+   ``"laplacian"`` the guarded Laplacian filter
+   (:func:`o3d_fluidsurf.ops.smoothing.smooth_mesh_laplacian`); the volume change is reported;
 4. the cut to ``aabb``: triangles outside the box go, triangles crossing its planes are
    clipped against them (new vertices on the planes, shared by neighbouring triangles),
    as splashsurf does. **The mesh is then open at the cut** (its boundary lies on the
@@ -22,11 +27,12 @@ them on a mesh of a level set, in this order:
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass
-from typing import TYPE_CHECKING, Any
+from dataclasses import dataclass, replace
+from typing import TYPE_CHECKING, Any, TypeVar, get_args
 
 import numpy as np
 
+from o3d_fluidsurf._types import SmoothMethod
 from o3d_fluidsurf.errors import InputError, InputTypeError, MeshError
 from o3d_fluidsurf.kernels.memory import small_pages
 from o3d_fluidsurf.ops.meshing import extract_mesh
@@ -45,7 +51,13 @@ __all__ = [
     "clip_to_aabb",
     "describe_report",
     "mesh_volume",
+    "prepare_level_set",
+    "SMOOTH_METHODS",
 ]
+
+#: The choices of ``MeshOptions.smooth_method`` (CLI ``--smooth``).
+SMOOTH_METHODS: tuple[str, ...] = get_args(SmoothMethod)
+_L = TypeVar("_L", bound=LevelSet)
 
 Box = tuple[tuple[float, float, float], tuple[float, float, float]]
 
@@ -68,8 +80,13 @@ class MeshOptions:
         trilinearly interpolated) instead of Open3D's face averages. Written into
         PLY, OBJ, VTK and VTU files. CLI ``--normals``.
     smooth_iters : int, count (default 0)
-        Iterations of volume-preserving Taubin smoothing (λ = 0.5, μ = −0.53).
-        CLI ``--smooth-iters``.
+        Iterations of smoothing (``smooth_method``). CLI ``--smooth-iters``.
+    smooth_method : "field" (default), "taubin" or "laplacian"
+        ``"field"``: volume-preserving mean-curvature flow of φ on the band before
+        marching cubes — never folds the mesh (0 self-intersections on the real frames
+        and a one-cell sheet, docs/results.md); ``"taubin"``: Open3D's Taubin filter on
+        the mesh (λ 0.5, μ −0.53; folds thin sheets); ``"laplacian"``: a Laplacian mesh
+        filter with a step guard. CLI ``--smooth``.
     decimate : int or None, count of triangles
         Quadric-error decimation to at most this many triangles (none if the mesh
         has fewer already). CLI ``--decimate``.
@@ -84,6 +101,7 @@ class MeshOptions:
     smooth_iters: int = 0
     decimate: int | None = None
     check: bool = False
+    smooth_method: SmoothMethod = "field"
 
     def __post_init__(self) -> None:
         if isinstance(self.iso, bool) or not isinstance(self.iso, (int, float, np.integer, np.floating)):
@@ -104,6 +122,10 @@ class MeshOptions:
         if isinstance(it, bool) or not isinstance(it, (int, np.integer)) or it < 0:
             raise InputError(f"MeshOptions.smooth_iters must be an integer >= 0, got {it!r}")
         object.__setattr__(self, "smooth_iters", int(it))
+        if not isinstance(self.smooth_method, str) or self.smooth_method not in SMOOTH_METHODS:
+            raise InputError(
+                f"MeshOptions.smooth_method must be one of {', '.join(SMOOTH_METHODS)}, got {self.smooth_method!r}"
+            )
         d = self.decimate
         if d is not None:
             if isinstance(d, bool) or not isinstance(d, (int, np.integer)) or d < 1:
@@ -347,8 +369,16 @@ def apply_mesh_options(
         out.remove_unreferenced_vertices()
         rep["decimated_to"] = len(out.triangles)
     if options.smooth_iters > 0:
+        rep["smooth_method"], rep["smooth_iters"] = options.smooth_method, options.smooth_iters
+    if options.smooth_iters > 0 and options.smooth_method != "field":
         before = mesh_volume(np.asarray(out.vertices), np.asarray(out.triangles))
-        out = out.filter_smooth_taubin(number_of_iterations=options.smooth_iters, lambda_filter=0.5, mu=-0.53)
+        if options.smooth_method == "taubin":
+            out = out.filter_smooth_taubin(number_of_iterations=options.smooth_iters, lambda_filter=0.5, mu=-0.53)
+        else:
+            from o3d_fluidsurf.ops.smoothing import smooth_mesh_laplacian
+
+            out, lap = smooth_mesh_laplacian(out, options.smooth_iters, surface)
+            rep["smooth_rejected_moves"] = lap["rejected_moves"]
         after = mesh_volume(np.asarray(out.vertices), np.asarray(out.triangles))
         rep["smooth_volume_change"] = (after - before) / before if before else 0.0
     if options.aabb is not None:
@@ -369,13 +399,66 @@ def apply_mesh_options(
     return out
 
 
+def prepare_level_set(surface: _L, options: MeshOptions, report: dict[str, Any] | None = None) -> _L:
+    """Step 0 of the module docstring: the level set to mesh.
+
+    With ``smooth_iters > 0`` the level ``options.iso`` must lie inside the band where
+    smoothing keeps φ a distance (:func:`o3d_fluidsurf.ops.smoothing.check_smoothing_iso`,
+    an :class:`InputError` otherwise, whatever the method). With ``smooth_method="field"``
+    returns the smoothed level set (a new object; ``surface`` is not modified) and puts
+    ``smooth_volume_change`` (the node estimate, after the volume correction) and
+    ``smooth_shift`` (world units) into ``report``; otherwise returns ``surface``.
+    """
+    if not isinstance(options, MeshOptions):
+        raise InputTypeError(f"options must be a MeshOptions, got {type(options).__name__}")
+    if options.smooth_iters == 0:
+        return surface
+    from o3d_fluidsurf.ops.smoothing import check_smoothing_iso, smooth_level_set
+
+    check_smoothing_iso(surface, options.iso)
+    if options.smooth_method != "field":
+        return surface
+    import time
+
+    from o3d_fluidsurf.ops.smoothing import shift_level_set
+
+    t0 = time.perf_counter()
+
+    def volume_area(level: LevelSet) -> tuple[float, float]:
+        m = extract_mesh(level, iso=options.iso, clean=False)
+        v, f = np.asarray(m.vertices), np.asarray(m.triangles)
+        if f.shape[0] == 0:
+            return 0.0, 0.0
+        return mesh_volume(v, f), 0.5 * float(np.linalg.norm(np.cross(v[f[:, 1]] - v[f[:, 0]], v[f[:, 2]] - v[f[:, 0]]), axis=1).sum())
+
+    v0, _ = volume_area(surface)
+    out = smooth_level_set(surface, options.smooth_iters)
+    shift = float(out.stats["smoothing"]["shift"])
+    # The node estimate of the volume misjudges thin sheets and spray; finish with
+    # Newton steps on the marching-cubes volume itself (dV/dφ = −area).
+    v1, area = volume_area(out)
+    for _ in range(2):
+        if area == 0.0 or v0 == 0.0 or abs(v1 - v0) <= 1e-4 * abs(v0):
+            break
+        c = (v1 - v0) / area
+        out = shift_level_set(out, c)
+        shift += c
+        v1, area = volume_area(out)
+    if report is not None:
+        report["smooth_volume_change"] = (v1 - v0) / v0 if v0 else 0.0
+        report["smooth_shift"] = shift
+        report["smooth_seconds"] = time.perf_counter() - t0
+    return out
+
+
 def describe_report(report: dict[str, Any]) -> str:
     """The mesh part of a log line, e.g. ``mesh 12,345 triangles (decimated, smoothed: volume -0.02 %)``."""
     parts = []
     if "decimated_to" in report:
         parts.append(f"decimated from {report['triangles_marching_cubes']:,}")
     if "smooth_volume_change" in report:
-        parts.append(f"smoothed: volume {100.0 * report['smooth_volume_change']:+.3f} %")
+        how = f"{report['smooth_method']}, " if "smooth_method" in report else ""
+        parts.append(f"smoothed ({how}{report.get('smooth_iters', '?')} iterations): volume {100.0 * report['smooth_volume_change']:+.3f} %")
     if "aabb_triangles_removed" in report:
         parts.append("cut to the mesh AABB (open at the cut)")
     extra = f" ({'; '.join(parts)})" if parts else ""
@@ -405,10 +488,11 @@ def mesh_level_set(
         raise InputTypeError(f"options must be a MeshOptions, got {type(options).__name__}")
     at = (options.iso if options is not None else 0.0) if iso is None else iso
     with small_pages():  # see there: fresh huge pages cost more than they save here
-        mesh = extract_mesh(level, iso=at, clean=clean)
         if options is None:
-            return mesh
+            return extract_mesh(level, iso=at, clean=clean)
         report: dict[str, Any] = {}
-        mesh = apply_mesh_options(mesh, level, options, report)
+        source = prepare_level_set(level, replace(options, iso=at), report)
+        mesh = extract_mesh(source, iso=at, clean=clean)
+        mesh = apply_mesh_options(mesh, source, options, report)
         level.stats["mesh"] = report
         return mesh

@@ -3,9 +3,12 @@
 ``field`` (:func:`smooth_level_set`), in the manner of OpenVDB's ``LevelSetFilter``
 followed by its ``LevelSetTracker``: each iteration is
 
-1. one explicit step of mean-curvature flow ``φ ← φ + Δt κ|∇φ|`` on the band's nodes,
-   ``Δt = step · h²`` (second-order central differences, the 3×3×3 neighbourhood;
-   the speed is 0 where ``|∇φ|`` vanishes, so a clamped plateau stays put);
+1. explicit steps of mean-curvature flow ``φ ← φ + Δt κ|∇φ|`` on the band's nodes
+   (second-order central differences, the 3×3×3 neighbourhood; the speed is 0 where
+   ``|∇φ|`` vanishes, so a clamped plateau stays put): by default a Taubin pair, one
+   step of ``Δt = λ·h²/4`` and one of ``μ·h²/4`` (λ = 0.5, μ = −0.53), which flattens
+   bumps a few cells wide but leaves droplets, filaments and the rims of thin sheets
+   nearly where they are (plain flow, ``taubin=None``, shrinks them away);
 2. ``reinit_steps`` steps of the reinitialisation PDE ``φ_τ + S(φ₀)(|∇φ| − 1) = 0``
    (Godunov upwinding, ``Δτ = h/3``) with Russo & Smereka's sub-cell fix: nodes next to
    the zero crossing are pulled to ``φ₀ h / |Δφ₀|`` and so do not move the surface;
@@ -48,6 +51,7 @@ __all__ = [
     "check_smoothing_iso",
     "enclosed_volume",
     "mean_curvature_speed",
+    "shift_level_set",
     "smooth_level_set",
     "smooth_mesh_laplacian",
 ]
@@ -229,10 +233,10 @@ def smooth_level_set(
     level: L,
     iterations: int,
     *,
-    step: float = 1.0 / 6.0,
-    reinit_steps: int = 2,
+    step: float = 0.25,
+    reinit_steps: int = 1,
     preserve_volume: bool = True,
-    taubin: tuple[float, float] | None = None,
+    taubin: tuple[float, float] | None = (0.5, -0.53),
 ) -> L:
     """``iterations`` of volume-preserving mean-curvature flow of φ on the band (module docstring).
 
@@ -240,9 +244,14 @@ def smooth_level_set(
     ----------
     level : LevelSet (or FluidSurface): not modified.
     iterations : int >= 0.
-    step : float, the flow's time step in units of ``h²`` (1/6: stable, and about as
-        strong per iteration as one Taubin pass on the marching-cubes mesh).
+    step : float, the flow's time step in units of ``h²`` (at most 1/4, for stability).
     reinit_steps : int >= 0, reinitialisation steps per iteration.
+    taubin : (λ, μ) or None. With a pair (default 0.5, −0.53), each iteration is two
+        flow steps of ``λ·step·h²`` and ``μ·step·h²`` — Taubin's low-pass filter applied
+        to the flow: a surface of uniform curvature (a droplet, a filament, the rim of
+        a sheet) barely moves, while bumps a few cells wide are flattened. With None,
+        one plain mean-curvature step of ``step·h²`` (OpenVDB's ``meanCurvature``),
+        which eats spray and the rims of thin sheets (measured in docs/results.md).
     preserve_volume : bool, the constant shift that keeps the enclosed volume.
 
     Returns
@@ -304,6 +313,22 @@ def smooth_level_set(
         "seconds": time.perf_counter() - t0,
     }
     return result
+
+
+def shift_level_set(level: L, shift: float) -> L:
+    """``φ + shift`` on the nodes inside the band (clamped to ±band): a new level set.
+
+    For a distance field this offsets the surface by ``−shift`` along its normals
+    (positive values shrink the body). ``stats`` are copied.
+    """
+    if not isinstance(level, LevelSet):
+        raise InputTypeError(f"level must be a LevelSet, got {type(level).__name__}")
+    band = float(level.band)
+    data = level.grid.data.copy()
+    inner = np.abs(data) < band
+    data[inner] += np.float32(shift)
+    np.clip(data, -band, band, out=data)
+    return replace(level, grid=BlockGrid(level.grid.keys, data, level.grid.fill), stats=dict(level.stats))
 
 
 # ------------------------------------------------------------- mesh smoothing
