@@ -121,7 +121,7 @@ ERROR_CASES = {
     "missing out dir": (lambda d: ["reconstruct", str(VTK_125), "-o", "nowhere/out.vdb"], "does not exist"),
     "bad device": (lambda d: ["reconstruct", str(VTK_125), "--device", "tpu"], "invalid choice"),
     "no command": (lambda d: [], "required"),
-    "unknown option": (lambda d: ["reconstruct", str(VTK_125), "--smooth"], "unrecognized arguments"),
+    "unknown option": (lambda d: ["reconstruct", str(VTK_125), "--smoothing"], "unrecognized arguments"),
     # particle domain and mesh options (issue 18)
     "inverted particle box": (
         lambda d: [

@@ -16,10 +16,12 @@ commands.
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import os
 import time
 from collections.abc import Sequence
 from pathlib import Path
+from typing import Any
 
 from o3d_fluidsurf.cli.options import (
     DEBUG_ENV,
@@ -90,6 +92,12 @@ def build_parser() -> argparse.ArgumentParser:
         "vertices (--mesh .ply/.vtk/.vtu) and to write as extra VDB grids (velocity as 'vel')",
     )
     add_domain_and_mesh_options(rec, "")
+    rec.add_argument(
+        "--smooth-vdb",
+        action="store_true",
+        help="smooth the level set itself (--smooth field, --smooth-iters N) and write it to the VDB; "
+        "the mesh, if any, is taken from it",
+    )
     rec.set_defaults(func=_cmd_reconstruct)
     add_sequence_parser(sub)
     warm = sub.add_parser(
@@ -187,6 +195,23 @@ def _check_outputs(input_path: Path, vdb: Path, mesh: Path | None) -> None:
         raise InputError(f"the VDB and the mesh output are the same file {vdb}")
 
 
+def _smooth_vdb(surface: Any, args: argparse.Namespace, mesh_options: Any) -> tuple[Any, Any, str]:
+    """``--smooth-vdb``: the smoothed level set (written to the VDB and meshed), the mesh
+    options without a second smoothing, and the log line."""
+    from o3d_fluidsurf.ops.mesh_options import MeshOptions, prepare_level_set
+
+    iso = 0.0 if args.iso is None else args.iso
+    smoothing: dict[str, Any] = {}
+    surface = prepare_level_set(surface, MeshOptions(iso=iso, smooth_iters=args.smooth_iters), smoothing)
+    if mesh_options is not None:  # the mesh comes from the smoothed level set
+        mesh_options = dataclasses.replace(mesh_options, smooth_iters=0)
+    line = (
+        f"level set smoothed (field, {args.smooth_iters} iterations, VDB and mesh): "
+        f"volume {100.0 * smoothing['smooth_volume_change']:+.3f} %"
+    )
+    return surface, mesh_options, line
+
+
 def _cmd_reconstruct(args: argparse.Namespace) -> int:
     from o3d_fluidsurf.formats.particle_files import read_particles
 
@@ -196,6 +221,10 @@ def _cmd_reconstruct(args: argparse.Namespace) -> int:
     _check_outputs(args.input, vdb_path, args.mesh)
     if args.mesh is not None:
         check_normals_format(args.mesh, mesh_options)
+    if args.smooth_vdb and (args.smooth_iters == 0 or (args.smooth or "field") != "field"):
+        from o3d_fluidsurf.errors import InputError
+
+        raise InputError("--smooth-vdb smooths the level set: it needs --smooth-iters N > 0 and --smooth field")
 
     from o3d_fluidsurf.errors import InputError
     from o3d_fluidsurf.formats.frame import check_attributes, write_frame
@@ -223,6 +252,9 @@ def _cmd_reconstruct(args: argparse.Namespace) -> int:
         threads=args.threads,
         progress=not args.no_progress,
     )
+    smooth_line = None
+    if args.smooth_vdb:
+        surface, mesh_options, smooth_line = _smooth_vdb(surface, args, mesh_options)
     # Both files are staged next to their targets and moved into place together at
     # the end, so a failure in meshing or writing leaves neither behind.
     write_frame(
@@ -250,6 +282,8 @@ def _cmd_reconstruct(args: argparse.Namespace) -> int:
         f"{kept:,} particles{dropped_text}, {dx_text}, grid spacing {surface.voxel_size:g}, "
         f"{len(surface.grid):,} blocks, {elapsed:.2f} s"
     )
+    if smooth_line is not None:
+        print(smooth_line)
     report = surface.stats.get("mesh") if mesh_options is not None else None
     if isinstance(report, dict):
         from o3d_fluidsurf.ops.mesh_options import describe_report

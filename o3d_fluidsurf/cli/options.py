@@ -8,7 +8,7 @@ import math
 import sys
 from collections.abc import Callable
 from pathlib import Path
-from typing import Any, NoReturn
+from typing import Any, NoReturn, get_args
 
 __all__ = ["PROG", "DEBUG_ENV", "EXIT_MESH_CHECK", "EXIT_CODES", "Parser", "parse_options", "print_error"]
 
@@ -79,6 +79,15 @@ def count(text: str) -> int:
     return int(_parsed(text, int, lambda v: v >= 0, "an integer >= 0"))
 
 
+def smooth_method(text: str) -> str:
+    from o3d_fluidsurf._types import SmoothMethod
+
+    choices = get_args(SmoothMethod)
+    if text not in choices:
+        raise argparse.ArgumentTypeError(f"must be one of {', '.join(choices)}, got {text!r}")
+    return text
+
+
 def add_domain_and_mesh_options(parser: argparse.ArgumentParser, what: str) -> None:
     """The particle domain and the mesh options, shared by ``reconstruct`` and ``sequence``."""
     xyz = ("X", "Y", "Z")
@@ -118,7 +127,14 @@ def add_domain_and_mesh_options(parser: argparse.ArgumentParser, what: str) -> N
         metavar="N",
         type=count,
         default=0,
-        help="iterations of volume-preserving Taubin smoothing (λ=0.5, μ=-0.53); the volume change is logged",
+        help="iterations of volume-preserving smoothing (--smooth); the volume change is logged",
+    )
+    mesh.add_argument(
+        "--smooth",
+        metavar="METHOD",
+        type=smooth_method,
+        help="field (default): mean-curvature flow of the SDF before meshing, never folds the mesh; "
+        "taubin: Open3D's Taubin mesh filter (folds thin sheets); laplacian: a guarded Laplacian mesh filter",
     )
     mesh.add_argument(
         "--decimate",
@@ -162,7 +178,8 @@ def parse_options(args: argparse.Namespace, mesh_given: bool) -> tuple[Any, Any]
             ("--iso", args.iso is not None),
             ("--mesh-aabb-min/max", mesh_box is not None),
             ("--normals", args.normals),
-            ("--smooth-iters", args.smooth_iters > 0),
+            ("--smooth-iters", args.smooth_iters > 0 and not getattr(args, "smooth_vdb", False)),
+            ("--smooth", args.smooth is not None and not getattr(args, "smooth_vdb", False)),
             ("--decimate", args.decimate is not None),
             ("--check-mesh", args.check_mesh),
         )
@@ -179,6 +196,7 @@ def parse_options(args: argparse.Namespace, mesh_given: bool) -> tuple[Any, Any]
         aabb=mesh_box,
         normals=args.normals,
         smooth_iters=args.smooth_iters,
+        smooth_method=args.smooth or "field",
         decimate=args.decimate,
         check=args.check_mesh,
     )

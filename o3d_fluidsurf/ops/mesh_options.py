@@ -429,7 +429,9 @@ def prepare_level_set(surface: _L, options: MeshOptions, report: dict[str, Any] 
         v, f = np.asarray(m.vertices), np.asarray(m.triangles)
         if f.shape[0] == 0:
             return 0.0, 0.0
-        return mesh_volume(v, f), 0.5 * float(np.linalg.norm(np.cross(v[f[:, 1]] - v[f[:, 0]], v[f[:, 2]] - v[f[:, 0]]), axis=1).sum())
+        return mesh_volume(v, f), 0.5 * float(
+            np.linalg.norm(np.cross(v[f[:, 1]] - v[f[:, 0]], v[f[:, 2]] - v[f[:, 0]]), axis=1).sum()
+        )
 
     v0, _ = volume_area(surface)
     out = smooth_level_set(surface, options.smooth_iters)
@@ -457,8 +459,8 @@ def describe_report(report: dict[str, Any]) -> str:
     if "decimated_to" in report:
         parts.append(f"decimated from {report['triangles_marching_cubes']:,}")
     if "smooth_volume_change" in report:
-        how = f"{report['smooth_method']}, " if "smooth_method" in report else ""
-        parts.append(f"smoothed ({how}{report.get('smooth_iters', '?')} iterations): volume {100.0 * report['smooth_volume_change']:+.3f} %")
+        how = f" ({report['smooth_method']}, {report['smooth_iters']} iterations)" if "smooth_method" in report else ""
+        parts.append(f"smoothed: volume {100.0 * report['smooth_volume_change']:+.3f} %{how}")
     if "aabb_triangles_removed" in report:
         parts.append("cut to the mesh AABB (open at the cut)")
     extra = f" ({'; '.join(parts)})" if parts else ""

@@ -117,12 +117,7 @@ def mean_curvature_speed(p: np.ndarray, h: float) -> np.ndarray:
     fyz = (p[:, c, 2:, 2:] - p[:, c, 2:, :-2] - p[:, c, :-2, 2:] + p[:, c, :-2, :-2]) / q
     x2, y2, z2 = fx * fx, fy * fy, fz * fz
     g2 = x2 + y2 + z2
-    num = (
-        fxx * (y2 + z2)
-        + fyy * (x2 + z2)
-        + fzz * (x2 + y2)
-        - 2.0 * (fx * fy * fxy + fx * fz * fxz + fy * fz * fyz)
-    )
+    num = fxx * (y2 + z2) + fyy * (x2 + z2) + fzz * (x2 + y2) - 2.0 * (fx * fy * fxy + fx * fz * fxz + fy * fz * fyz)
     ok = g2 > 1e-4
     return np.divide(num, g2, out=np.zeros_like(num), where=ok)
 
@@ -407,7 +402,9 @@ def smooth_mesh_laplacian(
             rejected += int((~ok).sum())
             v = np.where(ok[:, None], cand, v)
         if preserve_volume:
-            out = o3d.geometry.TriangleMesh(o3d.utility.Vector3dVector(v), o3d.utility.Vector3iVector(f.astype(np.int32)))
+            out = o3d.geometry.TriangleMesh(
+                o3d.utility.Vector3dVector(v), o3d.utility.Vector3iVector(f.astype(np.int32))
+            )
             out.compute_vertex_normals()
             normals = np.asarray(out.vertex_normals)
             area = float(out.get_surface_area())
