@@ -205,7 +205,10 @@ def _one_error_line(err: str) -> str:
         (["--mesh", "m.ply", "--smooth", "gauss", "--smooth-iters", "3"], "--smooth: must be one of field, taubin"),
         (["--mesh", "m.ply", "--smooth-iters", "3", "--iso", "0.035"], "outside the band"),
         (["--smooth-vdb"], "--smooth-vdb smooths the level set: it needs --smooth-iters"),
-        (["--smooth-vdb", "--smooth-iters", "2", "--smooth", "taubin"], "needs --smooth-iters N > 0 and --smooth field"),
+        (
+            ["--smooth-vdb", "--smooth-iters", "2", "--smooth", "taubin"],
+            "needs --smooth-iters N > 0 and --smooth field",
+        ),
         (["--smooth", "taubin"], "--smooth apply to the mesh: give --mesh too"),
     ],
 )
@@ -258,3 +261,13 @@ def test_default_smoothing_never_folds_large_frames(name):
         assert surface.stats["mesh"]["check"].ok
         if it == 10:
             assert abs(_volume(mesh) / raw - 1.0) <= 0.01
+
+
+def test_compiled_kernels_match_the_numpy_reference():
+    from o3d_fluidsurf.kernels.runtime import reference_kernels
+
+    rough = _sphere(0.3, band_h=4.0)
+    with reference_kernels():
+        ref = smooth_level_set(rough, 3)
+    fast = smooth_level_set(rough, 3)
+    np.testing.assert_allclose(fast.grid.data, ref.grid.data, atol=1e-6 * H)

@@ -40,6 +40,8 @@ from typing import TYPE_CHECKING, Any, TypeVar
 import numpy as np
 
 from o3d_fluidsurf.errors import InputError, InputTypeError
+from o3d_fluidsurf.kernels import smoothing as _kernels
+from o3d_fluidsurf.kernels.runtime import use_compiled
 from o3d_fluidsurf.structures.blocks import BlockGrid
 from o3d_fluidsurf.structures.level_set import LevelSet
 
@@ -162,6 +164,20 @@ def _reinit_step(p: np.ndarray, p0: np.ndarray, h: float, dtau: float) -> np.nda
     return np.where(near, fixed, out)
 
 
+def _curvature_step(p: np.ndarray, h: float, dt: float) -> np.ndarray:
+    """``φ + dt κ|∇φ|`` at the inner nodes: the compiled kernel or the numpy reference."""
+    if use_compiled():
+        return _kernels.curvature_step(np.ascontiguousarray(p), h, dt)  # type: ignore[no-any-return]
+    return p[:, 1:-1, 1:-1, 1:-1] + dt * mean_curvature_speed(p, h)
+
+
+def _reinit(p: np.ndarray, p0: np.ndarray, h: float, dtau: float) -> np.ndarray:
+    """:func:`_reinit_step`: the compiled kernel or the numpy reference."""
+    if use_compiled():
+        return _kernels.reinit_step(np.ascontiguousarray(p), np.ascontiguousarray(p0), h, dtau)  # type: ignore[no-any-return]
+    return _reinit_step(p, p0, h, dtau)
+
+
 # -------------------------------------------------------------------- the grid
 def _active_blocks(data: np.ndarray, band: float) -> np.ndarray:
     """Indices of the blocks with a node inside the band (not clamped to ±band)."""
@@ -278,14 +294,12 @@ def smooth_level_set(
         for _ in range(n):
             for k in weights:
                 cur = BlockGrid(grid.keys, data, grid.fill)
-                data = _sweep(
-                    cur, active, lows, lambda p, k=k: p[:, 1:-1, 1:-1, 1:-1] + k * dt * mean_curvature_speed(p, h)
-                )
+                data = _sweep(cur, active, lows, lambda p, k=k: _curvature_step(p, h, k * dt))
                 np.clip(data, -band, band, out=data)
             start = BlockGrid(grid.keys, data, grid.fill)
             for _r in range(reinit):
                 cur = BlockGrid(grid.keys, data, grid.fill)
-                data = _sweep(cur, active, lows, lambda p, p0: _reinit_step(p, p0, h, dtau), extra=start)
+                data = _sweep(cur, active, lows, lambda p, p0: _reinit(p, p0, h, dtau), extra=start)
                 np.clip(data, -band, band, out=data)
             if preserve_volume:
                 c = _volume_shift(data, h, v0, limit=h)
