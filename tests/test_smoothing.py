@@ -12,7 +12,7 @@ import numpy as np
 import pytest
 
 from o3d_fluidsurf.errors import InputError
-from o3d_fluidsurf.formats.mesh_options import MeshOptions, check_mesh, mesh_volume
+from o3d_fluidsurf.ops.mesh_options import MeshOptions, check_mesh, mesh_volume
 from o3d_fluidsurf.ops.smoothing import shift_level_set, smooth_level_set
 from o3d_fluidsurf.surface import FluidSurface
 

@@ -221,10 +221,6 @@ def _cmd_reconstruct(args: argparse.Namespace) -> int:
     _check_outputs(args.input, vdb_path, args.mesh)
     if args.mesh is not None:
         check_normals_format(args.mesh, mesh_options)
-    if args.smooth_vdb and (args.smooth_iters == 0 or (args.smooth or "field") != "field"):
-        from o3d_fluidsurf.errors import InputError
-
-        raise InputError("--smooth-vdb smooths the level set: it needs --smooth-iters N > 0 and --smooth field")
 
     from o3d_fluidsurf.errors import InputError
     from o3d_fluidsurf.formats.frame import check_attributes, write_frame

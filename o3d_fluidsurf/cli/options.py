@@ -170,6 +170,9 @@ def parse_options(args: argparse.Namespace, mesh_given: bool) -> tuple[Any, Any]
     from o3d_fluidsurf.errors import InputError
     from o3d_fluidsurf.params import ReconstructionParams
 
+    smooth_vdb = getattr(args, "smooth_vdb", False)  # reconstruct only
+    if smooth_vdb and (args.smooth_iters == 0 or (args.smooth or "field") != "field"):
+        raise InputError("--smooth-vdb smooths the level set: it needs --smooth-iters N > 0 and --smooth field")
     params = ReconstructionParams(particle_aabb=_box(args, "particle_aabb"))
     mesh_box = _box(args, "mesh_aabb")
     given = [
@@ -178,8 +181,8 @@ def parse_options(args: argparse.Namespace, mesh_given: bool) -> tuple[Any, Any]
             ("--iso", args.iso is not None),
             ("--mesh-aabb-min/max", mesh_box is not None),
             ("--normals", args.normals),
-            ("--smooth-iters", args.smooth_iters > 0 and not getattr(args, "smooth_vdb", False)),
-            ("--smooth", args.smooth is not None and not getattr(args, "smooth_vdb", False)),
+            ("--smooth-iters", args.smooth_iters > 0 and not smooth_vdb),
+            ("--smooth", args.smooth is not None and not smooth_vdb),
             ("--decimate", args.decimate is not None),
             ("--check-mesh", args.check_mesh),
         )

@@ -164,16 +164,16 @@ def _reinit_step(p: np.ndarray, p0: np.ndarray, h: float, dtau: float) -> np.nda
     return np.where(near, fixed, out)
 
 
-def _curvature_step(p: np.ndarray, h: float, dt: float) -> np.ndarray:
+def _curvature_step(p: np.ndarray, h: float, dt: float, compiled: bool) -> np.ndarray:
     """``φ + dt κ|∇φ|`` at the inner nodes: the compiled kernel or the numpy reference."""
-    if use_compiled():
+    if compiled:
         return _kernels.curvature_step(np.ascontiguousarray(p), h, dt)  # type: ignore[no-any-return]
     return p[:, 1:-1, 1:-1, 1:-1] + dt * mean_curvature_speed(p, h)
 
 
-def _reinit(p: np.ndarray, p0: np.ndarray, h: float, dtau: float) -> np.ndarray:
+def _reinit(p: np.ndarray, p0: np.ndarray, h: float, dtau: float, compiled: bool) -> np.ndarray:
     """:func:`_reinit_step`: the compiled kernel or the numpy reference."""
-    if use_compiled():
+    if compiled:
         return _kernels.reinit_step(np.ascontiguousarray(p), np.ascontiguousarray(p0), h, dtau)  # type: ignore[no-any-return]
     return _reinit_step(p, p0, h, dtau)
 
@@ -279,6 +279,7 @@ def smooth_level_set(
         raise InputError(f"step must be in (0, 0.25] (units of h², stability), got {step!r}")
     reinit = check_iterations(reinit_steps, "reinit_steps")
     t0 = time.perf_counter()
+    compiled = use_compiled()  # the module's one backend choice, handed to the sweeps
     h = float(level.voxel_size)
     band = float(level.band)
     grid = level.grid
@@ -294,12 +295,12 @@ def smooth_level_set(
         for _ in range(n):
             for k in weights:
                 cur = BlockGrid(grid.keys, data, grid.fill)
-                data = _sweep(cur, active, lows, lambda p, k=k: _curvature_step(p, h, k * dt))
+                data = _sweep(cur, active, lows, lambda p, k=k: _curvature_step(p, h, k * dt, compiled))
                 np.clip(data, -band, band, out=data)
             start = BlockGrid(grid.keys, data, grid.fill)
             for _r in range(reinit):
                 cur = BlockGrid(grid.keys, data, grid.fill)
-                data = _sweep(cur, active, lows, lambda p, p0: _reinit(p, p0, h, dtau), extra=start)
+                data = _sweep(cur, active, lows, lambda p, p0: _reinit(p, p0, h, dtau, compiled), extra=start)
                 np.clip(data, -band, band, out=data)
             if preserve_volume:
                 c = _volume_shift(data, h, v0, limit=h)
