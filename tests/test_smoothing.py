@@ -243,7 +243,13 @@ def test_cli_smooth_vdb_writes_the_smoothed_level_set(cli_with, capsys):
 
 @pytest.mark.slow
 @pytest.mark.parametrize(
-    "name", ["dam_break_frame_23_24389_particles.bgeo", "octocat_32614_particles.bgeo", "hilbert_46843_particles.bgeo"]
+    "name",
+    [
+        "dam_break_frame_23_24389_particles.bgeo",
+        "double_dam_break_frame_26_4732_particles.vtk",
+        "octocat_32614_particles.bgeo",
+        "hilbert_46843_particles.bgeo",
+    ],
 )
 def test_default_smoothing_never_folds_large_frames(name):
     import o3d_fluidsurf as fs

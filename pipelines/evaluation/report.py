@@ -695,6 +695,12 @@ def _closing(c: dict[str, Any], out: Path, md_dir: Path) -> list[str]:
         section = family.results_section(Path(md_dir))
         if section:
             L.append(section)
+        from pipelines.evaluation import smoothing
+
+        # the smoothing table (python -m pipelines.evaluation.smoothing --docs), kept across regenerations
+        section = smoothing.results_section()
+        if section:
+            L.append(section)
     note = DEFAULT_OUT["full"] / "note.md"
     if note.is_file() and out.resolve() == DEFAULT_OUT["full"].resolve():
         L.append(note.read_text(encoding="utf-8").strip() + "\n")
