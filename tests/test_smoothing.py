@@ -102,10 +102,28 @@ def test_sphere_rms_no_worse(noise_h):
     raw = _rms_h(sphere.to_mesh())
     for it in ITERATIONS:
         smoothed = _rms_h(sphere.to_mesh(options=MeshOptions(smooth_iters=it)))
-        if noise_h > 0:  # a rough sphere: measured 0.123 h raw, 0.075 / 0.068 / 0.064 h smoothed
+        if noise_h > 0:  # a rough sphere: measured 0.122 h raw, 0.065 / 0.056 / 0.047 h smoothed
             assert smoothed < 0.7 * raw, (it, raw, smoothed)
-        else:  # the exact SDF: 0.005 h raw (marching cubes' chords), below 0.015 h smoothed
+        else:  # the exact SDF: 0.005 h raw (marching cubes' chords), 0.006 / 0.007 / 0.013 h smoothed
             assert smoothed < 0.02, (it, raw, smoothed)
+
+
+def test_sphere_of_particles_rms_no_worse():
+    """The acceptance on a reconstructed sphere (pipelines/evaluation/smoothing.py's scene, coarser):
+    measured 0.1399 h raw, 0.1386 / 0.1375 / 0.1348 h at 5 / 10 / 25 iterations."""
+    import o3d_fluidsurf as fs
+    from pipelines.evaluation.common import sample_volume
+    from training.shapes import Sphere
+
+    h, c, r = 1 / 80, np.array([0.5, 0.5, 0.5]), 0.15
+    surface = fs.reconstruct(sample_volume(Sphere(c, r), 2 * h, 2.0, 5), 2 * h, progress=False)
+
+    def rms(mesh) -> float:
+        return float(np.sqrt(np.mean((np.linalg.norm(np.asarray(mesh.vertices) - c, axis=1) - r) ** 2)) / h)
+
+    raw = rms(surface.to_mesh())
+    for it in ITERATIONS:
+        assert rms(surface.to_mesh(options=MeshOptions(smooth_iters=it))) <= raw, it
 
 
 def test_field_smoothing_keeps_blocks_and_input():

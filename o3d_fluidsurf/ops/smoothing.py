@@ -6,9 +6,12 @@ followed by its ``LevelSetTracker``: each iteration is
 1. explicit steps of mean-curvature flow ``φ ← φ + Δt κ|∇φ|`` on the band's nodes
    (second-order central differences, the 3×3×3 neighbourhood; the speed is 0 where
    ``|∇φ|`` vanishes, so a clamped plateau stays put): by default a Taubin pair, one
-   step of ``Δt = λ·h²/4`` and one of ``μ·h²/4`` (λ = 0.5, μ = −0.53), which flattens
+   step of ``Δt = λ·h²/4`` and one of ``μ·h²/4`` (λ = 0.5, μ = −0.47), which flattens
    bumps a few cells wide but leaves droplets, filaments and the rims of thin sheets
-   nearly where they are (plain flow, ``taubin=None``, shrinks them away);
+   nearly where they are (plain flow, ``taubin=None``, shrinks them away). ``|μ| < λ``
+   keeps the pair's gain ``(1 − λk)(1 − μk)`` below 1 at every frequency; the mesh
+   filter's μ = −0.53 amplifies the broad bumps slightly, which on a sphere of
+   particles raised the RMS to the analytic sphere by 5 % at 25 iterations;
 2. ``reinit_steps`` steps of the reinitialisation PDE ``φ_τ + S(φ₀)(|∇φ| − 1) = 0``
    (Godunov upwinding, ``Δτ = h/3``) with Russo & Smereka's sub-cell fix: nodes next to
    the zero crossing are pulled to ``φ₀ h / |Δφ₀|`` and so do not move the surface;
@@ -247,7 +250,7 @@ def smooth_level_set(
     step: float = 0.25,
     reinit_steps: int = 1,
     preserve_volume: bool = True,
-    taubin: tuple[float, float] | None = (0.5, -0.53),
+    taubin: tuple[float, float] | None = (0.5, -0.47),
 ) -> L:
     """``iterations`` of volume-preserving mean-curvature flow of φ on the band (module docstring).
 
@@ -257,7 +260,7 @@ def smooth_level_set(
     iterations : int >= 0.
     step : float, the flow's time step in units of ``h²`` (at most 1/4, for stability).
     reinit_steps : int >= 0, reinitialisation steps per iteration.
-    taubin : (λ, μ) or None. With a pair (default 0.5, −0.53), each iteration is two
+    taubin : (λ, μ) or None. With a pair (default 0.5, −0.47), each iteration is two
         flow steps of ``λ·step·h²`` and ``μ·step·h²`` — Taubin's low-pass filter applied
         to the flow: a surface of uniform curvature (a droplet, a filament, the rim of
         a sheet) barely moves, while bumps a few cells wide are flattened. With None,

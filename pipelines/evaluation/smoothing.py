@@ -227,10 +227,16 @@ def _splashsurf_mesh(x: np.ndarray, h: float, dp: float, iterations: int) -> tup
 
 
 def _splashsurf_meshes(x: np.ndarray, h: float, dp: float, iterations: Sequence[int]) -> dict[str, list[Any]]:
-    raw, t0 = _splashsurf_mesh(x, h, dp, 0)
+    """As :func:`_ours_meshes`; the seconds are the best of three pipeline runs with minus without smoothing."""
+
+    def best(n: int) -> tuple[Any, float]:
+        runs = [_splashsurf_mesh(x, h, dp, n) for _ in range(3)]
+        return runs[0][0], min(t for _, t in runs)
+
+    raw, t0 = best(0)
     rows = [(0, raw, 0.0)]
     for n in iterations:
-        mesh, t = _splashsurf_mesh(x, h, dp, n)
+        mesh, t = best(n)
         rows.append((n, mesh, max(t - t0, 0.0)))
     return {"splashsurf": rows}
 
@@ -447,8 +453,10 @@ def markdown(summary: dict[str, Any], command: str) -> str:
         "RMS is the vertices' distance to the analytic sphere. Jitter: the bumpy sphere translated by "
         f"a sub-cell step per frame ({cfg['rigid_frames']} frames). Volume change: against the same "
         "family's unsmoothed mesh (frames: the worst frame). Roughness: RMS angle between adjacent "
-        "triangles' normals. Time: seconds of the smoothing, summed over the frames. See the docstring "
-        "of `pipelines/evaluation/smoothing.py`.",
+        "triangles' normals. Time: seconds of the smoothing, summed over the frames (splashsurf: its "
+        "pipeline with minus without smoothing, best of 3, which is near its run-to-run noise). "
+        "splashsurf's rows start from its own mesh (its RMS includes its offset from the analytic "
+        "sphere), ours from our CNN's. See the docstring of `pipelines/evaluation/smoothing.py`.",
         "",
         "| method | iterations | frames: self-intersecting pairs | frames: volume change | frames: roughness (°) "
         "| sphere: pairs | sphere: volume change | sphere: RMS (h) | sphere: roughness (°) "
@@ -509,7 +517,7 @@ def main(argv: list[str] | None = None) -> int:
     a = ap.parse_args(argv)
     C.set_single_thread()
     summary = run(a.out, a.size, a.methods, a.force)
-    command = f"python -m pipelines.evaluation.smoothing --size {a.size}"
+    command = f"python -m pipelines.evaluation.smoothing --size {a.size}" + (" --docs" if a.docs else "")
     if a.methods is not None:
         command += f" --methods {','.join(a.methods)}"
     body = markdown(summary, command)
