@@ -382,8 +382,9 @@ _VALUES = {
     "--threads": (["1", "2"], ["0", "-1", "x"]),
     "--model": (["v1", "fast"], ["nope", "/no/such/model.pt"]),
     "--device": (["auto", "cpu"], ["gpu"]),
+    "--smooth": (["field", "taubin", "laplacian"], ["x", ""]),
 }
-_FLAGS = ["--normals", "--check-mesh", "--no-progress"]
+_FLAGS = ["--normals", "--check-mesh", "--no-progress", "--smooth-vdb"]
 _BOXES = (
     [["-9", "-9", "-9", "9", "9", "9"], ["-0.2", "-0.2", "-0.2", "0.3", "0.3", "0.3"]],
     [["1", "1", "1", "0", "0", "0"], ["nan", "0", "0", "1", "1", "1"], ["0.2", "0.2", "0.2", "0.21", "0.21", "0.21"]],

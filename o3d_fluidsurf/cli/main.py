@@ -19,6 +19,7 @@ commands.
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import os
 import signal
 import time
@@ -106,6 +107,12 @@ def build_parser() -> argparse.ArgumentParser:
         "vertices (--mesh .ply/.vtk/.vtu) and to write as extra VDB grids (velocity as 'vel')",
     )
     add_domain_and_mesh_options(rec, "")
+    rec.add_argument(
+        "--smooth-vdb",
+        action="store_true",
+        help="smooth the level set itself (--smooth field, --smooth-iters N) and write it to the VDB; "
+        "the mesh, if any, is taken from it",
+    )
     rec.set_defaults(func=_cmd_reconstruct)
     add_sequence_parser(sub)
     warm = sub.add_parser(
@@ -245,6 +252,44 @@ def _check_voxel_size(args: argparse.Namespace, positions: Any, params: Any) -> 
         raise type(exc)(f"{args.input}: {exc}") from None
 
 
+def _smooth_vdb(surface: Any, args: argparse.Namespace, mesh_options: Any) -> tuple[Any, Any, str]:
+    """``--smooth-vdb``: the smoothed level set (written to the VDB and meshed), the mesh
+    options without a second smoothing, and the log line."""
+    from o3d_fluidsurf.ops.mesh_options import MeshOptions, prepare_level_set
+
+    iso = 0.0 if args.iso is None else args.iso
+    smoothing: dict[str, Any] = {}
+    surface = prepare_level_set(surface, MeshOptions(iso=iso, smooth_iters=args.smooth_iters), smoothing)
+    if mesh_options is not None:  # the mesh comes from the smoothed level set
+        mesh_options = dataclasses.replace(mesh_options, smooth_iters=0)
+    line = (
+        f"level set smoothed (field, {args.smooth_iters} iterations, VDB and mesh): "
+        f"volume {100.0 * smoothing['smooth_volume_change']:+.3f} %"
+    )
+    return surface, mesh_options, line
+
+
+def _print_written(
+    args: argparse.Namespace, vdb_path: Path, surface: Any, n: int, particles: Any, params: Any, elapsed: float
+) -> None:
+    """The files written, then one line: particles kept, voxel size, grid, blocks, seconds."""
+    print(f"wrote {vdb_path}")
+    if args.mesh is not None:
+        print(f"wrote {args.mesh}")
+    dx = surface.stats.get("feature_voxel_size")
+    dx_text = f"voxel size {dx:g}" if isinstance(dx, (int, float)) else "voxel size ?"
+    if args.voxel_size is None:
+        dx_text += " (suggested)"
+    dropped = int(surface.stats.get("particles_dropped", 0) or 0)
+    kept = n - dropped
+    dropped += particles.dropped if particles is not None else 0
+    dropped_text = f" ({dropped:,} outside --particle-aabb dropped)" if params.particle_aabb is not None else ""
+    print(
+        f"{kept:,} particles{dropped_text}, {dx_text}, grid spacing {surface.voxel_size:g}, "
+        f"{len(surface.grid):,} blocks, {elapsed:.2f} s"
+    )
+
+
 def _cmd_reconstruct(args: argparse.Namespace) -> int:
     from o3d_fluidsurf.formats.particle_files import read_particles
 
@@ -285,6 +330,9 @@ def _cmd_reconstruct(args: argparse.Namespace) -> int:
             threads=args.threads,
             progress=not args.no_progress,
         )
+    smooth_line = None
+    if args.smooth_vdb:
+        surface, mesh_options, smooth_line = _smooth_vdb(surface, args, mesh_options)
     # Both files are staged next to their targets and moved into place together at
     # the end, so a failure in meshing or writing leaves neither behind.
     write_frame(
@@ -295,23 +343,9 @@ def _cmd_reconstruct(args: argparse.Namespace) -> int:
         attributes=names,
         mesh_options=mesh_options,
     )
-    elapsed = time.perf_counter() - t0
-
-    print(f"wrote {vdb_path}")
-    if args.mesh is not None:
-        print(f"wrote {args.mesh}")
-    dx = surface.stats.get("feature_voxel_size")
-    dx_text = f"voxel size {dx:g}" if isinstance(dx, (int, float)) else "voxel size ?"
-    if args.voxel_size is None:
-        dx_text += " (suggested)"
-    dropped = int(surface.stats.get("particles_dropped", 0) or 0)
-    kept = positions.shape[0] - dropped
-    dropped += particles.dropped if particles is not None else 0
-    dropped_text = f" ({dropped:,} outside --particle-aabb dropped)" if params.particle_aabb is not None else ""
-    print(
-        f"{kept:,} particles{dropped_text}, {dx_text}, grid spacing {surface.voxel_size:g}, "
-        f"{len(surface.grid):,} blocks, {elapsed:.2f} s"
-    )
+    _print_written(args, vdb_path, surface, len(positions), particles, params, time.perf_counter() - t0)
+    if smooth_line is not None:
+        print(smooth_line)
     report = surface.stats.get("mesh") if mesh_options is not None else None
     if isinstance(report, dict):
         from o3d_fluidsurf.ops.mesh_options import describe_report
