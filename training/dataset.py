@@ -37,8 +37,8 @@ from typing import Any
 import numpy as np
 import yaml
 
-from ._pkg import atomic_output, cell_features, particle_density
-from .loss import OFFSETS
+from ._pkg import STAGGERS, atomic_output, cell_features, particle_density, stagger_features
+from .loss import FINE_OFFSETS, OFFSETS
 
 __all__ = ["DatasetSpec", "load_spec", "generate_shard", "generate", "load_split", "benchmark", "BLOCK_CELLS"]
 
@@ -99,6 +99,8 @@ class DatasetSpec:
     thin_sheet_delta: tuple[float, float]
     digest: str
     deformation: dict[str, Any] = field(default_factory=dict)
+    #: One-pass samples (issue #24): 8 staggered feature blocks and 216 fine targets.
+    one_pass: bool = False
 
     @property
     def v2(self) -> bool:
@@ -158,6 +160,7 @@ def load_spec(path: str | os.PathLike[str]) -> DatasetSpec:
         thin_sheet_delta=tuple(float(x) for x in d.get("thin_sheet_delta", (1.0, 3.0))),
         digest=hashlib.sha256(raw).hexdigest(),
         deformation=deformation,
+        one_pass=bool(d.get("one_pass", False)),
     )
 
 
@@ -343,6 +346,51 @@ def _samples_from_body_v2(spec, rng, particles, body, valid, limit):
     return blocks.astype(np.float32), targets.astype(np.float32)
 
 
+def _samples_from_body_one_pass(spec, rng, particles, body, valid, limit):
+    """One-pass samples (issue #24) of one body: as :func:`_samples_from_body_v2`, with
+
+    - features ``(S, 8, 10, 10, 10)``: channel ``k`` the block of stagger ``STAGGERS[k]``
+      (the engine's :func:`stagger_features`, the same cells ``j − 5 … j + 4`` on every
+      stagger), so that channel ``k`` of each of the 27 windows is what the stagger-``k``
+      pass of the engine reads; channel 0 alone is the coarse variant's input;
+    - targets ``(S, 216)``: ``φ/Δx`` at :data:`FINE_OFFSETS` around the centre node ``j``,
+      the fine nodes ``2n + (a, b, c)`` of the 27 nodes ``n = j + {−1, 0, 1}³``.
+
+    ``body`` is a Shape (v2 bodies) or an sdf callable (the paper's strategies).
+    """
+    if particles.shape[0] == 0:
+        return None
+    sdf = getattr(body, "sdf", body)
+    lo = np.floor(particles.min(axis=0)).astype(np.int64) - 3
+    hi = np.ceil(particles.max(axis=0)).astype(np.int64) + 4
+    axes = [np.arange(a, b) for a, b in zip(lo, hi)]
+    nodes = np.stack(np.meshgrid(*axes, indexing="ij"), -1).reshape(-1, 3)
+    band = getattr(body, "band", None)
+    if band is not None:
+        nodes = nodes[band(nodes.astype(np.float64), CENTRE_BAND)]
+        if nodes.shape[0] == 0:
+            return None
+    phi = sdf(nodes.astype(np.float64))
+    ok = np.abs(phi) <= CENTRE_BAND
+    if valid is not None:  # the staggered blocks reach ½ cell further on the + side
+        ok &= valid(nodes.astype(np.float64)) & valid(nodes + 0.5)
+    centres = nodes[ok]
+    if centres.shape[0] == 0:
+        return None
+    take = rng.choice(centres.shape[0], size=min(limit, centres.shape[0]), replace=False)
+    centres = centres[take]
+    lows = centres - BLOCK_CELLS // 2
+    # only the 8³ blocks the sample blocks read (a 10-cell box spans 2 blocks per axis),
+    # as the engine asks for its tiles' blocks
+    corners = np.array(list(np.ndindex(2, 2, 2)), np.int64) * (BLOCK_CELLS - 1)
+    need = np.unique(np.floor_divide(lows[:, None, :] + corners[None], 8).reshape(-1, 3), axis=0)
+    feats = stagger_features(particles, 1.0 / particle_density(particles), blocks=need)
+    blocks = np.stack([feats.stagger(abc).gather_boxes(lows, BLOCK_CELLS) for abc in STAGGERS], axis=1)
+    where = (centres[:, None, :] + FINE_OFFSETS[None]).reshape(-1, 3).astype(np.float64)
+    targets = sdf(where).reshape(-1, FINE_OFFSETS.shape[0])
+    return blocks.astype(np.float32), targets.astype(np.float32)
+
+
 def _samples_from_body(spec, rng, particles, sdf, valid, limit):
     if particles.shape[0] == 0:
         return None
@@ -361,7 +409,9 @@ def generate_shard(spec: DatasetSpec, split: str, index: int) -> dict[str, np.nd
     Returns
     -------
     dict with ``features (S, 10, 10, 10) float32``, ``targets (S, 27) float32`` (Δx
-    units) and ``tags (S,) <U`` (shape/strategy/ppc of each sample's body).
+    units) and ``tags (S,) <U`` (shape/strategy/ppc of each sample's body); for a
+    one-pass spec ``features (S, 8, 10, 10, 10)`` and ``targets (S, 216)``
+    (:func:`_samples_from_body_one_pass`).
     """
     rng = np.random.default_rng([spec.seed, _SPLITS[split], index])
     want = min(spec.shard_size, spec.samples[split] - index * spec.shard_size)
@@ -369,7 +419,10 @@ def generate_shard(spec: DatasetSpec, split: str, index: int) -> dict[str, np.nd
     have = 0
     while have < want:
         particles, sdf, valid, tag = _body(spec, rng)
-        sampler = _samples_from_body_v2 if spec.v2 else _samples_from_body
+        if spec.one_pass:
+            sampler = _samples_from_body_one_pass
+        else:
+            sampler = _samples_from_body_v2 if spec.v2 else _samples_from_body
         got = sampler(spec, rng, particles, sdf, valid, min(spec.samples_per_body, want - have))
         if got is None:
             continue
@@ -445,12 +498,24 @@ def _split_paths(root: str | os.PathLike[str], spec: DatasetSpec, split: str) ->
     return paths
 
 
-def load_split(root: str | os.PathLike[str], spec: DatasetSpec, split: str) -> tuple[np.ndarray, np.ndarray]:
-    """All shards of a split → ``(features (S,10,10,10) float32, targets (S,27) float32)``."""
+def load_split(
+    root: str | os.PathLike[str], spec: DatasetSpec, split: str, channels: int | None = None
+) -> tuple[np.ndarray, np.ndarray]:
+    """All shards of a split → ``(features (S,10,10,10) float32, targets (S,27) float32)``.
+
+    One-pass specs: ``(S, C, 10, 10, 10)`` and ``(S, 216)``; ``channels`` keeps the first
+    ``C`` feature channels of each shard as it is read (1: the coarse variant's stagger
+    (0, 0, 0)), so the other staggers are never held in memory.
+    """
     f, t = [], []
     for p in _split_paths(root, spec, split):
         with np.load(p) as z:
-            f.append(z["features"])
+            x = z["features"]
+            if channels is not None:
+                if x.ndim != 5 or x.shape[1] < channels:
+                    raise ValueError(f"{p}: features {x.shape} have no {channels} staggered channels")
+                x = np.ascontiguousarray(x[:, :channels])
+            f.append(x)
             t.append(z["targets"])
     return np.concatenate(f), np.concatenate(t)
 

@@ -8,6 +8,12 @@ separately) to ``history.json`` and redraws ``loss.png``; every ``--save-every``
 and after each epoch it saves a resumable state (``state.pt``: weights, optimiser,
 step, RNG), so rerunning the same command after a kill continues where it stopped; the final model goes to
 ``model.pt`` with its widths, the spec's hash and the figures in its metadata.
+
+One-pass specs (``one_pass: true``, issue #24) train :class:`OnePassSDFNet` instead:
+``--inputs 8`` (every stagger's features) or ``--inputs 1`` (the coarse variant, stagger
+(0, 0, 0)), the loss over the 216 fine outputs with ``K`` of ``--k-mode`` (``fine``: the
+6³ fine lattice, the default; ``stagger``: each stagger's 3³ nodes; model card,
+"One-pass members").
 """
 
 from __future__ import annotations
@@ -25,9 +31,9 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from ._pkg import FluidSDFNet, atomic_output, load_checkpoint, save_checkpoint
+from ._pkg import FluidSDFNet, OnePassSDFNet, atomic_output, interleave, load_checkpoint, save_checkpoint
 from .dataset import generate, load_spec, load_split, load_tags
-from .loss import SDFLoss
+from .loss import OnePassLoss, SDFLoss
 
 __all__ = ["train", "lr_at", "main"]
 
@@ -46,14 +52,28 @@ def lr_at(step: int, total: int, base: float, schedule: str, warmup: int = 0) ->
     raise ValueError(f"unknown learning-rate schedule {schedule!r} (constant, cosine, step)")
 
 
+def _inputs(feats: np.ndarray, device) -> torch.Tensor:
+    """A batch of blocks as the network's input: (B, 1, 10, 10, 10), or one-pass (B, C, 10, 10, 10) as stored."""
+    x = torch.from_numpy(feats).to(device)
+    return x.unsqueeze(1) if x.ndim == 4 else x
+
+
+def outputs(net, x: torch.Tensor) -> torch.Tensor:
+    """The outputs the loss sees: the 27 nodes (B, 27) of a FluidSDFNet, or the 216 fine
+    values (B, 216, :data:`training.loss.FINE_OFFSETS` order) of an OnePassSDFNet."""
+    if isinstance(net, OnePassSDFNet):
+        return interleave(net.dense(x)).reshape(x.shape[0], -1)
+    return net.dense(x).reshape(x.shape[0], 27)
+
+
 def _evaluate(net, loss_fn, feats, targs, device, batch=2048):
     net.eval()
     tot_d = tot_r = 0.0
     with torch.no_grad():
         for s in range(0, len(feats), batch):
-            x = torch.from_numpy(feats[s : s + batch]).to(device).unsqueeze(1)
+            x = _inputs(feats[s : s + batch], device)
             y = torch.from_numpy(targs[s : s + batch]).to(device)
-            phi = net.dense(x).reshape(x.shape[0], 27)
+            phi = outputs(net, x)
             d, r = loss_fn.terms(phi, y)
             tot_d += float(d) * x.shape[0]
             tot_r += float(r) * x.shape[0]
@@ -106,6 +126,8 @@ def train(
     stop_after: int | None = None,
     init: str | None = None,
     oversample: dict[str, int] | None = None,
+    inputs: int = 8,
+    k_mode: str = "fine",
 ) -> Path | None:
     """Train (or resume) a model; returns the path of the final ``model.pt``.
 
@@ -117,7 +139,8 @@ def train(
     checkpoint whose weights start the run (fine-tuning); its widths must equal
     ``channels`` / ``hidden``. ``oversample``: ``{tag prefix: k}`` — samples whose tag
     starts with the prefix (``sparse``, ``isolated``, ``torus/thin``…) appear k times in
-    each epoch's permutation.
+    each epoch's permutation. ``inputs`` and ``k_mode``: one-pass specs only (8 or 1
+    input channels; ``"fine"`` or ``"stagger"``, :func:`training.loss.fine_K`).
     """
     from tqdm.auto import tqdm
 
@@ -126,8 +149,10 @@ def train(
     out_dir.mkdir(parents=True, exist_ok=True)
     if generate_missing:
         generate(spec_path, data_root, jobs=2, progress=progress)
-    train_x, train_y = load_split(data_root, spec, "train")
-    val_x, val_y = load_split(data_root, spec, "val")
+    one_pass = spec.one_pass
+    keep = int(inputs) if one_pass else None
+    train_x, train_y = load_split(data_root, spec, "train", keep)
+    val_x, val_y = load_split(data_root, spec, "val", keep)
     if train_limit is not None:  # ablations: the first samples of the same data
         train_x, train_y = train_x[:train_limit], train_y[:train_limit]
     order = np.arange(len(train_x))  # the sample indices one epoch permutes
@@ -148,10 +173,12 @@ def train(
     if threads:
         torch.set_num_threads(threads)
     torch.manual_seed(seed)
-    net = FluidSDFNet(channels, hidden).to(dev)
+    net: FluidSDFNet | OnePassSDFNet = (
+        OnePassSDFNet(inputs, channels, hidden) if one_pass else FluidSDFNet(channels, hidden)
+    ).to(dev)
     init_sha = ""
     if init is not None:
-        start, _ = load_checkpoint(init)
+        start, _ = load_checkpoint(init, net.head if isinstance(net, OnePassSDFNet) else "stagger")
         if tuple(start.channels) != tuple(channels) or tuple(start.hidden) != tuple(hidden):
             raise ValueError(
                 f"--init {init} has widths {list(start.channels)} / {list(start.hidden)}, "
@@ -160,7 +187,7 @@ def train(
         net.load_state_dict(start.state_dict())
         net.train()
         init_sha = hashlib.sha256(Path(init).read_bytes()).hexdigest()
-    loss_fn = SDFLoss(lam).to(dev)
+    loss_fn = (OnePassLoss(lam, k_mode) if one_pass else SDFLoss(lam)).to(dev)
     opt = torch.optim.Adam(net.parameters(), lr=lr)
     steps_per_epoch = len(order) // batch
     total = steps_per_epoch * epochs if max_steps is None else min(max_steps, steps_per_epoch * epochs)
@@ -182,6 +209,7 @@ def train(
             "train_samples": int(len(train_x)),
             **({"init_sha256": init_sha} if init_sha else {}),
             **({"oversample": dict(sorted(oversample.items()))} if oversample else {}),
+            **({"inputs": int(inputs), "k_mode": k_mode} if one_pass else {}),
         },
         sort_keys=True,
     )
@@ -248,9 +276,9 @@ def train(
             for g in opt.param_groups:
                 g["lr"] = lr_at(step, total, lr, schedule, warmup)
             idx = perm[i * batch : (i + 1) * batch]
-            x = torch.from_numpy(train_x[idx]).to(dev).unsqueeze(1)
+            x = _inputs(train_x[idx], dev)
             y = torch.from_numpy(train_y[idx]).to(dev)
-            phi = net.dense(x).reshape(x.shape[0], 27)
+            phi = outputs(net, x)
             d, r = loss_fn.terms(phi, y)
             loss = d + lam * r
             opt.zero_grad(set_to_none=True)
@@ -307,6 +335,11 @@ def train(
         "final": {k: float(v) for k, v in final.items()},
         **({"init": Path(init).name, "init_sha256": init_sha} if init is not None else {}),
         **({"oversample": [f"{k}={v}" for k, v in sorted(oversample.items())]} if oversample else {}),
+        **(
+            {"head": net.head, "inputs": int(inputs), "k_mode": k_mode, "fine_outputs": int(train_y.shape[1])}
+            if isinstance(net, OnePassSDFNet)
+            else {}
+        ),
     }
     return save_checkpoint(net.cpu(), out_dir / "model.pt", meta)
 
@@ -353,6 +386,8 @@ def main(argv: list[str] | None = None) -> int:
         help="PREFIX=K[,PREFIX=K]: samples whose tag starts with PREFIX appear K times an epoch",
     )
     ap.add_argument("--no-generate", action="store_true", help="fail if shards are missing instead of generating them")
+    ap.add_argument("--inputs", type=int, default=8, choices=[1, 8], help="one-pass specs: staggers as input channels")
+    ap.add_argument("--k-mode", default="fine", choices=["fine", "stagger"], help="one-pass specs: K on the 6³ lattice or per stagger")
     a = ap.parse_args(argv)
     path = train(
         a.spec,
@@ -376,6 +411,8 @@ def main(argv: list[str] | None = None) -> int:
         generate_missing=not a.no_generate,
         init=a.init,
         oversample=a.oversample,
+        inputs=a.inputs,
+        k_mode=a.k_mode,
     )
     print(path)
     return 0

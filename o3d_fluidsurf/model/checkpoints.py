@@ -8,30 +8,42 @@ import hashlib
 import os
 from collections.abc import Mapping
 from pathlib import Path
-from typing import Any
+from typing import Any, Literal, overload
 
 import torch
 
 from o3d_fluidsurf.errors import ModelError
 from o3d_fluidsurf.model import registry
 from o3d_fluidsurf.model.network import FORMAT, FORMAT_VERSION, FluidSDFNet
+from o3d_fluidsurf.model.one_pass import HEAD_STAGGER, HEADS, OnePassSDFNet, check_head, head_of, inputs_of_head
+
+#: Format version of one-pass checkpoints (issue #24): version 1 plus ``head`` and
+#: ``inputs``. Per-stagger networks are still written as version 1 (no ``head`` key:
+#: it means ``"stagger"``), so every earlier release reads them; this library reads both.
+FORMAT_VERSION_HEAD = 2
+_VERSIONS = (FORMAT_VERSION, FORMAT_VERSION_HEAD)
+
+Network = FluidSDFNet | OnePassSDFNet
 
 
-def save_checkpoint(
-    model: FluidSDFNet, path: str | os.PathLike[str], metadata: Mapping[str, Any] | None = None
-) -> Path:
-    """Write ``model`` with its widths and ``metadata`` (str/number/bool/list values) atomically."""
+def save_checkpoint(model: Network, path: str | os.PathLike[str], metadata: Mapping[str, Any] | None = None) -> Path:
+    """Write ``model`` with its widths (and, for a one-pass network, its head and input
+    channels: format version 2) and ``metadata`` (str/number/bool/list values) atomically."""
     path = Path(path)
     meta = dict(metadata or {})
     _check_plain(meta, "metadata")
-    payload = {
-        "format": FORMAT,
-        "version": FORMAT_VERSION,
-        "channels": list(model.channels),
-        "hidden": list(model.hidden),
-        "metadata": meta,
-        "state_dict": {k: v.detach().cpu().clone() for k, v in model.state_dict().items()},
-    }
+    head = head_of(model)
+    payload: dict[str, Any] = {"format": FORMAT, "version": FORMAT_VERSION}
+    if head != HEAD_STAGGER:
+        payload.update(version=FORMAT_VERSION_HEAD, head=head, inputs=int(model.conv0.in_channels))
+    payload.update(
+        {
+            "channels": list(model.channels),
+            "hidden": list(model.hidden),
+            "metadata": meta,
+            "state_dict": {k: v.detach().cpu().clone() for k, v in model.state_dict().items()},
+        }
+    )
     from o3d_fluidsurf.formats.atomic import atomic_output
 
     path.parent.mkdir(parents=True, exist_ok=True)
@@ -53,14 +65,27 @@ def _check_plain(value: Any, where: str) -> None:
         raise ModelError(f"{where} must hold only str, numbers, bools, lists and dicts, got {type(value).__name__}")
 
 
-def load_checkpoint(path: str | os.PathLike[str]) -> tuple[FluidSDFNet, dict[str, Any]]:
+@overload
+def load_checkpoint(
+    path: str | os.PathLike[str], head: Literal["stagger"] = ...
+) -> tuple[FluidSDFNet, dict[str, Any]]: ...
+@overload
+def load_checkpoint(path: str | os.PathLike[str], head: str | tuple[str, ...] | None) -> tuple[Network, dict[str, Any]]: ...
+def load_checkpoint(
+    path: str | os.PathLike[str], head: str | tuple[str, ...] | None = HEAD_STAGGER
+) -> tuple[Network, dict[str, Any]]:
     """Read a checkpoint written by :func:`save_checkpoint` → ``(model in eval mode, metadata)``.
+
+    ``head`` is the head kind the caller can run (``"stagger"``, ``"one_pass"``,
+    ``"one_pass_coarse"``, a tuple of them, or None for any); a file of another head is
+    refused with one error naming both. Version-1 files (every checkpoint before issue
+    #24) are ``"stagger"`` networks. ``metadata["head"]`` is the file's head.
 
     Raises
     ------
     ModelError
-        The file is missing, is not a torch file, is not one of ours, or its weights do
-        not match its widths.
+        The file is missing, is not a torch file, is not one of ours, its weights do not
+        match its widths, or its head is not ``head``.
     """
     path = Path(path)
     if not path.is_file():
@@ -73,24 +98,36 @@ def load_checkpoint(path: str | os.PathLike[str]) -> tuple[FluidSDFNet, dict[str
         ) from None
     if not isinstance(payload, dict) or payload.get("format") != FORMAT:
         raise ModelError(f"{path} is not an o3d_fluidsurf model file (no '{FORMAT}' header)")
-    if payload.get("version") != FORMAT_VERSION:
+    version = payload.get("version")
+    if version not in _VERSIONS:
         raise ModelError(
-            f"{path} has model format version {payload.get('version')!r}; this library reads {FORMAT_VERSION}"
+            f"{path} has model format version {version!r}; this library reads {' and '.join(map(str, _VERSIONS))}"
         )
+    got = HEAD_STAGGER if version == FORMAT_VERSION else payload.get("head")
+    if got not in HEADS or (got == HEAD_STAGGER) != (version == FORMAT_VERSION):
+        raise ModelError(f"{path} has an unknown network head {got!r}; this library reads {', '.join(HEADS)}")
+    check_head(str(got), head, str(path))
     try:
-        model = FluidSDFNet(payload["channels"], payload["hidden"])
+        model: Network
+        if got == HEAD_STAGGER:
+            model = FluidSDFNet(payload["channels"], payload["hidden"])
+        else:
+            if int(payload["inputs"]) != inputs_of_head(str(got)):
+                raise ModelError(f"{path}: head {got!r} with {payload['inputs']} input channels")
+            model = OnePassSDFNet(int(payload["inputs"]), payload["channels"], payload["hidden"])
         model.load_state_dict(payload["state_dict"], strict=True)
     except (KeyError, RuntimeError, TypeError) as exc:
         raise ModelError(f"{path}: weights do not match the stored widths ({str(exc).splitlines()[0]})") from None
     model.eval()
     meta = dict(payload.get("metadata") or {})
     meta.setdefault("sha256", hashlib.sha256(path.read_bytes()).hexdigest())
+    meta["head"] = str(got)
     return model, meta
 
 
 @functools.lru_cache(maxsize=8)
-def _shipped_model(path: str) -> FluidSDFNet:
-    return load_checkpoint(path)[0]
+def _shipped_model(path: str) -> Network:
+    return load_checkpoint(path, None)[0]
 
 
 def default_model_path() -> Path:
@@ -98,32 +135,47 @@ def default_model_path() -> Path:
     return registry.weights_dir() / registry.MODELS[registry.DEFAULT].file
 
 
-def load_model(model: "FluidSDFNet | str | os.PathLike[str] | None" = None) -> FluidSDFNet:
+@overload
+def load_model(
+    model: "FluidSDFNet | OnePassSDFNet | str | os.PathLike[str] | None" = None, head: Literal["stagger"] = ...
+) -> FluidSDFNet: ...
+@overload
+def load_model(
+    model: "FluidSDFNet | OnePassSDFNet | str | os.PathLike[str] | None", head: str | tuple[str, ...] | None
+) -> Network: ...
+def load_model(
+    model: "FluidSDFNet | OnePassSDFNet | str | os.PathLike[str] | None" = None,
+    head: str | tuple[str, ...] | None = HEAD_STAGGER,
+) -> Network:
     """Resolve the ``model`` argument of :func:`reconstruct` to a network in eval mode.
 
     Parameters
     ----------
-    model : FluidSDFNet (returned as is); a shipped model's name
+    model : FluidSDFNet or OnePassSDFNet (returned as is); a shipped model's name
         (:data:`o3d_fluidsurf.model.registry.MODELS` and its aliases: ``"fast"``,
         ``"reference"``, ``"v1"``, ``"default"``); a path to a model file (a str that is
         no name is a path); or None, the default member.
+    head : the head kind(s) the caller runs (default ``"stagger"``: the engine's
+        per-stagger path, the only one it has today); None: any.
 
     Raises
     ------
     ModelError
         An unknown name; a file that is missing, corrupt, not one of ours or whose weights
-        do not match its widths; a shipped file that does not match its sha256. The
-        message names the choices.
+        do not match its widths; a shipped file that does not match its sha256; a network
+        whose head is not ``head`` (the message names both). The message names the choices.
     """
-    if isinstance(model, FluidSDFNet):
+    if isinstance(model, (FluidSDFNet, OnePassSDFNet)):
+        check_head(head_of(model), head, f"the {type(model).__name__} given")
         return model
     path, shipped = registry.resolve(model)  # names, None and paths; unknown → ModelError
     if shipped is not None:
+        check_head(shipped.head, head, f"the shipped model {shipped.name!r}")
         # read once per process; a copy per call, so moving it to a device (reconstruct
         # does) never changes what the next call gets
         return copy.deepcopy(_shipped_model(str(path)))
     try:
-        return load_checkpoint(path)[0]
+        return load_checkpoint(path, head)[0]
     except ModelError as exc:
         raise ModelError(
             f"{exc}; choose one of the shipped models ({registry.choices_text()}) or a model file written by "

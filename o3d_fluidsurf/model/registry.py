@@ -44,7 +44,9 @@ class ModelEntry:
 
     name : the member's name. file : its file in ``o3d_fluidsurf/model/weights/``.
     channels, hidden : the widths (conv0..conv3, linear0..linear1). sha256 : of the file.
-    description : one line: data, recipe, what it is for.
+    description : one line: data, recipe, what it is for. head : the network's head kind
+    (``"stagger"``: one pass per stagger, every member so far; ``"one_pass"`` /
+    ``"one_pass_coarse"``: :mod:`o3d_fluidsurf.model.one_pass`), as in the file's metadata.
     """
 
     name: str
@@ -53,6 +55,7 @@ class ModelEntry:
     hidden: tuple[int, int]
     sha256: str
     description: str
+    head: str = "stagger"
 
 
 #: Widths ``(channels, hidden)`` of the members: the paper's, three quarters and half of them.
