@@ -3,14 +3,14 @@
 # every sample's 8 staggered feature blocks (8×10³) and the 216 targets at the fine nodes
 # of its 27 output nodes (training/dataset.py, _samples_from_body_one_pass). The coarse
 # 1-channel variant trains on channel 0 of the same shards. Sized by memory, not by the
-# generation rate: one niced core of the 2-core CPU generates it in about 20 minutes
-# (measured ~186 samples/s; rate in training/MODEL_CARD.md, "One-pass members"), and
-# the 8-channel trainings hold the whole training split (5.4 GB) in memory.
+# generation rate: one niced core of the 2-core CPU generates it in 15-35 minutes
+# (75-190 samples/s measured, depending on the load of the other core; training/MODEL_CARD.md,
+# "One-pass members"), and the 8-channel trainings hold the whole training split in memory.
 name: onepass_small
 one_pass: true
 seed: 24
 samples:
-  train: 163840   # ×32 KB of features: 5.4 GB in memory when an 8-channel member trains
+  train: 143360   # ×32 KB of features: 4.7 GB in memory when an 8-channel member trains
   val: 12288
 shard_size: 4096
 samples_per_body: 48

@@ -4,7 +4,7 @@ name: tiny_onepass
 one_pass: true
 seed: 24
 samples:
-  train: 256
+  train: 192
   val: 64
 shard_size: 64
 samples_per_body: 32

@@ -25,6 +25,7 @@ from __future__ import annotations
 
 import argparse
 import hashlib
+import itertools
 import json
 import os
 import sys
@@ -356,7 +357,8 @@ def _samples_from_body_one_pass(spec, rng, particles, body, valid, limit):
     - targets ``(S, 216)``: ``φ/Δx`` at :data:`FINE_OFFSETS` around the centre node ``j``,
       the fine nodes ``2n + (a, b, c)`` of the 27 nodes ``n = j + {−1, 0, 1}³``.
 
-    ``body`` is a Shape (v2 bodies) or an sdf callable (the paper's strategies).
+    ``body`` is a Shape (v2 bodies) or an sdf callable (the paper's strategies). Returns
+    ``(features, targets, centres (S, 3) int64)`` or None.
     """
     if particles.shape[0] == 0:
         return None
@@ -380,15 +382,15 @@ def _samples_from_body_one_pass(spec, rng, particles, body, valid, limit):
     take = rng.choice(centres.shape[0], size=min(limit, centres.shape[0]), replace=False)
     centres = centres[take]
     lows = centres - BLOCK_CELLS // 2
-    # only the 8³ blocks the sample blocks read (a 10-cell box spans 2 blocks per axis),
-    # as the engine asks for its tiles' blocks
-    corners = np.array(list(np.ndindex(2, 2, 2)), np.int64) * (BLOCK_CELLS - 1)
+    # only the 8³ blocks the sample blocks read, as the engine asks for its tiles' blocks:
+    # a 10-cell box spans 2 or 3 blocks per axis, and cells 0, 5, 9 of it hit every one
+    corners = np.array(list(itertools.product((0, 5, BLOCK_CELLS - 1), repeat=3)), np.int64)
     need = np.unique(np.floor_divide(lows[:, None, :] + corners[None], 8).reshape(-1, 3), axis=0)
     feats = stagger_features(particles, 1.0 / particle_density(particles), blocks=need)
     blocks = np.stack([feats.stagger(abc).gather_boxes(lows, BLOCK_CELLS) for abc in STAGGERS], axis=1)
     where = (centres[:, None, :] + FINE_OFFSETS[None]).reshape(-1, 3).astype(np.float64)
     targets = sdf(where).reshape(-1, FINE_OFFSETS.shape[0])
-    return blocks.astype(np.float32), targets.astype(np.float32)
+    return blocks.astype(np.float32), targets.astype(np.float32), centres
 
 
 def _samples_from_body(spec, rng, particles, sdf, valid, limit):

@@ -31,7 +31,7 @@ cd "$CODE"
 export OMP_NUM_THREADS=1 MKL_NUM_THREADS=1 OPENBLAS_NUM_THREADS=1 PYTHONUNBUFFERED=1 PYTHONPATH="$CODE"
 NAME="$("$PY" -c "import sys, yaml; print(yaml.safe_load(open(sys.argv[1]))['name'])" "$SPEC")"
 log() { echo "[$(date -u +%FT%TZ)] $*"; }
-log "code $CODE ($(git -C "$CODE" rev-parse --short HEAD 2>/dev/null || echo 'no git')), python $PY"
+log "code $CODE ($(git -C "$CODE" rev-parse --short HEAD 2>/dev/null || cat "$CODE/COMMIT" 2>/dev/null || echo 'no commit')), python $PY"
 
 log "generate $SPEC into $DATA (one process; valid shards are skipped)"
 t0=$(date +%s)
@@ -56,7 +56,8 @@ member() {  # name steps inputs channels hidden
   log "$name: done in $(( $(date +%s) - t )) s this run"
 }
 
-member reference "${STEPS_REFERENCE:-3000}" 8 16,32,32,64 64,32
-member half      "${STEPS_HALF:-6000}"      8 8,16,16,32  32,16
-member coarse    "${STEPS_COARSE:-3000}"    1 16,32,32,64 64,32
+# steps: about 20 min of one core each (measured 0.32 / 0.22 / 0.42 s per step of 256)
+member reference "${STEPS_REFERENCE:-3500}" 8 16,32,32,64 64,32
+member half      "${STEPS_HALF:-5500}"      8 8,16,16,32  32,16
+member coarse    "${STEPS_COARSE:-2800}"    1 16,32,32,64 64,32
 log "all members done"
