@@ -46,7 +46,7 @@ def test_one_pass_samples_are_the_engine_staggers_and_the_fine_targets():
         np.testing.assert_array_equal(feats[:, k], whole.stagger(abc).gather_boxes(centres - BLOCK_CELLS // 2, 10))
     # targets: the fine node 2n + (a, b, c) of node n = j + o sits at j + o + (a, b, c)/2
     fine = targets.reshape(6, 6, 6, 6)
-    for k, (a, b, c) in enumerate(STAGGERS):
+    for a, b, c in STAGGERS:
         for o in ((-1, -1, -1), (0, 0, 0), (1, 0, -1)):
             want = sphere.sdf((centres + np.asarray(o) + 0.5 * np.asarray((a, b, c)))[:, :].astype(np.float64))
             got = fine[:, 2 * (o[0] + 1) + a, 2 * (o[1] + 1) + b, 2 * (o[2] + 1) + c]

@@ -387,7 +387,12 @@ def main(argv: list[str] | None = None) -> int:
     )
     ap.add_argument("--no-generate", action="store_true", help="fail if shards are missing instead of generating them")
     ap.add_argument("--inputs", type=int, default=8, choices=[1, 8], help="one-pass specs: staggers as input channels")
-    ap.add_argument("--k-mode", default="fine", choices=["fine", "stagger"], help="one-pass specs: K on the 6³ lattice or per stagger")
+    ap.add_argument(
+        "--k-mode",
+        default="fine",
+        choices=["fine", "stagger"],
+        help="one-pass specs: K on the 6³ lattice or per stagger",
+    )
     a = ap.parse_args(argv)
     path = train(
         a.spec,
