@@ -307,7 +307,7 @@ def test_relu_rows_packs_the_selected_rows():
 
 
 def test_pooling_on_integer_view_is_exact():
-    from o3d_fluidsurf.model.network import _max_pool_2_stride_1, _relu_max_pool_2_stride_1
+    from o3d_fluidsurf.model.network import _relu_max_pool_2_stride_1, max_pool_2_stride_1
 
     g = torch.Generator().manual_seed(4)
     for dtype in (torch.float32, torch.bfloat16):
@@ -315,7 +315,7 @@ def test_pooling_on_integer_view_is_exact():
         x[0, 0, :2] = -0.0
         x[0, 1] = -torch.rand(6, 5, 7, generator=g).to(dtype)  # all negative: relu gives 0
         got = _relu_max_pool_2_stride_1(x)
-        want = torch.relu(_max_pool_2_stride_1(x))
+        want = torch.relu(max_pool_2_stride_1(x))
         assert got.dtype == dtype and torch.equal(got, want)
         assert torch.equal(got, torch.relu(torch.nn.functional.max_pool3d(x.float(), 2, 1)).to(dtype))
 

@@ -8,7 +8,8 @@ import numpy as np
 import pytest
 import torch
 
-from o3d_fluidsurf.engine.features import particle_density, stagger_features
+from o3d_fluidsurf.engine.features import stagger_features
+from o3d_fluidsurf.engine.neighbors import particle_density
 from o3d_fluidsurf.errors import ModelError
 from o3d_fluidsurf.model.checkpoints import FORMAT_VERSION_HEAD, load_checkpoint, load_model, save_checkpoint
 from o3d_fluidsurf.model.network import FluidSDFNet, dense_macs

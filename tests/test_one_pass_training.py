@@ -8,7 +8,8 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from o3d_fluidsurf.engine.features import particle_density, stagger_features
+from o3d_fluidsurf.engine.features import stagger_features
+from o3d_fluidsurf.engine.neighbors import particle_density
 from o3d_fluidsurf.model.one_pass import HEAD_ONE_PASS, HEAD_ONE_PASS_COARSE, STAGGERS, OnePassSDFNet
 from training import sampling, shapes
 from training._pkg import load_checkpoint

@@ -86,7 +86,7 @@ class FluidSDFNet(nn.Module):
         """
         x = F.relu(self.conv0(cells))
         x = self.conv1(x)
-        x = F.relu(_max_pool_2_stride_1(x))
+        x = F.relu(max_pool_2_stride_1(x))
         x = F.relu(F.conv3d(x, self.conv2.weight, self.conv2.bias, dilation=2))
         x = F.relu(F.conv3d(x, self.conv3.weight, self.conv3.bias, dilation=2))
         y = self._head(x.movedim(1, -1))  # linear layers act on channels, i.e. 1×1×1 convs
@@ -195,7 +195,7 @@ class FluidSDFNet(nn.Module):
         return sum(p.numel() for p in self.parameters())
 
 
-def _max_pool_2_stride_1(x: torch.Tensor) -> torch.Tensor:
+def max_pool_2_stride_1(x: torch.Tensor) -> torch.Tensor:
     """``max_pool3d(x, 2, stride=1)`` as three pairwise maxima (exact; ~3× faster on CPU)."""
     x = torch.maximum(x[:, :, :-1], x[:, :, 1:])
     x = torch.maximum(x[:, :, :, :-1], x[:, :, :, 1:])
@@ -289,6 +289,6 @@ def _relu_max_pool_2_stride_1(x: torch.Tensor) -> torch.Tensor:
     """
     as_int = INT_VIEW.get(x.dtype)
     if as_int is None:  # pragma: no cover - float64 models
-        return F.relu(_max_pool_2_stride_1(x))
-    v = _max_pool_2_stride_1(x.view(as_int))
+        return F.relu(max_pool_2_stride_1(x))
+    v = max_pool_2_stride_1(x.view(as_int))
     return v.clamp_(min=0).view(x.dtype)

@@ -34,7 +34,7 @@ import torch.nn.functional as F
 from torch import nn
 
 from o3d_fluidsurf.errors import ModelError
-from o3d_fluidsurf.model.network import SHRINK, WINDOW, FluidSDFNet, _max_pool_2_stride_1
+from o3d_fluidsurf.model.network import SHRINK, WINDOW, FluidSDFNet, max_pool_2_stride_1
 from o3d_fluidsurf.structures.blocks import BlockGrid
 
 __all__ = [
@@ -133,7 +133,7 @@ class OnePassSDFNet(nn.Module):
         """
         x = F.relu(self.conv0(cells))
         x = self.conv1(x)
-        x = F.relu(_max_pool_2_stride_1(x))
+        x = F.relu(max_pool_2_stride_1(x))
         x = F.relu(F.conv3d(x, self.conv2.weight, self.conv2.bias, dilation=2))
         x = F.relu(F.conv3d(x, self.conv3.weight, self.conv3.bias, dilation=2))
         y = self._head(x.movedim(1, -1))  # linear layers act on channels, i.e. 1×1×1 convs
