@@ -33,6 +33,7 @@ if TYPE_CHECKING:  # pragma: no cover
     from o3d_fluidsurf.formats.particle_files import read_particle_data, read_particles
     from o3d_fluidsurf.model.checkpoints import load_checkpoint, load_model, save_checkpoint
     from o3d_fluidsurf.model.network import FluidSDFNet
+    from o3d_fluidsurf.model.one_pass import OnePassSDFNet
     from o3d_fluidsurf.ops.mesh_options import MeshCheck, MeshOptions, check_mesh
     from o3d_fluidsurf.params import ReconstructionParams
     from o3d_fluidsurf.sequence.run import reconstruct_sequence
@@ -54,6 +55,7 @@ _LAZY = {
     "read_particle_data": "o3d_fluidsurf.formats.particle_files",
     "write_frame": "o3d_fluidsurf.formats.frame",
     "FluidSDFNet": "o3d_fluidsurf.model.network",
+    "OnePassSDFNet": "o3d_fluidsurf.model.one_pass",
     "load_model": "o3d_fluidsurf.model.checkpoints",
     "load_checkpoint": "o3d_fluidsurf.model.checkpoints",
     "save_checkpoint": "o3d_fluidsurf.model.checkpoints",
@@ -73,6 +75,7 @@ __all__ = [
     "read_particle_data",
     "write_frame",
     "FluidSDFNet",
+    "OnePassSDFNet",
     "load_model",
     "load_checkpoint",
     "save_checkpoint",

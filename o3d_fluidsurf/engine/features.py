@@ -13,6 +13,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from o3d_fluidsurf.errors import InputError
+from o3d_fluidsurf.kernels.blocks import gather_channel_boxes, gather_channel_boxes_serial
 from o3d_fluidsurf.kernels.features import splat_fine
 from o3d_fluidsurf.kernels.runtime import use_compiled
 from o3d_fluidsurf.structures.blocks import BlockGrid, pack_keys, run_starts, unpack_keys
@@ -194,6 +195,37 @@ class StaggeredFeatures:
         if not all(v in (0, 1) for v in (a, b, c)):
             raise InputError(f"abc must be a stagger in {{0, 1}}³, got {abc!r}")
         return BlockGrid(self.keys, self.data[a, b, c], self.fill)
+
+    def gather_channels(
+        self, lows: np.ndarray, size: int, *, parallel: bool = True, compiled: bool | None = None
+    ) -> np.ndarray:
+        """Every stagger's box as one channel: what a one-pass network reads (issue #24).
+
+        Parameters
+        ----------
+        lows : (T, 3) int64, each box's lowest cell (the same cells on every stagger);
+        size : int, cells per axis. parallel : the kernel on all kernel threads or the
+        calling one; compiled : as in :func:`cell_features`.
+
+        Returns
+        -------
+        (T, 8, size, size, size) float32: channel ``4a + 2b + c`` is, bit for bit,
+        ``self.stagger((a, b, c)).gather_boxes(lows, size)``, the box the staggered path
+        gives stagger ``(a, b, c)``. The compiled kernel reads the eight staggers' blocks
+        through one view of ``data`` (no copy per stagger) and looks each block up once.
+        """
+        lows = np.ascontiguousarray(np.asarray(lows, np.int64).reshape(-1, 3))
+        size = int(size)
+        if size < 1:
+            raise InputError(f"size must be a positive number of cells, got {size}")
+        if _compiled(compiled) and len(self) > 0:
+            kernel = gather_channel_boxes if parallel else gather_channel_boxes_serial
+            by_stagger = self.data.reshape((8,) + self.data.shape[3:])  # a view: data is contiguous
+            return kernel(self.keys, by_stagger, np.float32(self.fill), lows, size)  # type: ignore[no-any-return]
+        out = np.empty((lows.shape[0], 8, size, size, size), np.float32)
+        for k in range(8):
+            out[:, k] = self.stagger((k >> 2, (k >> 1) & 1, k & 1)).gather_boxes(lows, size, parallel=parallel)
+        return out
 
 
 def stagger_features(

@@ -19,7 +19,7 @@ import numpy as np
 from o3d_fluidsurf.engine import pruning
 from o3d_fluidsurf.engine.features import StaggeredFeatures
 from o3d_fluidsurf.engine.jobs import plan_jobs
-from o3d_fluidsurf.engine.network_stage import JobCounts, Network, StaggerJobs, run_job
+from o3d_fluidsurf.engine.network_stage import JobCounts, Network, OnePassNetwork, StaggerJobs, run_job
 from o3d_fluidsurf.params import ReconstructionParams
 from o3d_fluidsurf.structures.blocks import BlockGrid
 
@@ -50,8 +50,10 @@ class Inference:
 
     feats : the :class:`StaggeredFeatures` of all staggers (doubling) or the coarse grid;
     tiles : (T, 3) int64; labels, values : (T, E, E, E) int8 / float32, written in place
-    by the jobs; band : the band's half-width (world units); pool : the network's worker
-    threads, or None (jobs run here, one at a time, their kernels on all threads).
+    by the jobs; band : the band's half-width (world units); network : the per-stagger
+    network, or a one-pass one (:func:`o3d_fluidsurf.engine.one_pass.infer_one_pass` runs
+    its jobs); pool : the network's worker threads, or None (jobs run here, one at a
+    time, their kernels on all threads).
     """
 
     feats: StaggeredFeatures | BlockGrid
@@ -60,7 +62,7 @@ class Inference:
     values: np.ndarray
     band: float
     params: ReconstructionParams
-    network: Network
+    network: Network | OnePassNetwork
     dx: float
     pool: ThreadPoolExecutor | None
 
@@ -80,6 +82,8 @@ class Inference:
         pruning's occupancy rule (the feature rule, applied in the jobs, may prune more).
         """
         p = self.params
+        if not isinstance(self.network, Network):
+            raise TypeError(f"stagger jobs need a per-stagger Network, got {type(self.network).__name__}")
         labels = self.labels if labels is None else labels
         values = self.values if values is None else values
         todo = np.flatnonzero(need)

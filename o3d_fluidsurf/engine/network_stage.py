@@ -22,11 +22,17 @@ from o3d_fluidsurf.engine import pruning
 from o3d_fluidsurf.engine.jobs import Job
 from o3d_fluidsurf.kernels.network_stage import job_labels, job_store
 from o3d_fluidsurf.kernels.runtime import use_compiled
-from o3d_fluidsurf.model.inference import PreparedNetwork, prepare_network, run_dense
+from o3d_fluidsurf.model.inference import PreparedNetwork, PreparedOnePass, prepare_network, prepare_one_pass, run_dense
 from o3d_fluidsurf.model.network import SHRINK, FluidSDFNet, dense_macs, head_rows
+from o3d_fluidsurf.model.one_pass import HEAD_STAGGER, OnePassSDFNet, one_pass_dense_macs
 from o3d_fluidsurf.structures.blocks import BlockGrid
 
-__all__ = ["JobCounts", "Network", "StaggerJobs", "run_job"]
+__all__ = ["JobCounts", "Network", "OnePassNetwork", "StaggerJobs", "run_job"]
+
+
+def _compiled() -> bool:
+    """The network stage's one backend choice (both networks' label kernels)."""
+    return use_compiled()
 
 
 class JobCounts(NamedTuple):
@@ -52,7 +58,7 @@ class Network:
     @classmethod
     def prepare(cls, model: FluidSDFNet, precision: Precision, device: torch.device) -> Network:
         """The network stage's one backend choice: compiled kernels and head, or the references."""
-        return cls(prepare_network(model, precision, device), use_compiled())
+        return cls(prepare_network(model, precision, device), _compiled())
 
     @property
     def net(self) -> FluidSDFNet:
@@ -61,6 +67,11 @@ class Network:
     @property
     def device(self) -> torch.device:
         return self.prepared.device
+
+    @property
+    def head(self) -> str:
+        """``"stagger"``: the network runs once per stagger."""
+        return HEAD_STAGGER
 
     @property
     def precision(self) -> Precision:
@@ -109,6 +120,72 @@ class Network:
             trunk = dense_macs(self.net.channels, self.net.hidden, box, head_nodes=0)
             head = dense_macs(self.net.channels, self.net.hidden, box, head_nodes=1)
             got = self._macs[key] = (sum(trunk.values()), head["linear0"] + head["linear1"] + head["linear2"])
+        trunk_macs, per_row = got
+        return 2 * (regions * trunk_macs + head_rows(head_nodes) * per_row)
+
+
+@dataclass
+class OnePassNetwork:
+    """A prepared one-pass model in the engine: the network on 8- (or 1-) channel boxes, FLOPs per crop.
+
+    ``compiled``: the jobs' label gather and store run compiled (else their numpy
+    reference), chosen once by :meth:`prepare`; the network itself runs in torch
+    (:class:`~o3d_fluidsurf.model.inference.PreparedOnePass`).
+    """
+
+    prepared: PreparedOnePass
+    compiled: bool
+    _macs: dict[tuple[int, int, int], tuple[int, int]] = field(default_factory=dict)
+
+    @classmethod
+    def prepare(cls, model: OnePassSDFNet, precision: Precision, device: torch.device) -> OnePassNetwork:
+        """The one-pass network stage's backend choice: compiled label kernels, or the references."""
+        return cls(prepare_one_pass(model, precision, device), _compiled())
+
+    @property
+    def head(self) -> str:
+        return self.prepared.net.head
+
+    @property
+    def inputs(self) -> int:
+        return self.prepared.net.inputs
+
+    @property
+    def precision(self) -> Precision:
+        return self.prepared.precision
+
+    def values(
+        self, big: np.ndarray, k: int, edge: int, want: np.ndarray, lo: np.ndarray, crop: tuple[int, int, int]
+    ) -> np.ndarray:
+        """``(want.sum(), 8)`` float32 ``φ/Δx`` of the coarse nodes ``want`` (S, edge, edge, edge) bool
+        of the boxes ``big`` (S, inputs, edge + 7 + 2k, …), in ``np.nonzero(want)`` order; the
+        network runs on the nodes ``lo[i] + [0, crop)`` of box ``i``."""
+        cx, cy, cz = (int(e) for e in crop)
+        if (cx, cy, cz) == (edge, edge, edge):
+            cells = big[:, :, k : k + edge + SHRINK, k : k + edge + SHRINK, k : k + edge + SHRINK]
+            return self.prepared.values(cells, want)
+        cells = np.empty((len(big), big.shape[1], cx + SHRINK, cy + SHRINK, cz + SHRINK), np.float32)
+        sub = np.empty((len(big), cx, cy, cz), np.bool_)
+        for i, (x, y, z) in enumerate(lo.tolist()):
+            cells[i] = big[i, :, k + x : k + x + cx + SHRINK, k + y : k + y + cy + SHRINK, k + z : k + z + cz + SHRINK]
+            sub[i] = want[i, x : x + cx, y : y + cy, z : z + cz]
+        return self.prepared.values(cells, sub)
+
+    def flops(self, crop: tuple[int, int, int], regions: int, head_nodes: int) -> int:
+        """FLOPs (2 per multiply-add) of one call: ``regions`` boxes of ``crop + 7`` cells, the head
+        on ``head_nodes`` coarse nodes (padded, as it runs)."""
+        if not regions:
+            return 0
+        key = (int(crop[0]), int(crop[1]), int(crop[2]))
+        got = self._macs.get(key)
+        if got is None:
+            net = self.prepared.net
+            box = tuple(e + SHRINK for e in key)
+            macs = one_pass_dense_macs(net.inputs, net.channels, net.hidden, box)
+            nodes = int(np.prod(key))
+            per_row = -(-(macs["linear0"] + macs["linear1"] + macs["linear2"]) // nodes)
+            trunk = macs["conv0"] + macs["conv1"] + macs["conv2"] + macs["conv3"]
+            got = self._macs[key] = (trunk, per_row)
         trunk_macs, per_row = got
         return 2 * (regions * trunk_macs + head_rows(head_nodes) * per_row)
 

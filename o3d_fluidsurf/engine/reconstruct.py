@@ -26,13 +26,14 @@ from o3d_fluidsurf.engine.budget import check_budget, estimate_memory
 from o3d_fluidsurf.engine.features import StaggeredFeatures, cell_features, stagger_features
 from o3d_fluidsurf.engine.infer import Inference, Inferred, feature_margin, infer, initial_values
 from o3d_fluidsurf.engine.neighbors import densities, feature_blocks
-from o3d_fluidsurf.engine.network_stage import Network
+from o3d_fluidsurf.engine.network_stage import Network, OnePassNetwork
+from o3d_fluidsurf.engine.one_pass import infer_one_pass, prepare_engine_network
 from o3d_fluidsurf.errors import InputTypeError
 from o3d_fluidsurf.kernels.memory import small_pages
 from o3d_fluidsurf.kernels.runtime import kernel_threads, set_thread_count, thread_count
-from o3d_fluidsurf.model.checkpoints import load_model
 from o3d_fluidsurf.model.inference import resolve_device, resolve_precision, torch_threads
 from o3d_fluidsurf.model.network import FluidSDFNet
+from o3d_fluidsurf.model.one_pass import OnePassSDFNet
 from o3d_fluidsurf.params import ReconstructionParams
 from o3d_fluidsurf.structures.blocks import BlockGrid, unpack_keys
 from o3d_fluidsurf.structures.particles import as_positions, check_voxel_size, crop_to_aabb, suggest_voxel_size
@@ -50,7 +51,7 @@ def reconstruct(
     voxel_size: float | None = None,
     *,
     params: ReconstructionParams | None = None,
-    model: FluidSDFNet | str | os.PathLike[str] | None = None,
+    model: FluidSDFNet | OnePassSDFNet | str | os.PathLike[str] | None = None,
     device: Device = "auto",
     threads: int | None = None,
     progress: bool = False,
@@ -64,7 +65,10 @@ def reconstruct(
     voxel_size : float or None, absolute length
         Feature cell size ``Δx``. None: :func:`suggest_voxel_size` (~2 particles/cell).
     params : ReconstructionParams or None (defaults).
-    model : FluidSDFNet, a shipped model's name ("fast", "reference", "v1"), a file's path, or None (default).
+    model : FluidSDFNet or OnePassSDFNet, a shipped model's name ("fast", "reference", "v1"), a
+        file's path, or None (default). The model's head (a checkpoint's metadata) picks the
+        inference path: per stagger, or one pass per coarse node
+        (:mod:`o3d_fluidsurf.engine.one_pass`; band skipping does not apply there).
     device : "auto", "cpu" or "cuda".
     threads : int or None, CPU threads for the network (None: torch's default).
     progress : bool, show a progress bar over the stages (tqdm, on stderr).
@@ -87,7 +91,7 @@ def reconstruct(
     torch_device = resolve_device(device)
     precision = resolve_precision(params.precision, torch_device)
     with torch_threads(threads), kernel_threads(threads), small_pages():
-        network = Network.prepare(load_model(model), precision, torch_device)
+        network = prepare_engine_network(model, params, precision, torch_device)
         with _network_pool(threads, torch_device) as pool, _Stages(progress, t_start) as stages:
             surface = run_stages(positions, dx, params, network, pool, stages)
     surface.stats["particles_dropped"] = dropped
@@ -155,13 +159,20 @@ def run_stages(
     positions: np.ndarray,
     dx: float,
     params: ReconstructionParams,
-    network: Network,
+    network: Network | OnePassNetwork,
     pool: ThreadPoolExecutor | None,
     stages: _Stages,
 ) -> FluidSurface:
-    """The stages in order, each a function of the previous ones' outputs."""
+    """The stages in order, each a function of the previous ones' outputs.
+
+    ``network`` is :func:`~o3d_fluidsurf.engine.one_pass.prepare_engine_network`'s choice:
+    a one-pass network takes the features of all staggers (or, coarse variant, the coarse
+    cells only) and :func:`~o3d_fluidsurf.engine.one_pass.infer_one_pass`.
+    """
     p = params
     compiled = network.compiled  # the kernels' one backend choice, made with the network's
+    one_pass = isinstance(network, OnePassNetwork)
+    coarse_only = not p.doubling or (isinstance(network, OnePassNetwork) and network.inputs == 1)
     with stages.stage("pruning"):
         pruned = pruning.prune(positions, dx, p, compiled=compiled)
     with stages.stage("neighbours"):
@@ -179,14 +190,14 @@ def run_stages(
         blocks = unpack_keys(keys)
         feats: StaggeredFeatures | BlockGrid = (
             stagger_features(pruned.u, inv_rho, blocks=blocks, compiled=compiled)
-            if p.doubling  # the features of all eight staggers in one pass over the particles
+            if not coarse_only  # the features of all eight staggers in one pass over the particles
             else cell_features(pruned.u, inv_rho, blocks=blocks, compiled=compiled)
         )
     with stages.stage("inference"):
         band = p.band * dx
         labels = pruned.labels if p.doubling else pruned.labels[:, ::2, ::2, ::2]
         inference = Inference(feats, pruned.tiles, labels, initial_values(labels, band), band, p, network, dx, pool)
-        run = band_skip.infer_band_skipping if p.doubling and p.band_skipping else infer
+        run = infer_one_pass if one_pass else band_skip.infer_band_skipping if p.doubling and p.band_skipping else infer
         inferred = run(inference, pruned.infer_any)
     with stages.stage("assemble"):
         out = assemble(pruned.tiles, inference.values, inference.labels, band, compiled=compiled)
@@ -204,7 +215,7 @@ def _stats(
     positions: np.ndarray,
     dx: float,
     p: ReconstructionParams,
-    network: Network,
+    network: Network | OnePassNetwork,
     pruned: pruning.PrunedTiles,
     inferred: Inferred,
     out: Assembled,
@@ -225,6 +236,7 @@ def _stats(
         "timings_s": stages.profile.seconds,  # the assemble stage's time still lands here
         "params": p.as_dict(),
         "precision": network.precision,
+        "head": network.head,
     }
     if skip is not None and p.doubling and p.band_skipping:
         stats["nodes_band_skipped"] = skip.inside + skip.outside

@@ -9,6 +9,7 @@ import os
 import warnings
 from collections.abc import Iterator, Sequence
 from dataclasses import dataclass
+from typing import TypeVar
 
 import numpy as np
 import torch
@@ -18,6 +19,10 @@ from o3d_fluidsurf.errors import InputError, InputTypeError
 from o3d_fluidsurf.kernels.runtime import use_compiled
 from o3d_fluidsurf.model.head import CompiledHead
 from o3d_fluidsurf.model.network import SHRINK, FluidSDFNet
+from o3d_fluidsurf.model.one_pass import OnePassSDFNet
+
+#: The networks :func:`prepare_model` converts (the same layers, other widths of conv0 and linear2).
+AnyNet = TypeVar("AnyNet", FluidSDFNet, OnePassSDFNet)
 
 __all__ = [
     "resolve_device",
@@ -25,6 +30,8 @@ __all__ = [
     "prepare_model",
     "prepare_network",
     "PreparedNetwork",
+    "PreparedOnePass",
+    "prepare_one_pass",
     "torch_threads",
     "run_dense",
 ]
@@ -86,9 +93,7 @@ def _compiled(device: torch.device) -> bool:
     return device.type == "cpu" and use_compiled()
 
 
-def prepare_model(
-    model: FluidSDFNet, precision: Precision, device: torch.device, *, compiled: bool | None = None
-) -> FluidSDFNet:
+def prepare_model(model: AnyNet, precision: Precision, device: torch.device, *, compiled: bool | None = None) -> AnyNet:
     """The model as inference runs it: on ``device``, in eval mode, in ``precision``.
 
     bfloat16 gets a converted copy in channels-last layout (oneDNN's fast path for
@@ -143,6 +148,41 @@ def prepare_network(model: FluidSDFNet, precision: Precision, device: torch.devi
     compiled = _compiled(device)
     net = prepare_model(model, precision, device, compiled=compiled)
     return PreparedNetwork(net, CompiledHead(net) if compiled else None, device, precision)
+
+
+@dataclass(frozen=True)
+class PreparedOnePass:
+    """A prepared one-pass model (:func:`prepare_one_pass`): torch only (the compiled head
+    of :class:`PreparedNetwork` has one output; the one-pass head has eight)."""
+
+    net: OnePassSDFNet
+    device: torch.device
+    precision: Precision
+
+    @torch.inference_mode()
+    def values(self, cells: np.ndarray, mask: np.ndarray) -> np.ndarray:
+        """:meth:`OnePassSDFNet.dense_values` on numpy boxes.
+
+        cells : (S, inputs, L, L, L) float32 (any strides); mask : (S, L−7, L−7, L−7) bool.
+        Returns (mask.sum(), 8) float32 ``φ/Δx`` in ``np.nonzero(mask)`` order.
+        """
+        nodes = (cells.shape[0],) + tuple(d - SHRINK for d in cells.shape[2:])
+        if cells.ndim != 5 or cells.shape[1] != self.net.inputs or mask.shape != nodes:
+            raise InputError(
+                f"cells must be (S, {self.net.inputs}, L, L, L) and mask (S, L−7, L−7, L−7), got {cells.shape} and {mask.shape}"
+            )
+        x = torch.from_numpy(np.ascontiguousarray(cells, dtype=np.float32)).to(self.device)
+        if self.precision == "bfloat16":
+            x = x.to(torch.bfloat16).contiguous(memory_format=torch.channels_last_3d)
+        m = torch.from_numpy(np.asarray(mask, dtype=bool)).to(self.device)
+        return self.net.dense_values(x, m).cpu().numpy()
+
+
+def prepare_one_pass(model: OnePassSDFNet, precision: Precision, device: torch.device) -> PreparedOnePass:
+    """:func:`prepare_model` for a one-pass network (bfloat16: a converted channels-last copy)."""
+    device = torch.device(device)
+    precision = resolve_precision(precision, device)
+    return PreparedOnePass(prepare_model(model, precision, device, compiled=False), device, precision)
 
 
 @contextlib.contextmanager

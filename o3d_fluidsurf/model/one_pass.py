@@ -34,7 +34,7 @@ import torch.nn.functional as F
 from torch import nn
 
 from o3d_fluidsurf.errors import ModelError
-from o3d_fluidsurf.model.network import SHRINK, WINDOW, FluidSDFNet, max_pool_2_stride_1
+from o3d_fluidsurf.model.network import SHRINK, WINDOW, FluidSDFNet, head_rows, max_pool_2_stride_1
 from o3d_fluidsurf.structures.blocks import BlockGrid
 
 __all__ = [
@@ -143,6 +143,34 @@ class OnePassSDFNet(nn.Module):
         """:meth:`dense` on the fine lattice: ``(B, inputs, L, L, L)`` → ``(B, 2(L−7), 2(L−7), 2(L−7))``;
         fine point ``f`` is fine node ``f + 8`` of the block (coarse node ``u + 4`` is fine ``2u + 8``)."""
         return interleave(self.dense(cells))
+
+    def dense_values(self, cells: torch.Tensor, mask: torch.Tensor | None = None) -> torch.Tensor:
+        """:meth:`dense` for inference (not differentiable), the head only on the nodes of ``mask``.
+
+        Parameters
+        ----------
+        cells : (B, inputs, L, L, L), float32 (or bfloat16 for a converted trunk,
+            :func:`o3d_fluidsurf.model.inference.prepare_model`).
+        mask : (B, L−7, L−7, L−7) bool or None: the coarse nodes to run the head on.
+
+        Returns
+        -------
+        (B, 8, L−7, L−7, L−7) float32, or ``(mask.sum(), 8)`` float32 in the order of
+        ``mask.nonzero()``; column ``k`` is fine node ``2n + STAGGERS[k]``.
+        """
+        x = F.relu(self.conv0(cells))
+        x = F.relu(max_pool_2_stride_1(self.conv1(x)))
+        x = F.relu(F.conv3d(x, self.conv2.weight, self.conv2.bias, dilation=2))
+        x = F.relu(F.conv3d(x, self.conv3.weight, self.conv3.bias, dilation=2))
+        x = x.movedim(1, -1)  # (B, n, n, n, C): channels last for the per-node head
+        if mask is None:
+            return self._head(x).float().movedim(-1, 1)
+        x = x[mask]
+        rows = x.shape[0]
+        padded = head_rows(rows)  # few distinct row counts (oneDNN caches a primitive per shape)
+        if padded != rows:
+            x = torch.cat([x, x.new_zeros(padded - rows, x.shape[1])])
+        return self._head(x)[:rows].float()
 
     def _head(self, x: torch.Tensor) -> torch.Tensor:
         x = torch.tanh(self.linear0(x).to(self.linear1.weight.dtype))

@@ -25,6 +25,7 @@ from o3d_fluidsurf.sequence.frames import Frame, FrameResult
 
 if TYPE_CHECKING:  # pragma: no cover
     from o3d_fluidsurf.model.network import FluidSDFNet
+    from o3d_fluidsurf.model.one_pass import OnePassSDFNet
 
 
 @dataclasses.dataclass(frozen=True)
@@ -36,7 +37,7 @@ class ModelRef:
     blob: bytes | None = None
 
     @classmethod
-    def of(cls, model: FluidSDFNet | str | os.PathLike[str] | None) -> ModelRef:
+    def of(cls, model: FluidSDFNet | OnePassSDFNet | str | os.PathLike[str] | None) -> ModelRef:
         from o3d_fluidsurf.model import registry
 
         if model is None:
@@ -48,12 +49,13 @@ class ModelRef:
             from o3d_fluidsurf.model.checkpoints import load_model
 
             path, _ = registry.resolve(model)
-            load_model(model)
+            load_model(model, None)  # any head: the engine checks it against the parameters
             absolute = os.path.abspath(os.fspath(path))
             return cls(f"path:{absolute}", path=absolute)
         from o3d_fluidsurf.model.network import FluidSDFNet
+        from o3d_fluidsurf.model.one_pass import OnePassSDFNet
 
-        if isinstance(model, FluidSDFNet):
+        if isinstance(model, (FluidSDFNet, OnePassSDFNet)):
             import torch
 
             buf = _io.BytesIO()
@@ -63,18 +65,18 @@ class ModelRef:
         from o3d_fluidsurf.errors import ModelError
 
         raise ModelError(
-            f"model must be a FluidSDFNet, a shipped model's name ({registry.choices_text()}), a path to a model "
+            f"model must be a FluidSDFNet or OnePassSDFNet, a shipped model's name ({registry.choices_text()}), a path to a model "
             f"file or None, got {type(model).__name__}"
         )
 
-    def load(self) -> FluidSDFNet:
+    def load(self) -> FluidSDFNet | OnePassSDFNet:
         from o3d_fluidsurf.model.checkpoints import load_model
 
         if self.blob is not None:
             import torch
 
             return torch.load(_io.BytesIO(self.blob), weights_only=False).eval()
-        return load_model(self.path)
+        return load_model(self.path, None)
 
 
 @dataclasses.dataclass(frozen=True)
@@ -100,7 +102,7 @@ class FrameTask:
 
 # Per worker process: the loaded models (so each is read once per worker) and the torch
 # thread count its executor chose.
-_MODELS: dict[str, FluidSDFNet] = {}
+_MODELS: dict[str, FluidSDFNet | OnePassSDFNet] = {}
 
 
 _WORKER_THREADS: int | None = None

@@ -36,6 +36,7 @@ from o3d_fluidsurf.sequence.frames import (
 
 if TYPE_CHECKING:  # pragma: no cover
     from o3d_fluidsurf.model.network import FluidSDFNet
+    from o3d_fluidsurf.model.one_pass import OnePassSDFNet
 
 
 # --------------------------------------------------------------------------- running
@@ -205,7 +206,7 @@ def reconstruct_sequence(
     voxel_size: float | None = None,
     *,
     params: ReconstructionParams | None = None,
-    model: FluidSDFNet | str | os.PathLike[str] | None = None,
+    model: FluidSDFNet | OnePassSDFNet | str | os.PathLike[str] | None = None,
     jobs: int = 1,
     scheduler: Any = None,
     dask_local: int | None = None,

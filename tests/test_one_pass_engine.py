@@ -1,0 +1,172 @@
+"""The engine's one-pass path (issue #24, item 3): the features the model sees, its values
+against the per-node form, the head check, and the staggered path left as it was."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+import torch
+
+import o3d_fluidsurf as fs
+from o3d_fluidsurf.engine import one_pass as engine_one_pass
+from o3d_fluidsurf.engine.features import StaggeredFeatures, cell_features, stagger_features
+from o3d_fluidsurf.engine.neighbors import particle_density
+from o3d_fluidsurf.engine.network_stage import Network, OnePassNetwork
+from o3d_fluidsurf.engine.one_pass import prepare_engine_network
+from o3d_fluidsurf.errors import ModelError
+from o3d_fluidsurf.kernels.runtime import reference_kernels
+from o3d_fluidsurf.model.checkpoints import save_checkpoint
+from o3d_fluidsurf.model.one_pass import STAGGERS, OnePassSDFNet
+from tests.conftest import ball_particles
+
+DX = 0.05
+
+
+@pytest.fixture(scope="module")
+def ball() -> np.ndarray:
+    return ball_particles(6000, 0.3)
+
+
+def _net(inputs: int) -> OnePassSDFNet:
+    torch.manual_seed(inputs)
+    return OnePassSDFNet(inputs, (8, 16, 16, 32), (32, 16)).eval()
+
+
+def _spy(monkeypatch: pytest.MonkeyPatch) -> list:
+    """Record every one-pass job's shared context and job (the engine's own features)."""
+    seen: list = []
+    real = engine_one_pass.run_one_pass_job
+
+    def spy(ctx, job):
+        seen.append((ctx, job))
+        return real(ctx, job)
+
+    monkeypatch.setattr(engine_one_pass, "run_one_pass_job", spy)
+    return seen
+
+
+@pytest.mark.parametrize("compiled", [True, False])
+def test_gathered_channels_are_the_staggers_boxes_bit_for_bit(ball, compiled):
+    u = ball / DX + 20.0
+    feats = stagger_features(u, 1.0 / particle_density(u))
+    rng = np.random.default_rng(1)
+    lows = rng.integers(int(u.min()) - 12, int(u.max()) + 4, size=(40, 3))
+    got = feats.gather_channels(lows, 19, compiled=compiled, parallel=compiled)
+    assert got.shape == (40, 8, 19, 19, 19) and got.dtype == np.float32
+    for k, abc in enumerate(STAGGERS):
+        want = feats.stagger(abc).gather_boxes(lows, 19)
+        assert np.array_equal(got[:, k], want), abc  # bit for bit (NaN-free features)
+
+
+def test_coarse_features_are_stagger_000_bit_for_bit(ball):
+    u = ball / DX + 20.0
+    inv_rho = 1.0 / particle_density(u)
+    staggered = stagger_features(u, inv_rho)
+    for compiled in (True, False):
+        coarse = cell_features(u, inv_rho, blocks=staggered.coords, compiled=compiled)
+        s0 = stagger_features(u, inv_rho, blocks=staggered.coords, compiled=compiled).stagger((0, 0, 0))
+        assert np.array_equal(coarse.keys, s0.keys)
+        assert np.array_equal(coarse.data, s0.data)
+
+
+@pytest.mark.parametrize("inputs", [8, 1])
+def test_engine_feeds_the_staggers_features(ball, inputs, monkeypatch):
+    """In a reconstruction, the boxes the jobs read are the staggered path's (or stagger (0, 0, 0)'s)."""
+    import o3d_fluidsurf.engine.reconstruct as engine_reconstruct
+
+    seen = _spy(monkeypatch)
+    coarse_calls: list = []
+    real_cells = engine_reconstruct.cell_features
+
+    def cells_spy(u, inv_rho, **kw):
+        out = real_cells(u, inv_rho, **kw)
+        coarse_calls.append((u, inv_rho, kw["blocks"], out))
+        return out
+
+    monkeypatch.setattr(engine_reconstruct, "cell_features", cells_spy)
+    fs.reconstruct(ball, DX, model=_net(inputs), device="cpu")
+    assert seen
+    if inputs == 1:  # features once, on the coarse lattice: stagger (0, 0, 0)'s, bit for bit
+        ((u, inv_rho, blocks, coarse),) = coarse_calls
+        assert seen[0][0].feats is coarse
+        s0 = stagger_features(u, inv_rho, blocks=blocks).stagger((0, 0, 0))
+        assert np.array_equal(coarse.keys, s0.keys) and np.array_equal(coarse.data, s0.data)
+        return
+    assert not coarse_calls
+    for ctx, job in seen[:4]:
+        assert isinstance(ctx.feats, StaggeredFeatures)
+        edge = job.members.shape[1] * ctx.tile
+        lows, size = job.origins - 4 - ctx.k, edge + 7 + 2 * ctx.k
+        got = ctx.feats.gather_channels(lows, size)
+        for k, abc in enumerate(STAGGERS):  # what the staggered path's job of stagger abc gathers
+            assert np.array_equal(got[:, k], ctx.feats.stagger(abc).gather_boxes(lows, size))
+
+
+@pytest.mark.parametrize("inputs", [8, 1])
+def test_engine_dense_output_matches_per_node_form(ball, inputs, monkeypatch):
+    net = _net(inputs)
+    seen = _spy(monkeypatch)
+    surface = fs.reconstruct(ball, DX, model=net, device="cpu")
+    assert surface.voxel_size == pytest.approx(DX / 2) and surface.stats["head"] == net.head
+    feats = seen[0][0].feats
+    g = surface.grid
+    blk, i, j, l = np.nonzero(np.abs(g.data) < 0.95 * surface.band)  # inferred, not clamped
+    assert blk.size > 100
+    pick = np.random.default_rng(0).choice(blk.size, 200, replace=False)
+    fine = g.coords[blk[pick]] * g.block + np.stack([i, j, l], 1)[pick]  # local fine nodes
+    n, abc = np.floor_divide(fine, 2), fine % 2
+    if inputs == 8:
+        windows = feats.gather_channels(n - 4, 8)
+    else:
+        windows = feats.gather_boxes(n - 4, 8)[:, None]
+    with torch.no_grad():
+        out = net(torch.from_numpy(windows)).numpy()
+    k = 4 * abc[:, 0] + 2 * abc[:, 1] + abc[:, 2]
+    want = out[np.arange(len(k)), k] * DX
+    got = g.data[blk[pick], i[pick], j[pick], l[pick]]
+    np.testing.assert_allclose(got, want, rtol=1e-4, atol=1e-6 * DX)
+
+
+def test_compiled_and_reference_label_kernels_agree(ball):
+    net = _net(8)
+    a = fs.reconstruct(ball, DX, model=net, device="cpu")
+    with reference_kernels():
+        b = fs.reconstruct(ball, DX, model=net, device="cpu")
+    assert np.array_equal(a.grid.keys, b.grid.keys)
+    np.testing.assert_allclose(a.grid.data, b.grid.data, atol=1e-6)
+    assert a.stats["nodes_inferred"] == b.stats["nodes_inferred"]
+
+
+def test_head_that_does_not_match_the_engine_is_one_model_error(ball, tmp_path):
+    path = save_checkpoint(_net(8), tmp_path / "one_pass.pt")
+    with pytest.raises(ModelError) as err:
+        fs.reconstruct(ball, DX, model=str(path), params=fs.ReconstructionParams(doubling=False), device="cpu")
+    msg = str(err.value)
+    assert "'one_pass'" in msg and "'stagger'" in msg and str(path) in msg
+    with pytest.raises(ModelError, match="'one_pass_coarse'.*'stagger'"):
+        fs.reconstruct(ball, DX, model=_net(1), params=fs.ReconstructionParams(doubling=False), device="cpu")
+    # a head this library does not know: named, with the heads it reads
+    payload = torch.load(path, weights_only=False)
+    payload["head"] = "one_pass_x4"
+    torch.save(payload, tmp_path / "bogus.pt")
+    with pytest.raises(ModelError, match="one_pass_x4.*stagger"):
+        fs.reconstruct(ball, DX, model=str(tmp_path / "bogus.pt"), device="cpu")
+
+
+def test_the_checkpoint_chooses_the_path(random_model, tmp_path):
+    params = fs.ReconstructionParams()
+    cpu = torch.device("cpu")
+    assert isinstance(prepare_engine_network(random_model, params, "float32", cpu), Network)
+    path = save_checkpoint(_net(1), tmp_path / "coarse.pt")
+    chosen = prepare_engine_network(str(path), params, "float32", cpu)
+    assert isinstance(chosen, OnePassNetwork) and chosen.head == "one_pass_coarse" and chosen.inputs == 1
+
+
+def test_staggered_path_unchanged(ball, random_model):
+    """A v1-style model still takes the per-stagger path with band skipping, values as before:
+    the same as running the eight staggers without band skipping wherever both infer."""
+    s = fs.reconstruct(ball, DX, model=random_model, device="cpu")
+    assert s.stats["head"] == "stagger" and "nodes_band_skipped" in s.stats
+    plain = fs.reconstruct(ball, DX, model=random_model, params=fs.ReconstructionParams(band_skipping=False))
+    assert np.array_equal(s.grid.keys, plain.grid.keys)
+    np.testing.assert_array_equal(s.grid.data, plain.grid.data)
