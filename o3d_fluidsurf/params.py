@@ -77,7 +77,9 @@ class ReconstructionParams:
         would clamp them. In-band values and meshes agree with ``False`` (full
         inference, bit for bit the previous behaviour) to within 10⁻⁵·Δx
         (``docs/performance.md``, "Band skipping"). It saves work only where the
-        network's values pass the band, i.e. with ``band`` below about 3.
+        network's values pass the band, i.e. with ``band`` below about 3. Ignored for
+        one-pass models (:mod:`o3d_fluidsurf.engine.one_pass`), which compute a coarse
+        node's eight fine values in one pass.
     band_skip_lipschitz : float, dimensionless
         The bound ``L`` on ``|φ(p) − φ(q)| / |p − q|`` the skipping assumes: the
         largest measured over neighbouring nodes on the test scenes and real frames,
