@@ -84,7 +84,15 @@ def test_engine_feeds_the_staggers_features(ball, inputs, monkeypatch):
         return out
 
     monkeypatch.setattr(engine_reconstruct, "cell_features", cells_spy)
-    fs.reconstruct(ball, DX, model=_net(inputs), device="cpu")
+    fed: list = []  # the boxes each job hands the network (jobs run one at a time: threads=1)
+    real_values = OnePassNetwork.values
+
+    def values_spy(self, big, *args):
+        fed.append((len(seen) - 1, np.array(big)))  # the job running now
+        return real_values(self, big, *args)
+
+    monkeypatch.setattr(OnePassNetwork, "values", values_spy)
+    fs.reconstruct(ball, DX, model=_net(inputs), device="cpu", threads=1)
     assert seen
     if inputs == 1:  # features once, on the coarse lattice: stagger (0, 0, 0)'s, bit for bit
         ((u, inv_rho, blocks, coarse),) = coarse_calls
@@ -93,13 +101,16 @@ def test_engine_feeds_the_staggers_features(ball, inputs, monkeypatch):
         assert np.array_equal(coarse.keys, s0.keys) and np.array_equal(coarse.data, s0.data)
         return
     assert not coarse_calls
-    for ctx, job in seen[:4]:
+    assert fed
+    for i, boxes in fed:
+        ctx, job = seen[i]
+        # what the staggered path's job of stagger abc gathers at the same lows, as channels
         assert isinstance(ctx.feats, StaggeredFeatures)
         edge = job.members.shape[1] * ctx.tile
         lows, size = job.origins - 4 - ctx.k, edge + 7 + 2 * ctx.k
-        got = ctx.feats.gather_channels(lows, size)
-        for k, abc in enumerate(STAGGERS):  # what the staggered path's job of stagger abc gathers
-            assert np.array_equal(got[:, k], ctx.feats.stagger(abc).gather_boxes(lows, size))
+        want = np.stack([ctx.feats.stagger(abc).gather_boxes(lows, size) for abc in STAGGERS], axis=1)
+        known = {w.tobytes() for w in want}
+        assert boxes.shape[1:] == want.shape[1:] and all(b.tobytes() in known for b in boxes)
 
 
 @pytest.mark.parametrize("inputs", [8, 1])
