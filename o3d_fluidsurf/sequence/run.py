@@ -39,6 +39,7 @@ if TYPE_CHECKING:  # pragma: no cover
     import numpy as np
 
     from o3d_fluidsurf.model.network import FluidSDFNet
+    from o3d_fluidsurf.model.one_pass import OnePassSDFNet
 
 
 # --------------------------------------------------------------------------- running
@@ -219,7 +220,7 @@ def reconstruct_sequence(
     voxel_size: float | None = None,
     *,
     params: ReconstructionParams | None = None,
-    model: FluidSDFNet | str | os.PathLike[str] | None = None,
+    model: FluidSDFNet | OnePassSDFNet | str | os.PathLike[str] | None = None,
     jobs: int = 1,
     scheduler: Any = None,
     dask_local: int | None = None,
