@@ -472,3 +472,13 @@ def test_signals_at_20_moments_of_a_sequence(tmp_path: Path, sig: int) -> None:
         r = _interrupt_at(args, sig, rng.uniform(0.5, 20.0))
         out.mkdir(exist_ok=True)
         _check_after_signal(out, r, sig, args)
+
+
+def test_a_worker_whose_parent_died_while_it_started_exits_at_once() -> None:
+    """The parent's PID is handed down: a worker re-parented before its set-up still sees the death."""
+    dead = subprocess.Popen([sys.executable, "-c", "pass"])
+    dead.wait()
+    code = f"from o3d_fluidsurf.sequence.watchdog import die_with_parent; die_with_parent({dead.pid}); import time; time.sleep(30)"
+    t0 = time.monotonic()
+    r = subprocess.run([sys.executable, "-c", code], cwd=ROOT, timeout=60)
+    assert r.returncode == 128 + signal.SIGKILL and time.monotonic() - t0 < 20

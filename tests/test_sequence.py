@@ -555,7 +555,8 @@ def job():
 
 if __name__ == "__main__":
     from o3d_fluidsurf.sequence.executors import _worker_init
-    with mp.get_context("spawn").Pool(1, initializer=_worker_init, initargs=(1,)) as pool:
+    import os
+    with mp.get_context("spawn").Pool(1, initializer=_worker_init, initargs=(1, os.getpid())) as pool:
         print("result", pool.apply(job))
 """
     )

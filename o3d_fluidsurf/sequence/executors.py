@@ -24,7 +24,7 @@ from o3d_fluidsurf.kernels.runtime import thread_env
 from o3d_fluidsurf.ops.mesh_options import MeshOptions
 from o3d_fluidsurf.params import ReconstructionParams
 from o3d_fluidsurf.sequence.frames import Frame, FrameResult
-from o3d_fluidsurf.sequence.watchdog import die_with_parent
+from o3d_fluidsurf.sequence.watchdog import PARENT_ENV, die_with_parent
 
 if TYPE_CHECKING:  # pragma: no cover
     from o3d_fluidsurf.model.network import FluidSDFNet
@@ -131,7 +131,7 @@ def _one_line_warning(
     sys.stderr.write(f"o3d-fluidsurf: warning: {' '.join(str(message).split())}\n")
 
 
-def _worker_init(threads: int) -> None:
+def _worker_init(threads: int, parent: int) -> None:
     """Initializer of spawned worker processes: cap every thread pool before it starts;
     end with the parent; SIGTERM removes the frame's staged outputs and exits."""
     global _WORKER_THREADS
@@ -143,7 +143,7 @@ def _worker_init(threads: int) -> None:
     # Ctrl-C reaches the whole process group: the parent decides, and stops the workers
     signal.signal(signal.SIGINT, signal.SIG_IGN)
     signal.signal(signal.SIGTERM, _on_sigterm)
-    die_with_parent()
+    die_with_parent(parent)
     os.environ.update(thread_env(threads))
     if "numba" in sys.modules:
         # Importing this initializer imported numba with the default thread count. numba
@@ -328,7 +328,7 @@ class _ProcessExecutor(FrameExecutor):
             max_workers=jobs,
             mp_context=multiprocessing.get_context("spawn"),
             initializer=_worker_init,
-            initargs=(threads,),
+            initargs=(threads, os.getpid()),
         )
         self.description = f"on {jobs} worker processes × {threads} torch thread{'s' if threads > 1 else ''}"
 
@@ -381,7 +381,7 @@ class _DaskExecutor(FrameExecutor):
                     host="127.0.0.1",
                     dashboard_address=None,
                     silence_logs=logging.ERROR,
-                    env=thread_env(self.threads),
+                    env={**thread_env(self.threads), PARENT_ENV: str(os.getpid())},
                 )
             self.client = distributed.Client(self.cluster)
             self.workers = n_local
