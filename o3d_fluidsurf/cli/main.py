@@ -59,7 +59,7 @@ from o3d_fluidsurf.cli.safety import (
 from o3d_fluidsurf.cli.sequence import add_sequence_parser
 from o3d_fluidsurf.errors import FluidSurfError, InputWarning, Interrupted, OutputBusyError
 
-__all__ = ["main", "build_parser", "DEBUG_ENV"]
+__all__ = ["main", "run", "build_parser", "DEBUG_ENV"]
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -140,10 +140,19 @@ def _cmd_warmup(args: argparse.Namespace) -> int:
     return 0
 
 
-def main(argv: Sequence[str] | None = None) -> int:
-    """Run the command line; returns the exit status instead of exiting."""
-    with interrupts_as_exceptions(), one_line_warnings():
+def main(argv: Sequence[str] | None = None, *, exiting: bool = False) -> int:
+    """Run the command line; returns the exit status instead of exiting.
+
+    ``exiting``: the process ends right after (what :func:`run` passes); SIGINT and
+    SIGTERM are then ignored once the work is done instead of restored.
+    """
+    with interrupts_as_exceptions(exiting), one_line_warnings():
         return _run(argv)
+
+
+def run() -> None:
+    """The ``o3d-fluidsurf`` console script and ``python -m o3d_fluidsurf``: exit with :func:`main`'s status."""
+    raise SystemExit(main(exiting=True))
 
 
 def _run(argv: Sequence[str] | None) -> int:

@@ -38,10 +38,15 @@ _READ_ONLY = {errno.EACCES, errno.EPERM, errno.EROFS}
 
 
 @contextlib.contextmanager
-def interrupts_as_exceptions() -> Iterator[None]:
+def interrupts_as_exceptions(exiting: bool = False) -> Iterator[None]:
     """SIGINT and SIGTERM raise :class:`~o3d_fluidsurf.errors.Interrupted` in the main
     thread, so the ``with`` blocks of the staged outputs remove them on the way out. A
-    second signal while the first unwinds is ignored (the clean-up finishes)."""
+    second signal while the first unwinds is ignored (the clean-up finishes).
+
+    ``exiting``: the process ends after the block (the console script), so both signals
+    are ignored afterwards instead of restored: one arriving while the interpreter shuts
+    down must not turn a finished run into a killed one.
+    """
     from o3d_fluidsurf.errors import Interrupted
 
     if threading.current_thread() is not threading.main_thread():
@@ -60,7 +65,7 @@ def interrupts_as_exceptions() -> Iterator[None]:
         yield
     finally:
         for s, h in old.items():
-            signal.signal(s, h)
+            signal.signal(s, signal.SIG_IGN if exiting else h)
 
 
 @contextlib.contextmanager
