@@ -300,6 +300,7 @@ def _print_written(
 
 
 def _cmd_reconstruct(args: argparse.Namespace) -> int:
+    from o3d_fluidsurf.formats.checks import remove_stale_temp_files
     from o3d_fluidsurf.formats.particle_files import read_particles
 
     t0 = time.perf_counter()
@@ -353,6 +354,7 @@ def _cmd_reconstruct(args: argparse.Namespace) -> int:
         mesh_options=mesh_options,
     )
     _print_written(args, vdb_path, surface, len(positions), particles, params, time.perf_counter() - t0)
+    remove_stale_temp_files([vdb_path] + ([args.mesh] if args.mesh is not None else []))  # see _check_outputs
     if smooth_line is not None:
         print(smooth_line)
     report = surface.stats.get("mesh") if mesh_options is not None else None

@@ -321,6 +321,10 @@ def _generate(
     is refused, and stale temporaries are only removed while this run holds the lock."""
     with output_lock(_output_folders(frame_list, (plan_args["vdb"], plan_args["mesh"])), "sequence"):
         yield from _planned(frame_list, voxel_size, plan_args, executor_args, on_start)
+        # again at the end: a killed run's workers can outlive it by a moment, and their
+        # temporaries count as live while they do
+        patterns = [p for p in (plan_args["vdb"], plan_args["mesh"]) if p is not None]
+        remove_stale_temp_files([output_path(p, f) for f in frame_list for p in patterns])
 
 
 def _planned(
