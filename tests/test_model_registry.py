@@ -16,6 +16,7 @@ from o3d_fluidsurf.errors import ModelError
 from o3d_fluidsurf.model import registry
 from o3d_fluidsurf.model.checkpoints import default_model_path, load_model, save_checkpoint
 from o3d_fluidsurf.model.network import FluidSDFNet
+from o3d_fluidsurf.model.one_pass import OnePassSDFNet, head_of
 
 DATA = Path(__file__).parent / "data"
 VTK_125 = DATA / "free_particles_125_particles.vtk"
@@ -45,9 +46,25 @@ def test_every_shipped_file_matches_its_entry():
     for e in registry.MODELS.values():
         path = registry.weights_dir() / e.file
         assert hashlib.sha256(path.read_bytes()).hexdigest() == e.sha256, e.name
-        net, _ = fs.load_checkpoint(path)
+        net, meta = fs.load_checkpoint(path, None)
         assert tuple(net.channels) == e.channels and tuple(net.hidden) == e.hidden, e.name
+        assert meta.get("head", "stagger") == e.head == head_of(net), e.name
         assert path.stat().st_size < 5 * 1024**2
+
+
+@needs_weights
+def test_shipped_one_pass_members_load_by_their_head():
+    """The one-pass members (issue #24) are found by name; a caller of the staggered head
+    gets one ModelError naming both heads, the engine (any head) gets the network."""
+    one_pass = [e for e in registry.MODELS.values() if e.head != "stagger"]
+    assert {e.name for e in one_pass} >= {"onepass-reference", "onepass-half"}
+    assert registry.MODELS[registry.DEFAULT].head == "stagger"
+    for e in one_pass:
+        net = load_model(e.name, None)
+        assert isinstance(net, OnePassSDFNet) and head_of(net) == e.head and not net.training
+        with pytest.raises(ModelError, match="stagger") as err:
+            load_model(e.name)
+        assert e.head in str(err.value)
 
 
 def test_registry_imports_no_torch():

@@ -66,12 +66,22 @@ HALF_WIDTHS = ((8, 16, 16, 32), (32, 16))
 _V2 = "v2 family, {}: data_specs/v2_small.yaml{} (training/MODEL_CARD.md)"
 
 
+_ONEPASS = (
+    "one-pass family (issue #24), {}: data_specs/onepass_small.yaml (fine targets), {:,} steps, "
+    "cosine from 1e-3, K on the 6³ fine lattice, seed 0 (training/MODEL_CARD.md)"
+)
+
+
 def _member(
-    name: str, widths: tuple[tuple[int, int, int, int], tuple[int, int]], sha256: str, description: str
+    name: str,
+    widths: tuple[tuple[int, int, int, int], tuple[int, int]],
+    sha256: str,
+    description: str,
+    head: str = "stagger",
 ) -> ModelEntry:
     """The entry of member ``name`` (weight file ``NAME.pt``, the first model's ``default.pt``)."""
     file = "default.pt" if name == "v1" else f"{name}.pt"
-    return ModelEntry(name, file, widths[0], widths[1], sha256, description)
+    return ModelEntry(name, file, widths[0], widths[1], sha256, description, head)
 
 
 #: The members, in order from the reference widths to the cheapest.
@@ -112,6 +122,20 @@ MODELS: dict[str, ModelEntry] = {
             W12_WIDTHS,
             "5243e3247c16685a1ca1c9c5d9c3ab175621a50671aae920c4c595bb1bfabbc4",
             _V2.format("three-quarter widths", ", 4,500 steps, cosine from 1e-3, seed 0"),
+        ),
+        _member(
+            "onepass-reference",
+            REFERENCE_WIDTHS,
+            "1a6aa10c3f63d57da868234640b3388a683f20bfde61e1acedc3ad4b38f3a1d2",
+            _ONEPASS.format("reference widths, 8 input channels (the staggers), 8 fine outputs", 3500),
+            "one_pass",
+        ),
+        _member(
+            "onepass-half",
+            HALF_WIDTHS,
+            "016c1033ac6d5ec66de25bcc82f563c0f2481b92b4e28b167a841960988a509a",
+            _ONEPASS.format("half widths, 8 input channels (the staggers), 8 fine outputs", 5500),
+            "one_pass",
         ),
     )
 }

@@ -291,7 +291,7 @@ def _worker_ours(spec: Mapping[str, Any]) -> dict[str, Any]:
     threads = int(spec["threads"])
     torch.set_num_threads(threads)
     params = fs.ReconstructionParams(precision=spec["precision"])
-    model = fs.load_model(spec.get("model"))
+    model = fs.load_model(spec.get("model"), None)  # any head (issue #24): the engine follows it
     out: dict[str, Any] = {"cases": []}
 
     def one(points: np.ndarray, dx: float, vdb_dir: str) -> dict[str, Any]:

@@ -312,7 +312,7 @@ def register_models(specs: Iterable[str | os.PathLike[str]]) -> list[str]:
     for spec in specs:
         label = model_label(spec)
         path, shipped = registry.resolve(spec)
-        load_model(spec)  # validate now: corrupt or foreign files fail before any experiment
+        load_model(spec, None)  # any head; validate now: corrupt or foreign files fail before any experiment
         digest = hashlib.sha256(path.read_bytes()).hexdigest()
         if label in labels or (label in MODEL_SPECS and MODEL_SPECS[label]["sha256"] != digest):
             raise InputError(f"two models would both be labelled {label!r}; rename one of the files")
