@@ -158,6 +158,57 @@ def test_no_holes_gate_only_where_splashsurf_has_none():
     assert not F.gates(rows, ["ours-x"])["ours-x"]["no T/2 holes where splashsurf has none"]["pass"]
 
 
+def test_one_pass_speed_unit_counts_per_fine_node(tmp_path):
+    """A one-pass model (issue #24) goes through the family's speed unit; its dense count
+    is per fine node (8 per coarse node), so it compares with a staggered model's."""
+    from o3d_fluidsurf.model.one_pass import OnePassSDFNet
+
+    torch = pytest.importorskip("torch")
+    torch.manual_seed(0)
+    path = save_checkpoint(OnePassSDFNet(8).eval(), tmp_path / "op.pt")
+    s = F._speed(str(path), F.CONFIGS["tiny"]["speed"])
+    assert s["head"] == "one_pass" and s["nodes_inferred"] > 0
+    # ~1/8 of a staggered pass per fine node (+ conv0's 8 inputs, the 8-wide last layer)
+    assert 74_177.9 / 10 < s["dense_flops_per_node"] < 74_177.9 / 6
+
+
+def test_monotone_allows_one_frame_specks():
+    assert F.monotone_but_specks([16, 16, 2, 1]) == (True, [])
+    assert F.monotone_but_specks([30, 32, 4, 1]) == (True, [1])
+    assert F.monotone_but_specks([30, 32, 33, 1]) == (False, [])
+    assert F.monotone_but_specks([16, 26, 9, 1]) == (False, [])  # 10 more pieces than the line's 16: no speck
+    assert F.monotone_but_specks([209, 215, 150]) == (True, [1])  # 6 ≤ 5 % of 209
+    assert F.monotone_but_specks([5, 3, 4]) == (False, [])  # a rise in the last frame is no speck
+    assert F.monotone_but_specks([5, None, 4]) == (False, [])
+
+
+def test_gates_24_on_the_issue_rules():
+    rows = [
+        _row("ours-v1", e=0.30, jitter=0.010),
+        _row("ours-good", e=0.29, rms=0.105, jitter=0.014),
+        _row("ours-bad", e=0.33, rms=0.12, jitter=0.016, radius=0.8, sheet=0.1),
+        _row("splashsurf", e=0.3, jitter=0.05, model=False),
+    ]
+    for r in rows[:3]:
+        r.update(torus_rms=0.07, cylinder_rms=0.10)
+    comps = {"ours-good": {"line": [30, 32, 4, 1], "plane": [9, 5, 1]}}
+    spray = {"ours-v1": {"pieces": 300, "handles": 120}, "ours-good": {"pieces": 600, "handles": 20}}
+    spray["ours-bad"] = {"pieces": 200, "handles": 20}
+    g = F.gates_24(rows, ["ours-v1", "ours-good", "ours-bad"], comps, spray)
+    assert F.passes_all(g["ours-good"]), g["ours-good"]
+    assert "speck at frame 1" in g["ours-good"]["merging monotone (one-frame speck allowed), no sheet holes"]["why"]
+    assert not any(v["pass"] for v in g["ours-bad"].values()), g["ours-bad"]
+    # E 1.1x splashsurf's fails even when the mean beats v1's; jitter over 0.33x splashsurf fails
+    rows[1] = {**_row("ours-good", e=0.29, jitter=0.0175), "torus_rms": 0.07, "cylinder_rms": 0.10}
+    rows[1]["E_sphere"]["frames"]["1.5"] = 0.33
+    g = F.gates_24(rows, ["ours-good"], comps, spray)["ours-good"]
+    assert g["Enright: every frame <= 1.05x splashsurf, mean <= v1"]["pass"] is False
+    assert g["jitter <= 1.5x v1 and <= 0.33x splashsurf"]["pass"] is False
+    assert F.gates_24(rows, ["ours-good"])["ours-good"]["spray (200 K dam break): handles <= v1, pieces >= v1"][
+        "pass"
+    ] is None
+
+
 # --------------------------------------------------------------------------- the table, end to end
 @pytest.mark.slow
 def test_family_tiny_end_to_end(tmp_path, random_model, clean_model_methods):

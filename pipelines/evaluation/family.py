@@ -24,7 +24,11 @@ becomes the method ``ours-<name>`` (:func:`common.register_models`) and is measu
   pieces (the spray's droplets) and handles, and a picture of every method side by side.
 
 ``gates`` applies issue #16's acceptance to every model against a reference model
-(``v1``) and splashsurf. Results are cached per unit like every experiment here.
+(``v1``) and splashsurf; ``gates_24`` issue #24's gates for the default (they replace
+#16's; the spray gate reads ``<out>/family/spray.json``, written by
+``python -m pipelines.investigations.spray_topology --json``). One-pass models (issue #24)
+are measured like the others; their FLOPs per node are per fine node. Results are cached
+per unit like every experiment here.
 """
 
 from __future__ import annotations
@@ -77,9 +81,11 @@ def _speed(model: str, cfg: dict[str, Any]) -> dict[str, Any]:
     from o3d_fluidsurf.engine.reconstruct import reconstruct
     from o3d_fluidsurf.model.checkpoints import load_model
     from o3d_fluidsurf.model.network import SHRINK, dense_macs
+    from o3d_fluidsurf.model.one_pass import HEAD_STAGGER, head_of, one_pass_dense_macs
     from training.shapes import Sphere
 
-    net = load_model(model)
+    net = load_model(model, None)  # any head: the engine follows the checkpoint's (issue #24)
+    head = head_of(net)
     dx = cfg["dx"]
     pts = C.sample_volume(Sphere(np.array([0.5, 0.5, 0.5]), cfg["radius"]), dx, cfg["ppc"], cfg["seed"])
     reconstruct(pts[: max(len(pts) // 20, 50)], dx, model=net, progress=False)  # compile and warm up
@@ -94,7 +100,12 @@ def _speed(model: str, cfg: dict[str, Any]) -> dict[str, Any]:
     assert best is not None
     st = best["stats"]
     box = 64
-    macs = sum(dense_macs(net.channels, net.hidden, (box, box, box)).values())
+    if head == HEAD_STAGGER:
+        macs = sum(dense_macs(net.channels, net.hidden, (box, box, box)).values())
+        fine_per_node = 1  # one output per node of the dense box
+    else:  # one pass: 8 fine values per coarse node of the box
+        macs = sum(one_pass_dense_macs(net.inputs, net.channels, net.hidden, (box, box, box)).values())
+        fine_per_node = 8
     nodes = int(st["nodes_inferred"])
     return {
         "channels": list(net.channels),
@@ -104,7 +115,8 @@ def _speed(model: str, cfg: dict[str, Any]) -> dict[str, Any]:
         "nodes_computed": int(st["nodes_computed"]),
         "network_flops": int(st["network_flops"]),
         "flops_per_node": float(st["network_flops"]) / max(nodes, 1),
-        "dense_flops_per_node": 2.0 * macs / (box - SHRINK) ** 3,
+        "head": head,
+        "dense_flops_per_node": 2.0 * macs / (fine_per_node * (box - SHRINK) ** 3),
         "inference_s": best["inference_s"],
         "wall_s": best["wall_s"],
         "nodes_per_s_inference": nodes / best["inference_s"],
@@ -307,12 +319,32 @@ def run(
         "collision": collision,
         "rows": rows,
         "gates": gates(rows, labels),
+        "gates_24": gates_24(rows, labels, merge_components(experiments), load_spray(fam / "spray.json")),
     }
     _sheet_picture(experiments["enright"], [*labels, *[b for b in ("splashsurf",) if b in methods]], fam)
     _collision_picture(collision, methods, fam)
     C.write_json(fam / "summary.json", summary)
     C.write_csv(fam / "family.csv", [_flat(r) for r in rows])
     return summary
+
+
+def merge_components(experiments: dict[str, Any]) -> dict[str, dict[str, list[int | None]]]:
+    """method -> case -> the merging experiment's component count per frame."""
+    out: dict[str, dict[str, list[int | None]]] = {}
+    for case, per in experiments["merging"]["cases"].items():
+        for m, res in per.items():
+            out.setdefault(m, {})[case] = list(res.get("components") or [])
+    return out
+
+
+def load_spray(path: Path) -> dict[str, dict[str, Any]] | None:
+    """The spray-topology rows (``spray_topology --json``) by method, or None if absent."""
+    import json
+
+    if not Path(path).is_file():
+        return None
+    rows = json.loads(Path(path).read_text("utf-8"))
+    return {r["method"]: r for r in rows.get("rows", rows) if "method" in r}
 
 
 def _flat(row: dict[str, Any]) -> dict[str, Any]:
@@ -351,6 +383,8 @@ def _rows(
         if m in labels:
             sp, acc = speed[m], accuracy[m]
             row["widths"] = "-".join(map(str, sp["channels"])) + " / " + "-".join(map(str, sp["hidden"]))
+            if sp.get("head", "stagger") != "stagger":
+                row["widths"] += f" ({sp['head'].replace('_', ' ')})"
             row.update(
                 {
                     k: sp[k]
@@ -522,6 +556,146 @@ def gates(rows: Sequence[dict[str, Any]], labels: Sequence[str], reference: str 
     return out
 
 
+#: Issue #24's gates for the default (they replace #16's): tolerances.
+G24_E_FRAME_FACTOR = 1.05  # E at every frame <= 1.05x splashsurf's
+G24_JITTER_V1 = 1.5  # jitter <= 1.5x v1's ...
+G24_JITTER_SPLASHSURF = 0.33  # ... and <= 0.33x splashsurf's
+G24_SHAPE_RMS_V1 = 1.10  # sphere RMS at 2 ppc, torus, cylinder <= 1.10x v1's
+
+
+def monotone_but_specks(counts: Sequence[int | None]) -> tuple[bool, list[int]]:
+    """Whether a merging run's component counts never increase, allowing one-frame specks.
+
+    A speck is frame ``i`` whose count exceeds frame ``i - 1``'s by at most
+    ``max(2, 5 %)`` of it (a few small pieces, e.g. where two pieces touch) while frame
+    ``i + 1``'s is back at or below frame ``i - 1``'s. Returns ``(monotone, speck frames)``;
+    any other increase — a line breaking into more pieces than it has particles is no
+    speck — or a missing count is not monotone.
+    """
+    c = list(counts)
+    if any(v is None for v in c):
+        return False, []
+    specks: list[int] = []
+    for i in range(1, len(c)):
+        if c[i] > c[i - 1]:  # type: ignore[operator]
+            small = c[i] - c[i - 1] <= max(2, math.ceil(0.05 * c[i - 1]))  # type: ignore[operator]
+            if small and i + 1 < len(c) and c[i + 1] <= c[i - 1]:  # type: ignore[operator]
+                specks.append(i)
+            else:
+                return False, specks
+    return True, specks
+
+
+def gates_24(
+    rows: Sequence[dict[str, Any]],
+    labels: Sequence[str],
+    components: dict[str, dict[str, Sequence[int | None]]] | None = None,
+    spray: dict[str, dict[str, Any]] | None = None,
+    reference: str = "ours-v1",
+) -> dict[str, Any]:
+    """Issue #24's gates for the default: ``{label: {gate: {"pass": bool | None, "why": str}}}``.
+
+    Enright (sphere and bumpy sphere): E at every frame <= 1.05x splashsurf's and mean E <=
+    the reference's (``v1``). Rigid-motion jitter (both motions) <= 1.5x v1's and <= 0.33x
+    splashsurf's. Sphere RMS at 2 ppc, torus and cylinder each <= 1.10x v1's. The isolated
+    particle closed, radius 1 +- 0.15 dx. Merging: line and plane monotone, a one-frame speck
+    allowed (``components``: method -> case -> counts per frame; named where), no sheet holes.
+    Spray topology (``spray``: method -> {"pieces", "handles"} of the 200 K dam break,
+    :mod:`pipelines.investigations.spray_topology`): handles <= v1's, pieces >= v1's.
+    ``pass`` is None where a figure is missing.
+    """
+    by = {r["method"]: r for r in rows}
+    ref, ss = by.get(reference), by.get("splashsurf")
+    out: dict[str, Any] = {}
+    for label in labels:
+        r = by[label]
+        g: dict[str, Any] = {}
+
+        def put(name: str, ok: bool | None, why: str, g: dict[str, Any] = g) -> None:
+            g[name] = {"pass": ok, "why": why}
+
+        shapes = [k[2:] for k in r if k.startswith("E_")]
+        if ss is not None and ref is not None and shapes:
+            bad, notes = [], []
+            for s in shapes:
+                mine, theirs = r[f"E_{s}"]["frames"], ss[f"E_{s}"]["frames"]
+                worst = max(
+                    ((e / theirs[t], t) for t, e in mine.items() if e is not None and theirs.get(t)), default=None
+                )
+                for t, e in mine.items():
+                    if e is None or theirs.get(t) is None or e > G24_E_FRAME_FACTOR * theirs[t]:
+                        bad.append(f"{s} t={t}: {_f(e)} vs {_f(theirs.get(t))} ({_pct(e, theirs.get(t))})")
+                e, e0 = r[f"E_{s}"]["mean"], ref[f"E_{s}"]["mean"]
+                if e is None or e0 is None or e > e0:
+                    bad.append(f"{s} mean {_f(e)} vs v1 {_f(e0)} ({_pct(e, e0)})")
+                notes.append(
+                    f"{s}: worst frame {worst[0]:.2f}x splashsurf at t={worst[1]}, mean {_f(e)} vs v1 {_f(e0)}"
+                    if worst
+                    else f"{s}: —"
+                )
+            put("Enright: every frame <= 1.05x splashsurf, mean <= v1", not bad, "; ".join(bad) or "; ".join(notes))
+        if ref is not None and ss is not None:
+            bad, notes = [], []
+            for c, v in r["jitter"].items():
+                v1, vs = ref["jitter"].get(c), ss["jitter"].get(c)
+                if v is None or v1 is None or vs is None:
+                    bad.append(f"{c}: not measured")
+                    continue
+                what = f"{c}: {v:.4f} h = {v / v1:.2f}x v1, {v / vs:.3f}x splashsurf"
+                (bad if v > G24_JITTER_V1 * v1 or v > G24_JITTER_SPLASHSURF * vs else notes).append(what)
+            put("jitter <= 1.5x v1 and <= 0.33x splashsurf", not bad, "; ".join(bad + notes))
+        if ref is not None and "sphere_rms" in r:
+            pairs = [
+                ("sphere 2 ppc", r["sphere_rms"].get("2"), ref["sphere_rms"].get("2")),
+                ("torus", r.get("torus_rms"), ref.get("torus_rms")),
+                ("cylinder", r.get("cylinder_rms"), ref.get("cylinder_rms")),
+            ]
+            ok = all(a is not None and b is not None and a <= G24_SHAPE_RMS_V1 * b for _, a, b in pairs)
+            put(
+                "RMS sphere 2 ppc, torus, cylinder <= 1.10x v1",
+                ok,
+                "; ".join(f"{n}: {_f(a, '.4f')} vs {_f(b, '.4f')} ({_pct(a, b)})" for n, a, b in pairs),
+            )
+        if "isolated_radius" in r:
+            rad, closed = r["isolated_radius"], r["isolated_closed"]
+            put(
+                "isolated closed, radius 1 ± 0.15 Δx",
+                bool(closed) and rad is not None and abs(rad - 1.0) <= ISOLATED_RADIUS_TOL,
+                f"radius {_f(rad)} Δx, {'closed' if closed else 'not closed'}",
+            )
+        holes = r.get("sheet_holes")
+        parts, ok = [], holes is not None and holes == 0.0
+        for case, mono in r["monotonic"].items():
+            counts = (components or {}).get(label, {}).get(case)
+            if counts is None:
+                parts.append(f"{case} {'monotone' if mono else 'not monotone'}")
+                ok = ok and bool(mono)
+                continue
+            m2, specks = monotone_but_specks(counts)
+            ok = ok and m2
+            parts.append(
+                f"{case} {'monotone' if m2 else 'not monotone'}"
+                + (f" (one-frame speck at frame {', '.join(map(str, specks))}: {counts})" if specks else "")
+                + ("" if m2 else f" ({counts})")
+            )
+        put(
+            "merging monotone (one-frame speck allowed), no sheet holes",
+            ok,
+            ", ".join(parts) + f", sheet holes {_f(holes * 100 if holes is not None else None, '.1f')} %",
+        )
+        mine, base = (spray or {}).get(label), (spray or {}).get(reference)
+        if mine is None or base is None or "pieces" not in mine or "pieces" not in base:
+            put("spray (200 K dam break): handles <= v1, pieces >= v1", None, "not measured")
+        else:
+            put(
+                "spray (200 K dam break): handles <= v1, pieces >= v1",
+                mine["handles"] <= base["handles"] and mine["pieces"] >= base["pieces"],
+                f"{mine['pieces']:,} pieces, {mine['handles']} handles vs v1 {base['pieces']:,}, {base['handles']}",
+            )
+        out[label] = g
+    return out
+
+
 def passes_all(g: dict[str, Any]) -> bool:
     """Every gate of one model passed (a gate that could not be measured does not pass)."""
     return bool(g) and all(v["pass"] is True for v in g.values())
@@ -656,6 +830,22 @@ def write_markdown(summary: dict[str, Any], md: Path, command: str, fam_dir: Pat
                     cells.append(f"{word}: {v['why']}")
             L.append(f"| {label} | " + " | ".join(cells) + f" | {'pass' if passes_all(g) else '**FAIL**'} |")
         L.append("")
+    if summary.get("gates_24"):
+        L.append(
+            "**Issue #24's gates for the default** (pass / FAIL, figures; they replace #16's; issue #24 applies them "
+            "at the report's full size, this table's size is above):\n"
+        )
+        names = list(dict.fromkeys(k for g in summary["gates_24"].values() for k in g))
+        L.append("| model | " + " | ".join(names) + " | all |")
+        L.append("|---|" + "|".join("---" for _ in names) + "|---|")
+        for label, g in summary["gates_24"].items():
+            cells = []
+            for n in names:
+                v = g.get(n)
+                word = "—" if v is None else {True: "pass", False: "**FAIL**", None: "n/a"}[v["pass"]]
+                cells.append(word if v is None else f"{word}: {v['why']}")
+            L.append(f"| {label} | " + " | ".join(cells) + f" | {'pass' if passes_all(g) else '**FAIL**'} |")
+        L.append("")
     pic = Path(fam_dir) / "sheet_T2.png"
     if pic.is_file():
         L.append(f"![T/2 sheets]({os.path.relpath(pic, md.parent)})\n")
@@ -674,7 +864,8 @@ RESULTS_MD = C.ROOT / "docs" / "results.md"
 MODELS_MD = C.ROOT / "docs" / "results" / "models.md"
 MODELS_HEAD = (
     "One row per model (issue #16), produced by the evaluation code with `--models`; the gates are issue #16's "
-    "acceptance, the choice of the default and the members' entries are in "
+    "acceptance and, where a table has them, issue #24's gates for the default (which replace #16's); the choice "
+    "of the default and the members' entries are in "
     "[training/MODEL_CARD.md](../../training/MODEL_CARD.md#model-family-and-selection-issue-16)."
 )
 

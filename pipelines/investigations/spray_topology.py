@@ -96,17 +96,22 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--baselines", default=",".join(BASELINES))
     ap.add_argument("--md", type=Path, default=None, help="also write the table here")
     ap.add_argument("--picture", type=Path, default=None, help="a picture of every method's mesh")
+    ap.add_argument(
+        "--json",
+        type=Path,
+        default=None,
+        help="also write the rows here (the family's issue-24 spray gate reads <out>/family/spray.json)",
+    )
     a = ap.parse_args(argv)
     from pipelines.evaluation import common as C
 
     C.set_single_thread()
-    text = markdown(
-        measure(
-            a.particles, [m for m in a.models.split(",") if m], [b for b in a.baselines.split(",") if b], a.picture
-        ),
-        a.particles,
+    rows = measure(
+        a.particles, [m for m in a.models.split(",") if m], [b for b in a.baselines.split(",") if b], a.picture
     )
-    return emit_markdown(text, a.md)
+    if a.json is not None:
+        C.write_json(a.json, {"particles": a.particles, "rows": rows})
+    return emit_markdown(markdown(rows, a.particles), a.md)
 
 
 if __name__ == "__main__":
