@@ -137,6 +137,13 @@ MODELS: dict[str, ModelEntry] = {
             _ONEPASS.format("half widths, 8 input channels (the staggers), 8 fine outputs", 5500),
             "one_pass",
         ),
+        _member(
+            "onepass-coarse",
+            REFERENCE_WIDTHS,
+            "e4eaec6e6e0078f840487aae9042da947d292a9ff30af5df2f33f732f6c9d3a6",
+            _ONEPASS.format("reference widths, 1 input channel (coarse features, stagger (0, 0, 0)), 8 fine outputs", 2800),
+            "one_pass_coarse",
+        ),
     )
 }
 
