@@ -148,16 +148,18 @@ MODELS: dict[str, ModelEntry] = {
 }
 
 #: Role names → members. "reference" is the paper's widths trained on the v2 data (the
-#: better of the two such members, v2-ft), "fast" the cheapest member shipped. Neither is the default: in the family table
-#: (training/MODEL_CARD.md, "Model family") no v2 member passes every gate of issue #16,
-#: so the default stays v1 (DEFAULT) until one does.
+#: better of the two such members, v2-ft), "fast" the cheapest member shipped.
 ALIASES: dict[str, str] = {
     "reference": "v2-ft",
     "fast": "v2-half",
 }
 
 #: The member ``model=None`` (and ``"default"``) means.
-DEFAULT = "v1"
+#: The default is the fastest member that passes every gate of issue #24 at the report's
+#: full size (docs/results.md, "Gates for the default"): v2-ft, at 1.46x v1's jitter
+#: (gate 1.5x) and +9.3 % torus RMS (gate +10 %); no one-pass member passes (their jitter).
+#: ``model="v1"`` still gives the first model, unchanged.
+DEFAULT = "v2-ft"
 
 
 def weights_dir() -> Path:

@@ -38,11 +38,13 @@ _WORKER = r"""
 import sys, json, numpy as np
 import o3d_fluidsurf as fs
 scenes = json.loads(sys.argv[1]); out = sys.argv[2]; precision = sys.argv[3]
+model = sys.argv[4] if len(sys.argv) > 4 and sys.argv[4] else None
+kw = {} if model is None else {"model": model}
 params = fs.ReconstructionParams(precision=precision) if precision != "default" else fs.ReconstructionParams()
 for name, (path, dx) in scenes.items():
     pts = np.load(path)
     dx = fs.suggest_voxel_size(pts) if dx is None else dx
-    s = fs.reconstruct(pts, dx, params=params, threads=2)
+    s = fs.reconstruct(pts, dx, params=params, threads=2, **kw)
     g = s.grid
     k, i, j, l = np.nonzero(np.ones(g.data.shape, bool))
     nodes = g.coords[k] * g.block + np.stack([i, j, l], 1) + s.origin_index
@@ -70,11 +72,13 @@ def write_scenes(folder: Path) -> dict[str, tuple[str, float | None]]:
     return out
 
 
-def _snapshot(package_root: Path, scenes: dict[str, tuple[str, float | None]], out: Path, precision: str) -> None:
+def _snapshot(
+    package_root: Path, scenes: dict[str, tuple[str, float | None]], out: Path, precision: str, model: str = ""
+) -> None:
     out.mkdir(parents=True, exist_ok=True)
     env = dict(os.environ, PYTHONPATH=str(package_root))
     subprocess.run(
-        [sys.executable, "-c", _WORKER, json.dumps(scenes), str(out), precision],
+        [sys.executable, "-c", _WORKER, json.dumps(scenes), str(out), precision, model],
         check=True,
         env=env,
         cwd=str(package_root),
@@ -108,6 +112,12 @@ def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--before", default="0cf2a37", help="git revision of the reference version")
     ap.add_argument("--precision", default="float32", help="float32, bfloat16, auto, or 'default' (each version's own)")
+    ap.add_argument(
+        "--model",
+        default="",
+        help="a shipped model's name for both versions (e.g. v1, once the default moved to v2-ft); "
+        "default: each version's own default",
+    )
     ap.add_argument("--json", type=Path, default=None)
     a = ap.parse_args(argv)
     with tempfile.TemporaryDirectory(prefix="o3dfs-compare-") as tmp:
@@ -116,8 +126,8 @@ def main(argv: list[str] | None = None) -> int:
         try:
             prec_before = "default" if a.precision == "default" else "float32" if a.precision == "auto" else a.precision
             scenes = write_scenes(Path(tmp) / "scenes")
-            _snapshot(wt, scenes, Path(tmp) / "a", prec_before)
-            _snapshot(ROOT, scenes, Path(tmp) / "b", a.precision)
+            _snapshot(wt, scenes, Path(tmp) / "a", prec_before, a.model)
+            _snapshot(ROOT, scenes, Path(tmp) / "b", a.precision, a.model)
             res = compare(Path(tmp) / "a", Path(tmp) / "b")
         finally:
             subprocess.run(["git", "-C", str(ROOT), "worktree", "remove", "--force", str(wt)], check=False)
