@@ -204,9 +204,10 @@ def test_gates_24_on_the_issue_rules():
     g = F.gates_24(rows, ["ours-good"], comps, spray)["ours-good"]
     assert g["Enright: every frame <= 1.05x splashsurf, mean <= v1"]["pass"] is False
     assert g["jitter <= 1.5x v1 and <= 0.33x splashsurf"]["pass"] is False
-    assert F.gates_24(rows, ["ours-good"])["ours-good"]["spray (200 K dam break): handles <= v1, pieces >= v1"][
-        "pass"
-    ] is None
+    assert (
+        F.gates_24(rows, ["ours-good"])["ours-good"]["spray (200 K dam break): handles <= v1, pieces >= v1"]["pass"]
+        is None
+    )
 
 
 # --------------------------------------------------------------------------- the table, end to end

@@ -141,7 +141,9 @@ MODELS: dict[str, ModelEntry] = {
             "onepass-coarse",
             REFERENCE_WIDTHS,
             "e4eaec6e6e0078f840487aae9042da947d292a9ff30af5df2f33f732f6c9d3a6",
-            _ONEPASS.format("reference widths, 1 input channel (coarse features, stagger (0, 0, 0)), 8 fine outputs", 2800),
+            _ONEPASS.format(
+                "reference widths, 1 input channel (coarse features, stagger (0, 0, 0)), 8 fine outputs", 2800
+            ),
             "one_pass_coarse",
         ),
     )
