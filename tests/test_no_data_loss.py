@@ -482,3 +482,22 @@ def test_a_worker_whose_parent_died_while_it_started_exits_at_once() -> None:
     t0 = time.monotonic()
     r = subprocess.run([sys.executable, "-c", code], cwd=ROOT, timeout=60)
     assert r.returncode == 128 + signal.SIGKILL and time.monotonic() - t0 < 20
+
+
+def test_a_signal_inside_a_compiled_call_still_reads_as_the_signal() -> None:
+    """numba's dispatcher turns an exception raised by the signal handler during its call into a
+    SystemError whose cause is ours: the command line still says 'terminated' and exits 143."""
+    import importlib
+
+    from o3d_fluidsurf.errors import Interrupted
+
+    cli_main = importlib.import_module("o3d_fluidsurf.cli.main")  # the package exports main(), the function
+
+    try:
+        try:
+            raise Interrupted(signal.SIGTERM)
+        except Interrupted as inner:
+            raise SystemError("CPUDispatcher(...) returned a result with an exception set") from inner
+    except SystemError as exc:
+        assert cli_main._interrupting_signal(exc) == signal.SIGTERM
+    assert cli_main._interrupting_signal(SystemError("of its own")) is None

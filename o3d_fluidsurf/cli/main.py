@@ -167,14 +167,16 @@ def _run(argv: Sequence[str] | None) -> int:
     except UsageError as exc:
         print_error(str(exc))
         return 2
-    except Interrupted as exc:
+    except (Interrupted, SystemError) as exc:
         if debug:
             raise
-        name = signal.Signals(exc.signum).name
-        print_error(
-            f"{'interrupted' if exc.signum == signal.SIGINT else 'terminated'} ({name}); no partial output left"
-        )
-        return 128 + exc.signum
+        signum = _interrupting_signal(exc)
+        if signum is None:  # a SystemError of its own
+            print_error(f"unexpected {type(exc).__name__}: {_describe(exc)} (set {DEBUG_ENV}=1 for a traceback)")
+            return 1
+        name = signal.Signals(signum).name
+        print_error(f"{'interrupted' if signum == signal.SIGINT else 'terminated'} ({name}); no partial output left")
+        return 128 + signum
     except KeyboardInterrupt:
         if debug:
             raise
@@ -192,6 +194,20 @@ def _run(argv: Sequence[str] | None) -> int:
             raise
         print_error(f"unexpected {type(exc).__name__}: {_describe(exc)} (set {DEBUG_ENV}=1 for a traceback)")
         return 1
+
+
+def _interrupting_signal(exc: BaseException) -> int | None:
+    """The signal behind ``exc``: an Interrupted, or the SystemError a compiled call
+    returns when the signal's exception was raised inside it ("returned a result with an
+    exception set"), whose cause is the Interrupted."""
+    seen = 0
+    e: BaseException | None = exc
+    while e is not None and seen < 8:
+        if isinstance(e, Interrupted):
+            return e.signum
+        e = e.__cause__ or e.__context__
+        seen += 1
+    return None
 
 
 def _describe(exc: BaseException) -> str:
