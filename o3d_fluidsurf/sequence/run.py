@@ -342,11 +342,14 @@ def _planned(
             on_start(start)
         yield from plan.items  # type: ignore[misc]
         return
-    dx, source = (voxel_size, None) if voxel_size is not None else sequence_voxel_size(frame_list, params)
-    # a voxel size the grid cannot hold fails now, once, not in every frame
     from o3d_fluidsurf.engine.budget import check_voxel_range  # the engine loads torch: not at import
+    from o3d_fluidsurf.structures.particles import suggest_voxel_size
 
-    check_voxel_range(first_positions(frame_list, params, "check the voxel size on")[0], dx, doubling=params.doubling)
+    # the first readable frame, read once: the suggested voxel size, and a voxel size the
+    # grid cannot hold fails now, once, not in every frame
+    positions, first = first_positions(frame_list, params, "suggest or check the voxel size on")
+    dx, source = (voxel_size, None) if voxel_size is not None else (suggest_voxel_size(positions), first)
+    check_voxel_range(positions, dx, doubling=params.doubling)
     plan = plan.with_voxel_size(dx)
     executor = make_executor(**executor_args)
     if on_start is not None:
