@@ -117,7 +117,8 @@ def test_engine_feeds_the_staggers_features(ball, inputs, monkeypatch):
 def test_engine_dense_output_matches_per_node_form(ball, inputs, monkeypatch):
     net = _net(inputs)
     seen = _spy(monkeypatch)
-    surface = fs.reconstruct(ball, DX, model=net, device="cpu")
+    # float32 pinned: this compares two arithmetic paths (bfloat16 has its own tests, test_precision.py)
+    surface = fs.reconstruct(ball, DX, model=net, device="cpu", params=fs.ReconstructionParams(precision="float32"))
     assert surface.voxel_size == pytest.approx(DX / 2) and surface.stats["head"] == net.head
     feats = seen[0][0].feats
     g = surface.grid
