@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import os
+from pathlib import Path
 from typing import Any
 
 # "auto" precision means float32 in the tests on every CPU (bfloat16 where the CPU has it
@@ -49,6 +50,15 @@ def tiny_training(**settings: Any) -> dict[str, Any]:
         "progress": False,
         **settings,
     }
+
+
+def generated_data(spec: Path, tmp_path_factory: Any) -> Path:
+    """A data set generated from the spec file ``spec`` (one job, no progress bar) in a fresh temporary folder."""
+    from training.dataset import generate
+
+    root: Path = tmp_path_factory.mktemp("data")
+    generate(spec, root, jobs=1, progress=False)
+    return root
 
 
 @pytest.fixture(scope="session")

@@ -14,6 +14,7 @@ from pipelines.benchmarks.bench_mesh import same_mesh
 __all__ = [
     "cell_features_reference",
     "mesh_distance_reference",
+    "node_windows",
     "same_mesh",  # the mesh comparison bench_mesh.py checks its two paths with: one definition for both
     "tanh32_array",
     "window_counts_reference",
@@ -47,6 +48,25 @@ def window_counts_reference(fine_cells: np.ndarray, nodes: np.ndarray) -> np.nda
         inside = ((occ >= n - _HALF) & (occ < n + _HALF)).all(axis=1)
         out[i] = int(inside.sum())
     return out
+
+
+def node_windows(x: Any, n: int) -> Any:
+    """Every node's 8³ input window of dense boxes, as the per-node form takes them.
+
+    x : (B, C, E, E, E) torch tensor of boxes; node ``(i, j, k)`` of box ``b`` (each index
+    in ``[0, n)``) starts at cell ``(i, j, k)``. Returns (B·n³, C, 8, 8, 8), box-major.
+    """
+    import itertools
+
+    import torch
+
+    return torch.stack(
+        [
+            x[b, :, i : i + 8, j : j + 8, k : k + 8]
+            for b in range(x.shape[0])
+            for i, j, k in itertools.product(range(n), repeat=3)
+        ]
+    )
 
 
 def mesh_distance_reference(vertices: np.ndarray, triangles: np.ndarray, points: np.ndarray) -> np.ndarray:

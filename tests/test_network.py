@@ -2,12 +2,12 @@
 
 from __future__ import annotations
 
-import itertools
 import pickle
 
 import numpy as np
 import pytest
 import torch
+from references import node_windows
 
 from o3d_fluidsurf.errors import ModelError
 from o3d_fluidsurf.kernels.runtime import reference_kernels
@@ -24,15 +24,7 @@ def test_dense_form_equals_per_node_form(channels, hidden):
     with torch.no_grad():
         dense = net.dense(x)
         assert dense.shape == (3, 1, 6, 6, 6)
-        # every node: its window starts at the output index
-        windows = torch.stack(
-            [
-                x[b, :, i : i + 8, j : j + 8, k : k + 8]
-                for b in range(3)
-                for i, j, k in itertools.product(range(6), repeat=3)
-            ]
-        )
-        per_node = net(windows).reshape(3, 6, 6, 6)
+        per_node = net(node_windows(x, 6)).reshape(3, 6, 6, 6)
     torch.testing.assert_close(dense[:, 0], per_node, atol=1e-5, rtol=1e-5)
 
 

@@ -2,11 +2,10 @@
 
 from __future__ import annotations
 
-import itertools
-
 import numpy as np
 import pytest
 import torch
+from references import node_windows
 
 from o3d_fluidsurf.engine.features import stagger_features
 from o3d_fluidsurf.engine.neighbors import particle_density
@@ -39,14 +38,7 @@ def test_dense_form_equals_per_node_form(inputs, channels, hidden):
     with torch.no_grad():
         dense = net.dense(x)
         assert dense.shape == (2, 8, 5, 5, 5)
-        windows = torch.stack(
-            [
-                x[b, :, i : i + 8, j : j + 8, k : k + 8]
-                for b in range(2)
-                for i, j, k in itertools.product(range(5), repeat=3)
-            ]
-        )
-        per_node = net(windows)  # (B·125, 8)
+        per_node = net(node_windows(x, 5))  # (B·125, 8)
         assert per_node.shape == (250, 8)
         per_node = per_node.reshape(2, 5, 5, 5, 8).permute(0, 4, 1, 2, 3)
     torch.testing.assert_close(dense, per_node, atol=1e-5, rtol=1e-5)

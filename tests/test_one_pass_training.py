@@ -7,6 +7,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+from conftest import generated_data, tiny_training
 
 from o3d_fluidsurf.engine.features import stagger_features
 from o3d_fluidsurf.engine.neighbors import particle_density
@@ -23,15 +24,12 @@ from training.dataset import (
 )
 from training.loss import FINE_OFFSETS
 
-ROOT = Path(__file__).resolve().parents[1]
-TINY = ROOT / "data_specs" / "tiny_onepass.yaml"
+TINY = Path(__file__).resolve().parents[1] / "data_specs" / "tiny_onepass.yaml"
 
 
 @pytest.fixture(scope="module")
 def tiny_data(tmp_path_factory):
-    root = tmp_path_factory.mktemp("data")
-    generate(TINY, root, jobs=1, progress=False)
-    return root
+    return generated_data(TINY, tmp_path_factory)
 
 
 def test_one_pass_samples_are_the_engine_staggers_and_the_fine_targets():
@@ -58,7 +56,7 @@ def test_one_pass_samples_are_the_engine_staggers_and_the_fine_targets():
 
 def test_one_pass_dataset_is_deterministic_resumable_and_well_formed(tiny_data):
     spec = load_spec(TINY)
-    assert spec.one_pass and not load_spec(ROOT / "data_specs" / "tiny_v2.yaml").one_pass
+    assert spec.one_pass and not load_spec(TINY.with_name("tiny_v2.yaml")).one_pass
     a = generate_shard(spec, "val", 0)
     shard = tiny_data / "tiny_onepass" / "val" / "shard_00000.npz"
     with np.load(shard) as z:
@@ -84,16 +82,7 @@ def test_one_pass_training_smoke_loss_goes_down(tiny_data, tmp_path, inputs, hea
         str(TINY),
         data_root=str(tiny_data),
         out=str(tmp_path / "run"),
-        epochs=20,
-        batch=32,
-        lr=3e-3,
-        channels=(4, 8, 8, 16),
-        hidden=(16, 8),
-        generate_missing=False,
-        progress=False,
-        max_steps=120,
-        inputs=inputs,
-        threads=1,
+        **tiny_training(epochs=20, batch=32, max_steps=120, inputs=inputs, threads=1),
     )
     hist = json.loads((tmp_path / "run" / "history.json").read_text())
     assert hist[-1]["train_data"] < 0.5 * hist[0]["train_data"]
@@ -109,16 +98,7 @@ def test_resumed_one_pass_training_equals_uninterrupted(tiny_data, tmp_path):
 
     from training.train import train
 
-    kw = dict(
-        data_root=str(tiny_data),
-        batch=64,
-        lr=3e-3,
-        channels=(4, 8, 8, 16),
-        hidden=(16, 8),
-        generate_missing=False,
-        progress=False,
-        threads=1,
-    )
+    kw = tiny_training(data_root=str(tiny_data), batch=64, threads=1)
     straight = train(str(TINY), out=str(tmp_path / "a"), epochs=2, **kw)
     train(str(TINY), out=str(tmp_path / "b"), epochs=1, **kw)
     resumed = train(str(TINY), out=str(tmp_path / "b"), epochs=2, **kw)

@@ -166,7 +166,7 @@ def test_serial_kernels_are_their_own_builds():
     if not _runtime.HAVE_NUMBA:
         pytest.skip("needs numba")
     for module, serial, parallel in [
-        (_blocks, "gather_boxes_serial", "_gather_boxes_py"),
+        (_blocks, "gather_channel_boxes_serial", "_gather_channel_boxes_py"),
         (_pruning, "window_min_serial", "_window_min_py"),
     ]:
         kernel = getattr(module, serial)

@@ -7,20 +7,17 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-from conftest import tiny_training
+from conftest import generated_data, tiny_training
 
 from training._pkg import load_checkpoint
 from training.dataset import generate, generate_shard, load_spec, load_split
 
-ROOT = Path(__file__).resolve().parents[1]
-TINY = ROOT / "data_specs" / "tiny.yaml"
+TINY = Path(__file__).resolve().parents[1] / "data_specs" / "tiny.yaml"
 
 
 @pytest.fixture(scope="module")
 def tiny_data(tmp_path_factory):
-    root = tmp_path_factory.mktemp("data")
-    generate(TINY, root, jobs=1, progress=False)
-    return root
+    return generated_data(TINY, tmp_path_factory)
 
 
 def test_dataset_is_deterministic_resumable_and_well_formed(tiny_data):

@@ -11,7 +11,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from o3d_fluidsurf.kernels.blocks import KEY_BITS, KEY_OFFSET, gather_boxes, gather_boxes_serial
+from o3d_fluidsurf.kernels.blocks import KEY_BITS, KEY_OFFSET, gather_channel_boxes, gather_channel_boxes_serial
 from o3d_fluidsurf.kernels.runtime import use_compiled
 
 __all__ = ["BLOCK", "BlockGrid", "pack_keys", "unpack_keys", "column_min", "column_max", "bounding_box", "linear_index"]
@@ -176,8 +176,10 @@ class BlockGrid:
         lows = np.asarray(lows, dtype=np.int64).reshape(-1, 3)
         b = self.block
         if use_compiled() and len(self) > 0 and b == 8:
-            kernel = gather_boxes if parallel else gather_boxes_serial
-            return kernel(self.keys, self.data, self.data.dtype.type(self.fill), np.ascontiguousarray(lows), int(size))  # type: ignore[no-any-return]
+            kernel = gather_channel_boxes if parallel else gather_channel_boxes_serial
+            fill = self.data.dtype.type(self.fill)
+            # one grid as the single channel of the channel kernel: a view in, a view out
+            return kernel(self.keys, self.data[None], fill, np.ascontiguousarray(lows), int(size))[:, 0]  # type: ignore[no-any-return]
         return self._gather_boxes_numpy(lows, size)
 
     def _gather_boxes_numpy(self, lows: np.ndarray, size: int) -> np.ndarray:
