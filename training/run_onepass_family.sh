@@ -27,37 +27,16 @@ if [[ -z "${PY:-}" ]]; then
 fi
 CODE="${CODE:-$REPO}"
 K_MODE="${K_MODE:-fine}"
-cd "$CODE"
-export OMP_NUM_THREADS=1 MKL_NUM_THREADS=1 OPENBLAS_NUM_THREADS=1 PYTHONUNBUFFERED=1 PYTHONPATH="$CODE"
-NAME="$("$PY" -c "import sys, yaml; print(yaml.safe_load(open(sys.argv[1]))['name'])" "$SPEC")"
-log() { echo "[$(date -u +%FT%TZ)] $*"; }
-log "code $CODE ($(git -C "$CODE" rev-parse --short HEAD 2>/dev/null || cat "$CODE/COMMIT" 2>/dev/null || echo 'no commit')), python $PY"
+# shellcheck source=training/family_lib.sh
+source "$REPO/training/family_lib.sh"
 
-log "generate $SPEC into $DATA (one process; valid shards are skipped)"
-t0=$(date +%s)
-nice -n 19 "$PY" -m training.dataset --spec "$SPEC" --out "$DATA" --jobs 1
-log "generation done in $(( $(date +%s) - t0 )) s"
-
-member() {  # name steps inputs channels hidden
-  local name=$1 steps=$2 inputs=$3 channels=$4 hidden=$5 out="$MODELS/$NAME-$1"
-  if [[ -f "$out/DONE" && -f "$out/model.pt" ]]; then
-    log "$name: finished earlier ($out/model.pt)"
-    return
-  fi
-  log "$name: train $inputs input channel(s), $channels / $hidden, K $K_MODE, for $steps steps into $out"
-  local t=$(date +%s)
-  # --epochs is only an upper bound: --max-steps ends the run (mid-epoch is fine)
-  nice -n 19 "$PY" -m training.train --spec "$SPEC" --data "$DATA" --out "$out" \
-    --epochs 1000 --max-steps "$steps" --batch 256 --lr 1e-3 --schedule cosine --warmup 300 \
-    --inputs "$inputs" --k-mode "$K_MODE" \
-    --channels "$channels" --hidden "$hidden" --seed 0 --threads 1 --save-every 100 \
-    --no-generate --no-progress
-  date -u +%FT%TZ > "$out/DONE"
-  log "$name: done in $(( $(date +%s) - t )) s this run"
+generate_data
+one_pass() {  # name steps inputs channels hidden
+  member "$1" "$2" "$3 input channel(s), $4 / $5, K $K_MODE" \
+    --inputs "$3" --k-mode "$K_MODE" --channels "$4" --hidden "$5"
 }
-
 # steps: about 20 min of one core each (measured 0.32 / 0.22 / 0.42 s per step of 256)
-member reference "${STEPS_REFERENCE:-3500}" 8 16,32,32,64 64,32
-member half      "${STEPS_HALF:-5500}"      8 8,16,16,32  32,16
-member coarse    "${STEPS_COARSE:-2800}"    1 16,32,32,64 64,32
+one_pass reference "${STEPS_REFERENCE:-3500}" 8 16,32,32,64 64,32
+one_pass half      "${STEPS_HALF:-5500}"      8 8,16,16,32  32,16
+one_pass coarse    "${STEPS_COARSE:-2800}"    1 16,32,32,64 64,32
 log "all members done"

@@ -21,34 +21,11 @@ DATA="${DATA:-$REPO/datasets}"
 MODELS="${MODELS:-$REPO/datasets/models}"
 PY="${PY:-$REPO/.venv/bin/python}"
 CODE="${CODE:-$REPO}"
-cd "$CODE"
-export OMP_NUM_THREADS=1 MKL_NUM_THREADS=1 OPENBLAS_NUM_THREADS=1 PYTHONUNBUFFERED=1
-NAME="$("$PY" -c "import sys, yaml; print(yaml.safe_load(open(sys.argv[1]))['name'])" "$SPEC")"
-log() { echo "[$(date -u +%FT%TZ)] $*"; }
+# shellcheck source=training/family_lib.sh
+source "$REPO/training/family_lib.sh"
 
-log "generate $SPEC into $DATA (one process; valid shards are skipped)"
-t0=$(date +%s)
-nice -n 19 "$PY" -m training.dataset --spec "$SPEC" --out "$DATA" --jobs 1
-log "generation done in $(( $(date +%s) - t0 )) s"
-
-member() {  # name steps channels hidden
-  local name=$1 steps=$2 channels=$3 hidden=$4 out="$MODELS/$NAME-$1"
-  if [[ -f "$out/DONE" && -f "$out/model.pt" ]]; then
-    log "$name: finished earlier ($out/model.pt)"
-    return
-  fi
-  log "$name: train $channels / $hidden for $steps steps into $out"
-  local t=$(date +%s)
-  # --epochs is only an upper bound: --max-steps ends the run (mid-epoch is fine)
-  nice -n 19 "$PY" -m training.train --spec "$SPEC" --data "$DATA" --out "$out" \
-    --epochs 1000 --max-steps "$steps" --batch 256 --lr 1e-3 --schedule cosine --warmup 300 \
-    --channels "$channels" --hidden "$hidden" --seed 0 --threads 1 --save-every 100 \
-    --no-generate --no-progress
-  date -u +%FT%TZ > "$out/DONE"
-  log "$name: done in $(( $(date +%s) - t )) s this run"
-}
-
-member reference "${STEPS_REFERENCE:-3000}" 16,32,32,64 64,32
-member half      "${STEPS_HALF:-7500}"      8,16,16,32  32,16
-member w12       "${STEPS_W12:-4500}"       12,24,24,48 48,24
+generate_data
+member reference "${STEPS_REFERENCE:-3000}" "16,32,32,64 / 64,32" --channels 16,32,32,64 --hidden 64,32
+member half      "${STEPS_HALF:-7500}"      "8,16,16,32 / 32,16"  --channels 8,16,16,32 --hidden 32,16
+member w12       "${STEPS_W12:-4500}"       "12,24,24,48 / 48,24" --channels 12,24,24,48 --hidden 48,24
 log "all members done"

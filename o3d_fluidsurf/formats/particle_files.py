@@ -21,7 +21,7 @@ import numpy as np
 from o3d_fluidsurf.errors import FluidSurfError, InputError, InputTypeError, ParticleFileError, first_line
 from o3d_fluidsurf.formats.bgeo import read_bgeo, read_bgeo_data
 from o3d_fluidsurf.formats.extensions import PARTICLE_EXTENSIONS  # what read_particles understands
-from o3d_fluidsurf.structures.particles import ParticleData, as_positions, normalise_attribute
+from o3d_fluidsurf.structures.particles import ParticleData, as_positions, check_xyz_array, normalise_attribute
 
 # How much of an .xyz file is inspected to tell text from binary.
 _XYZ_SNIFF_BYTES = 4096
@@ -66,12 +66,7 @@ def read_particles(path: str | os.PathLike[str], *, finite: bool = True) -> np.n
 def _checked_array(p: Path, raw: Any) -> np.ndarray:
     """``raw`` as ``(N ≥ 1, 3) float64`` (non-finite values kept)."""
     arr = np.asarray(raw)
-    if arr.dtype == object or not (np.issubdtype(arr.dtype, np.floating) or np.issubdtype(arr.dtype, np.integer)):
-        raise ParticleFileError(f"{p} must hold real numbers, got dtype {arr.dtype}")
-    if arr.ndim != 2 or arr.shape[1] != 3:
-        raise ParticleFileError(f"{p} must have shape (N, 3), got {arr.shape}")
-    if arr.shape[0] == 0:
-        raise ParticleFileError(f"{p} is empty: at least one particle is needed")
+    check_xyz_array(arr, str(p), errors=(ParticleFileError, ParticleFileError))
     return np.array(arr, dtype=np.float64, order="C")
 
 

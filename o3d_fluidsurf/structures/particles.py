@@ -17,6 +17,23 @@ from o3d_fluidsurf.params import check_aabb
 from o3d_fluidsurf.structures.blocks import column_min
 
 
+def check_xyz_array(
+    arr: np.ndarray, name: str, *, errors: tuple[type[Exception], type[Exception]] = (InputTypeError, InputError)
+) -> None:
+    """Refuse anything but a non-empty ``(N, 3)`` array of real numbers (integers allowed).
+
+    arr : the array to check; name : what the message calls it; errors : the exception
+    classes for a wrong dtype and for a wrong shape or no particle.
+    """
+    type_error, value_error = errors
+    if arr.dtype == object or not (np.issubdtype(arr.dtype, np.floating) or np.issubdtype(arr.dtype, np.integer)):
+        raise type_error(f"{name} must hold real numbers, got dtype {arr.dtype}")
+    if arr.ndim != 2 or arr.shape[1] != 3:
+        raise value_error(f"{name} must have shape (N, 3), got {arr.shape}")
+    if arr.shape[0] == 0:
+        raise value_error(f"{name} is empty: at least one particle is needed")
+
+
 def as_positions(points: Any, *, name: str = "points") -> np.ndarray:
     """Convert particles to a validated ``(N, 3) float64`` array.
 
@@ -30,12 +47,7 @@ def as_positions(points: Any, *, name: str = "points") -> np.ndarray:
     positions : (N, 3) float64, C-contiguous, a copy owned by the caller.
     """
     arr = _to_array(points, name)
-    if arr.dtype == object or not (np.issubdtype(arr.dtype, np.floating) or np.issubdtype(arr.dtype, np.integer)):
-        raise InputTypeError(f"{name} must hold real numbers, got dtype {arr.dtype}")
-    if arr.ndim != 2 or arr.shape[1] != 3:
-        raise InputError(f"{name} must have shape (N, 3), got {arr.shape}")
-    if arr.shape[0] == 0:
-        raise InputError(f"{name} is empty: at least one particle is needed")
+    check_xyz_array(arr, name)
     arr = np.ascontiguousarray(arr, dtype=np.float64)
     finite = np.isfinite(arr).all(axis=1)
     if not finite.all():
