@@ -3,11 +3,13 @@
 Every method is a callable ``method(positions, *, voxel_size, particle_spacing, **options)
 -> FluidSurface``:
 
-positions : (N, 3) float64, particle positions.
+positions : (N, 3) array_like or open3d point cloud, particle positions.
 voxel_size : float, absolute length, the output spacing ``h`` of φ (every method gives
-    φ on nodes ``N · h``, so results are compared at the same resolution).
+    φ on nodes ``N · h``, so results are compared at the same resolution; for
+    splashsurf, its cube size).
 particle_spacing : float, absolute length, the particles' mean spacing ``Δp`` (cube
     root of the volume per particle); methods derive their radii from it.
+band : float, half-width of the band in units of ``h`` (default 8, as ours).
 
 The returned :class:`~o3d_fluidsurf.FluidSurface` ``sample()``s and meshes like ours.
 

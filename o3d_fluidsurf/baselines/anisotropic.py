@@ -186,14 +186,11 @@ def anisotropic(
 
     Parameters
     ----------
-    positions : (N, 3) array_like or open3d point cloud, particle positions.
-    voxel_size : float, node spacing ``h``.
-    particle_spacing : float, ``Δp``.
+    positions, voxel_size, particle_spacing, band : as every baseline takes them (:mod:`o3d_fluidsurf.baselines`).
     variant : "yu_turk" or "pahi" (square roots of the singular values).
     smoothing_factor : float, ``h_s`` in units of Δp (default 1.25; neighbourhood ``2 h_s``).
     iso : float in (0, 1), level of the colour field (default 0.5).
     lam, k_r, k_n, n_eps : Yu & Turk's λ = 0.9, k_r = 4, k_n = 0.5, N_ε = 25.
-    band : float, half-width of the band in units of ``h`` (default 8, as ours).
     neighbor_method : neighbour search, see :func:`~._common.neighbor_pairs`.
 
     Returns

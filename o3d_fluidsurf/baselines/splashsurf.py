@@ -94,13 +94,10 @@ def splashsurf(
 
     Parameters
     ----------
-    positions : (N, 3) array_like or open3d point cloud, particle positions.
-    voxel_size : float, node spacing ``h`` (= splashsurf's cube size).
-    particle_spacing : float, ``Δp``.
+    positions, voxel_size, particle_spacing, band : as every baseline takes them (:mod:`o3d_fluidsurf.baselines`).
     iso : float, splashsurf's iso-surface threshold (default 0.6).
     radius_factor : float, particle radius in units of ``Δp / 2`` (default 1).
     smoothing_length : float, in multiples of the particle radius (default 2).
-    band : float, half-width of the band in units of ``h`` (default 8, as ours).
     threads : bool, splashsurf's multi-threading.
 
     Returns

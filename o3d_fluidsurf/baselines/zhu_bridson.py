@@ -49,12 +49,9 @@ def zhu_bridson(
 
     Parameters
     ----------
-    positions : (N, 3) array_like or open3d point cloud, particle positions.
-    voxel_size : float, node spacing ``h``.
-    particle_spacing : float, ``Δp``.
+    positions, voxel_size, particle_spacing, band : as every baseline takes them (:mod:`o3d_fluidsurf.baselines`).
     radius_factor : float, particle radius ``r`` in units of Δp (default 1).
     neighborhood_factor : float, kernel radius ``R`` in units of Δp (default 2).
-    band : float, half-width of the band in units of ``h`` (default 8, as ours).
 
     Returns
     -------

@@ -53,23 +53,12 @@ _FACE = np.array(
 #: The interior test of cases 6, 7, 12, 13 along a reference edge ``e``: ``t`` is where φ
 #: vanishes on the edge between corners p and q, and B, C, D are interpolated at ``t``
 #: along the three parallel edges, each ``(from, to)``; A is 0 there by construction.
+#: One row per reference edge, as eight corner digits: p, q, B0, B1, C0, C1, D0, D1.
 _EDGE_TEST = np.array(
-    [  # p, q, B0, B1, C0, C1, D0, D1
-        [0, 1, 3, 2, 7, 6, 4, 5],
-        [1, 2, 0, 3, 4, 7, 5, 6],
-        [2, 3, 1, 0, 5, 4, 6, 7],
-        [3, 0, 2, 1, 6, 5, 7, 4],
-        [4, 5, 7, 6, 3, 2, 0, 1],
-        [5, 6, 4, 7, 0, 3, 1, 2],
-        [6, 7, 5, 4, 1, 0, 2, 3],
-        [7, 4, 6, 5, 2, 1, 3, 0],
-        [0, 4, 3, 7, 2, 6, 1, 5],
-        [1, 5, 0, 4, 3, 7, 2, 6],
-        [2, 6, 1, 5, 0, 4, 3, 7],
-        [3, 7, 2, 6, 1, 5, 0, 4],
-    ],
+    [[int(c) for c in row] for row in ("01327645 12034756 23105467 30216574 45763201 56470312 "
+                                       "67541023 74652130 04372615 15043726 26150437 37261504").split()],
     dtype=np.int64,
-)
+)  # fmt: skip
 
 _UNIT = np.eye(3, dtype=np.int64)
 
