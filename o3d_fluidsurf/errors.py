@@ -1,10 +1,13 @@
-"""Exceptions, one class per pipeline stage.
+"""Exceptions, one class per pipeline stage, and the one-line form of messages and warnings.
 
 All derive from :class:`FluidSurfError` and from ``ValueError`` (or ``TypeError`` for
 wrong types), so callers can catch either the specific stage or the builtin.
 """
 
 from __future__ import annotations
+
+import sys
+from typing import Any
 
 
 class FluidSurfError(Exception):
@@ -71,3 +74,21 @@ def first_line(exc: BaseException) -> str:
     """The first line of an exception's message ('' for an empty one), for one-line errors."""
     text = str(exc).strip()
     return text.splitlines()[0] if text else ""
+
+
+#: The program's name in one-line messages.
+PROG = "o3d-fluidsurf"
+
+
+def printable(text: str) -> str:
+    """``text`` with control and other non-printable characters escaped (``\\x00``, ``\\u200b``)."""
+    return "".join(c if c.isprintable() else c.encode("unicode_escape").decode("ascii") for c in text)
+
+
+def show_warning_line(
+    message: Any, category: type, filename: str, lineno: int, file: Any = None, line: Any = None
+) -> None:
+    """A ``warnings.showwarning`` that writes one ``o3d-fluidsurf: warning: ...`` line on
+    stderr (no source line, no file name, non-printable characters escaped): the command
+    line's, its worker processes' and its Dask workers' warnings read alike."""
+    sys.stderr.write(f"{PROG}: warning: {printable(' '.join(str(message).split()))}\n")

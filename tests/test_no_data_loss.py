@@ -474,6 +474,26 @@ def test_signals_at_20_moments_of_a_sequence(tmp_path: Path, sig: int) -> None:
         _check_after_signal(out, r, sig, args)
 
 
+@pytest.mark.parametrize(
+    "setup",
+    [
+        "from o3d_fluidsurf.sequence.watchdog import dask_setup; dask_setup(None)",
+        "import os; from o3d_fluidsurf.sequence import executors; executors._worker_init(1, os.getppid())",
+    ],
+    ids=["dask-preload", "process-worker"],
+)
+def test_worker_warnings_are_one_line_each(setup: str) -> None:
+    """A worker's Python warnings read as the command line's: one escaped line, no file or source line;
+    the voxel-size warnings its parent gave are not repeated."""
+    code = (
+        f"{setup}\nimport warnings\nfrom o3d_fluidsurf.errors import InputWarning\n"
+        "warnings.warn('two\\nlines\\x1b[31m', RuntimeWarning)\nwarnings.warn('said by the parent', InputWarning)"
+    )
+    r = subprocess.run([sys.executable, "-c", code], cwd=ROOT, capture_output=True, text=True, timeout=120)
+    assert r.returncode == 0, r.stderr[-2000:]
+    assert r.stderr == "o3d-fluidsurf: warning: two lines\\x1b[31m\n", r.stderr
+
+
 def test_a_worker_whose_parent_died_while_it_started_exits_at_once() -> None:
     """The parent's PID is handed down: a worker re-parented before its set-up still sees the death."""
     dead = subprocess.Popen([sys.executable, "-c", "pass"])

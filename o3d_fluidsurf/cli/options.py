@@ -10,6 +10,8 @@ from collections.abc import Callable
 from pathlib import Path
 from typing import Any, NoReturn, get_args
 
+from o3d_fluidsurf.errors import PROG, printable
+
 __all__ = [
     "PROG",
     "DEBUG_ENV",
@@ -22,7 +24,6 @@ __all__ = [
     "print_error",
 ]
 
-PROG = "o3d-fluidsurf"
 DEBUG_ENV = "O3D_FLUIDSURF_DEBUG"
 #: Exit status when --check-mesh finds a problem (the outputs are still written).
 EXIT_MESH_CHECK = 3
@@ -259,11 +260,6 @@ def model_help() -> str:
         f"a shipped model by name: {registry.choices_text()}; or a model file's path "
         f"(default: {registry.DEFAULT}; the members are described in training/MODEL_CARD.md)"
     )
-
-
-def printable(text: str) -> str:
-    """``text`` with control and other non-printable characters escaped (``\\x00``, ``\\u200b``)."""
-    return "".join(c if c.isprintable() else c.encode("unicode_escape").decode("ascii") for c in text)
 
 
 def print_error(message: str) -> None:

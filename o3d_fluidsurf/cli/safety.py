@@ -15,9 +15,8 @@ import warnings
 from collections.abc import Iterator, Sequence
 from pathlib import Path
 from types import FrameType
-from typing import Any
 
-from o3d_fluidsurf.cli.options import PROG, printable
+from o3d_fluidsurf.errors import PROG, show_warning_line
 
 __all__ = [
     "BYTES_PER_PARTICLE",
@@ -74,11 +73,8 @@ def one_line_warnings() -> Iterator[None]:
     source line, no file name); numpy's floating-point warnings are off (the checks
     before the work refuse what would overflow)."""
 
-    def show(message: Any, category: type, filename: str, lineno: int, file: Any = None, line: Any = None) -> None:
-        sys.stderr.write(f"{PROG}: warning: {printable(' '.join(str(message).split()))}\n")
-
     with warnings.catch_warnings():
-        warnings.showwarning = show
+        warnings.showwarning = show_warning_line
         warnings.simplefilter("default")
         warnings.filterwarnings("ignore", category=RuntimeWarning, module="numpy")
         yield

@@ -18,7 +18,7 @@ from typing import TYPE_CHECKING, Any, Protocol
 import numpy as np
 
 from o3d_fluidsurf._types import Device
-from o3d_fluidsurf.errors import InputError, InputTypeError, InputWarning, Interrupted
+from o3d_fluidsurf.errors import InputError, InputTypeError, InputWarning, Interrupted, show_warning_line
 from o3d_fluidsurf.formats.particle_files import read_particle_data, read_particles
 from o3d_fluidsurf.kernels.runtime import thread_env
 from o3d_fluidsurf.ops.mesh_options import MeshOptions
@@ -124,13 +124,6 @@ def _on_sigterm(signum: int, _frame: Any) -> None:
     os._exit(128 + signum)
 
 
-def _one_line_warning(
-    message: Any, category: type, filename: str, lineno: int, file: Any = None, line: Any = None
-) -> None:
-    """A worker's warnings as the command line's: one line on stderr."""
-    sys.stderr.write(f"o3d-fluidsurf: warning: {' '.join(str(message).split())}\n")
-
-
 def _worker_init(threads: int, parent: int) -> None:
     """Initializer of spawned worker processes: cap every thread pool before it starts;
     end with the parent; SIGTERM removes the frame's staged outputs and exits."""
@@ -139,7 +132,7 @@ def _worker_init(threads: int, parent: int) -> None:
     _IN_WORKER[0] = True
     # the parent checked the voxel size against the first frame and said what there was to say
     warnings.simplefilter("ignore", InputWarning)
-    warnings.showwarning = _one_line_warning
+    warnings.showwarning = show_warning_line  # as the command line says them
     # Ctrl-C reaches the whole process group: the parent decides, and stops the workers
     signal.signal(signal.SIGINT, signal.SIG_IGN)
     signal.signal(signal.SIGTERM, _on_sigterm)

@@ -9,7 +9,8 @@ frame is waited for, since a long compiled call could hold a signal handler back
 seconds: the worker's staged outputs stay as named temporaries, which the next run
 removes (their names carry the dead PID).
 
-Dask loads this module in each local worker as a preload (``dask_setup``).
+Dask loads this module in each local worker as a preload (``dask_setup``), which also
+makes the worker's warnings one line each, as the command line's.
 """
 
 from __future__ import annotations
@@ -20,6 +21,7 @@ import os
 import signal
 import threading
 import time
+import warnings
 from typing import Any
 
 __all__ = ["PARENT_ENV", "die_with_parent", "dask_setup"]
@@ -66,6 +68,12 @@ PARENT_ENV = "O3D_FLUIDSURF_PARENT_PID"
 
 
 def dask_setup(service: Any) -> None:
-    """Dask preload hook: a local cluster's worker ends with the process that started it."""
+    """Dask preload hook: a local cluster's worker ends with the process that started it,
+    and says its warnings in one line, as the command line does (the voxel-size warnings
+    the parent already gave are not repeated)."""
+    from o3d_fluidsurf.errors import InputWarning, show_warning_line
+
     parent = os.environ.get(PARENT_ENV, "")
     die_with_parent(int(parent) if parent.isdigit() else None)
+    warnings.simplefilter("ignore", InputWarning)
+    warnings.showwarning = show_warning_line
