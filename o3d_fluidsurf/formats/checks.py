@@ -161,7 +161,7 @@ def check_mesh_file(path: str | os.PathLike[str]) -> str | None:
     Binary PLY (what :func:`o3d_fluidsurf.formats.mesh_files.write_mesh` writes) and binary STL are
     checked from their headers: the file size must be exactly what the header's
     counts imply for a triangle mesh, and every PLY face must have three corners.
-    Other formats are read back (Open3D; meshio for VTK/VTU; the glTF's own counts)
+    OBJ must end with a newline and have a face line. Other formats are read back (Open3D; meshio for VTK/VTU; the glTF's own counts)
     and must hold at least one triangle.
 
     Returns
@@ -178,6 +178,9 @@ def check_mesh_file(path: str | os.PathLike[str]) -> str | None:
         ext = p.suffix.lower()
         if ext == ".ply" and head.startswith(b"ply") and b"binary_" in head.split(b"end_header")[0]:
             return _check_binary_ply(p, head, size)
+        if ext == ".obj":
+            count, reason = _obj_faces(p)
+            return reason if reason is not None or count > 0 else "OBJ with no faces"
         if ext == ".stl" and not head[:5].lower().startswith(b"solid") and size >= 84:
             (n,) = struct.unpack_from("<I", head, 80)
             if n == 0:
@@ -248,8 +251,9 @@ def _check_mesh_open3d(p: Path) -> str | None:
 
 def check_written_mesh(path: str | os.PathLike[str], n_triangles: int) -> str | None:
     """Whether a mesh file just written holds all ``n_triangles`` triangles: the header
-    walk of :func:`check_mesh_file` for binary PLY and STL, else the file read back
-    (meshio for VTK/VTU, Open3D for the others) and its triangles counted.
+    walk of :func:`check_mesh_file` for binary PLY and STL, OBJ's face lines (and its
+    final newline), else the file read back (meshio for VTK/VTU, Open3D for the others)
+    and its triangles counted.
 
     Returns
     -------
@@ -264,7 +268,14 @@ def check_written_mesh(path: str | os.PathLike[str], n_triangles: int) -> str | 
         return f"cannot read ({exc.strerror or exc})"
     binary_ply = ext == ".ply" and b"binary_little_endian" in head.split(b"end_header")[0]
     binary_stl = ext == ".stl" and not head[:5].lower().startswith(b"solid")
-    if binary_ply or binary_stl:
+    if ext == ".obj":
+        try:
+            count, reason = _obj_faces(p)
+        except OSError as exc:
+            return f"cannot read ({exc.strerror or exc})"
+        if reason is not None:
+            return reason
+    elif binary_ply or binary_stl:
         reason = check_mesh_file(p)
         if reason is not None:
             return reason
@@ -277,6 +288,15 @@ def check_written_mesh(path: str | os.PathLike[str], n_triangles: int) -> str | 
     if count != n_triangles:
         return f"holds {count:,} of {n_triangles:,} triangles"
     return None
+
+
+def _obj_faces(p: Path) -> tuple[int, str | None]:
+    """The ``f`` lines of an OBJ file, and why it is not complete (None if it is): a cut
+    file loses its last lines (fewer faces) or ends inside one (no final newline)."""
+    raw = p.read_bytes()
+    if not raw.endswith(b"\n"):
+        return 0, "OBJ does not end with a newline (cut inside a line)"
+    return raw.count(b"\nf ") + raw.startswith(b"f "), None
 
 
 def _ply_faces(head: bytes) -> int:

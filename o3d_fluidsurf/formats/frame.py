@@ -21,7 +21,7 @@ from o3d_fluidsurf.formats.atomic import atomic_output
 from o3d_fluidsurf.formats.mesh_files import ATTRIBUTE_MESH_EXTENSIONS, write_mesh
 from o3d_fluidsurf.formats.vdb import band_nodes, write_vdb
 from o3d_fluidsurf.ops.attributes import default_radius, interpolate_attributes
-from o3d_fluidsurf.ops.mesh_options import MeshOptions, mesh_level_set
+from o3d_fluidsurf.ops.mesh_options import MeshOptions, mesh_level_set_arrays
 from o3d_fluidsurf.structures.level_set import LevelSet
 from o3d_fluidsurf.structures.particles import ATTRIBUTE_ALIASES, ParticleData, resolve_attribute
 
@@ -93,7 +93,8 @@ def write_frame(
     extra_grids: dict[str, np.ndarray] = {}
     if mesh_options is not None and not isinstance(mesh_options, MeshOptions):
         raise InputTypeError(f"mesh_options must be a MeshOptions, got {type(mesh_options).__name__}")
-    mesh = None if mesh_path is None else mesh_level_set(surface, options=mesh_options)
+    # arrays, not an Open3D mesh: the writers need no Open3D (about a second to import)
+    mesh = None if mesh_path is None else mesh_level_set_arrays(surface, options=mesh_options)
     if names:
         particles = cast(ParticleData, particles)  # checked above
         r = default_radius(surface) if radius is None else radius

@@ -1,7 +1,9 @@
-"""Mesh files out: PLY ours; OBJ, STL, OFF, glTF/GLB through Open3D; VTK/VTU through meshio.
+"""Mesh files out: PLY, OBJ and binary STL ours; ASCII STL, OFF, glTF/GLB through Open3D; VTK/VTU through meshio.
 
 Every file is verified before it is published (:mod:`o3d_fluidsurf.formats.atomic`): its
-triangles are counted from the header (binary PLY and STL) or by reading it back.
+triangles are counted from the header (binary PLY and STL), from its lines (OBJ) or by
+reading it back. Our writers take an :class:`~o3d_fluidsurf.structures.mesh.ArrayMesh`
+without importing Open3D (about a second of start-up).
 """
 
 from __future__ import annotations
@@ -17,6 +19,7 @@ from o3d_fluidsurf.errors import InputError, InputTypeError, MeshError
 from o3d_fluidsurf.formats.atomic import write_atomic
 from o3d_fluidsurf.formats.checks import check_written_mesh
 from o3d_fluidsurf.formats.extensions import ATTRIBUTE_MESH_EXTENSIONS, MESH_EXTENSIONS
+from o3d_fluidsurf.structures.mesh import ArrayMesh
 
 __all__ = ["ATTRIBUTE_MESH_EXTENSIONS", "MESH_EXTENSIONS", "write_mesh"]
 
@@ -47,9 +50,9 @@ def write_mesh(
     .ply      ours                          normals, colours, **attributes**
     .vtk      meshio, legacy VTK 4.2        normals, colours, **attributes**
     .vtu      meshio, VTK XML (zlib)        normals, colours, **attributes**
-    .obj      Open3D                        normals, colours
+    .obj      ours (Open3D with colours)    normals, colours
     .off      Open3D                        colours
-    .stl      Open3D                        face normals
+    .stl      ours (ASCII: Open3D)          face normals
     .gltf     Open3D                        normals, colours
     .glb      Open3D                        normals, colours
     ========  ===========================  =========================================
@@ -64,9 +67,10 @@ def write_mesh(
 
     Parameters
     ----------
-    mesh : open3d.geometry.TriangleMesh or open3d.t.geometry.TriangleMesh
+    mesh : ArrayMesh, open3d.geometry.TriangleMesh or open3d.t.geometry.TriangleMesh
         Vertices ``(V, 3)``, triangles ``(T, 3)``. A tensor mesh's vertex attributes
         other than ``positions``, ``normals`` and ``colors`` are written as attributes.
+        OBJ keeps every digit (``repr`` of each float64; Open3D's writer keeps 6).
     path : str or os.PathLike, ending in one of :data:`MESH_EXTENSIONS`.
     write_ascii : bool, text instead of binary where the format has both (PLY, STL, VTK, VTU).
     attributes : mapping name → ``(V,)`` or ``(V, k)`` array, or None
@@ -93,8 +97,6 @@ def write_mesh(
     OSError
         The directory does not exist.
     """
-    import open3d as o3d
-
     target = Path(path)
     ext = target.suffix.lower()
     if ext not in MESH_EXTENSIONS:
@@ -105,18 +107,8 @@ def write_mesh(
     if attributes is not None and not isinstance(attributes, Mapping):
         raise InputTypeError(f"attributes must be a mapping name → array, got {type(attributes).__name__}")
     extra: dict[str, Any] = dict(attributes or {})
-    if isinstance(mesh, o3d.t.geometry.TriangleMesh):
-        for key in mesh.vertex:
-            if key in ("positions", "normals", "colors"):
-                continue
-            if key in extra:
-                raise InputError(
-                    f"attribute {key!r} is given both as an argument and as a vertex attribute of the mesh"
-                )
-            extra[key] = mesh.vertex[key].cpu().numpy()
-        mesh = mesh.to_legacy()
-    if not isinstance(mesh, o3d.geometry.TriangleMesh):
-        raise InputTypeError(f"mesh must be an open3d TriangleMesh, got {type(mesh).__name__}")
+    if not isinstance(mesh, ArrayMesh):
+        mesh = _legacy_mesh(mesh, extra)
     n_vertices = len(mesh.vertices)
     checked = {name: _mesh_attribute(name, value, n_vertices, target) for name, value in extra.items()}
     if checked and ext not in ATTRIBUTE_MESH_EXTENSIONS:
@@ -145,6 +137,15 @@ def write_mesh(
         # ours, not Open3D's: a short write raises here (Open3D's prints a line per
         # failed vertex and returns success), and it does not need open3d's writer
         return save(lambda tmp: _write_ply(tmp, mesh, checked, write_ascii))
+    plain = isinstance(mesh, ArrayMesh) or not (mesh.has_vertex_colors() or mesh.has_triangle_uvs())
+    if ext == ".obj" and plain and n_triangles > 0:  # colours or textures: Open3D's writer keeps them
+        return save(lambda tmp: _write_obj(tmp, mesh))
+    if ext == ".stl" and not write_ascii and n_triangles > 0:
+        return save(lambda tmp: _write_stl(tmp, mesh))
+    import open3d as o3d
+
+    if isinstance(mesh, ArrayMesh):
+        mesh = mesh.to_open3d()
     if ext == ".stl" and not mesh.has_triangle_normals():
         mesh = o3d.geometry.TriangleMesh(mesh)  # Open3D's STL writer needs face normals; leave the caller's mesh alone
         mesh.compute_triangle_normals()
@@ -159,6 +160,66 @@ def write_mesh(
             )
 
     return save(_write)
+
+
+def _legacy_mesh(mesh: Any, extra: dict[str, Any]) -> Any:
+    """An Open3D mesh as a legacy ``TriangleMesh``; a tensor mesh's own vertex attributes
+    go into ``extra``."""
+    import open3d as o3d
+
+    if isinstance(mesh, o3d.t.geometry.TriangleMesh):
+        for key in mesh.vertex:
+            if key in ("positions", "normals", "colors"):
+                continue
+            if key in extra:
+                raise InputError(
+                    f"attribute {key!r} is given both as an argument and as a vertex attribute of the mesh"
+                )
+            extra[key] = mesh.vertex[key].cpu().numpy()
+        mesh = mesh.to_legacy()
+    if not isinstance(mesh, o3d.geometry.TriangleMesh):
+        raise InputTypeError(f"mesh must be an open3d TriangleMesh or an ArrayMesh, got {type(mesh).__name__}")
+    return mesh
+
+
+def _write_obj(tmp: str, mesh: Any) -> None:
+    """Wavefront OBJ: ``v x y z`` (every digit: ``repr`` of the float64), ``vn`` when the
+    mesh has vertex normals, then ``f a b c`` (``f a//a b//b c//c`` with normals), 1-based."""
+    v = np.asarray(mesh.vertices, dtype=np.float64)
+    tris = np.asarray(mesh.triangles, dtype=np.int64) + 1
+    normals = mesh.has_vertex_normals()
+    head = f"# Created by o3d_fluidsurf\n# number of vertices: {len(v)}\n# number of triangles: {len(tris)}\n"
+    with open(tmp, "w", encoding="ascii", newline="\n") as fh:
+        fh.write(head)
+        fh.write(("v %r %r %r\n" * len(v)) % tuple(v.ravel().tolist()))
+        if normals:
+            nrm = np.asarray(mesh.vertex_normals, dtype=np.float64)
+            fh.write(("vn %r %r %r\n" * len(nrm)) % tuple(nrm.ravel().tolist()))
+            fh.write(("f %d//%d %d//%d %d//%d\n" * len(tris)) % tuple(np.repeat(tris.ravel(), 2).tolist()))
+        else:
+            fh.write(("f %d %d %d\n" * len(tris)) % tuple(tris.ravel().tolist()))
+
+
+def _write_stl(tmp: str, mesh: Any) -> None:
+    """Binary STL: 80-byte header, a uint32 count, per triangle its unit normal and three
+    corners (float32) and a zero uint16. Normals: the mesh's own triangle normals, else
+    Open3D's ``compute_triangle_normals`` (the normalised ``(v1 − v0) × (v2 − v0)``)."""
+    v = np.asarray(mesh.vertices, dtype=np.float64)
+    f = np.asarray(mesh.triangles, dtype=np.int64)
+    if mesh.has_triangle_normals():
+        n = np.asarray(mesh.triangle_normals, dtype=np.float64)
+    else:
+        n = np.cross(v[f[:, 1]] - v[f[:, 0]], v[f[:, 2]] - v[f[:, 0]])
+        length = np.sqrt((n * n).sum(axis=1))
+        nonzero = length > 0
+        n[nonzero] /= length[nonzero, None]
+    rec = np.zeros(len(f), dtype=np.dtype([("n", "<f4", (3,)), ("v", "<f4", (3, 3)), ("attr", "<u2")]))
+    rec["n"] = n
+    rec["v"] = v[f]
+    with open(tmp, "wb") as fh:
+        fh.write(b"Created by o3d_fluidsurf".ljust(80, b"\0"))
+        fh.write(np.uint32(len(f)).astype("<u4").tobytes())
+        fh.write(rec.tobytes())
 
 
 # Vertex columns of our PLY writer that attribute names must not shadow.

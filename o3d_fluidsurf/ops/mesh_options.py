@@ -35,15 +35,19 @@ import numpy as np
 from o3d_fluidsurf._types import SmoothMethod
 from o3d_fluidsurf.errors import InputError, InputTypeError, MeshError
 from o3d_fluidsurf.kernels.memory import small_pages
-from o3d_fluidsurf.ops.meshing import extract_mesh
+from o3d_fluidsurf.ops.mesh_clip import clip_to_aabb
+from o3d_fluidsurf.ops.meshing import extract_mesh_arrays
 from o3d_fluidsurf.params import check_aabb
 from o3d_fluidsurf.structures.level_set import LevelSet
+from o3d_fluidsurf.structures.mesh import ArrayMesh
 
 if TYPE_CHECKING:  # pragma: no cover
     import open3d as o3d
 
 __all__ = [
     "mesh_level_set",
+    "mesh_level_set_arrays",
+    "apply_mesh_options_arrays",
     "MeshOptions",
     "MeshCheck",
     "apply_mesh_options",
@@ -210,7 +214,7 @@ def _edges(faces: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     return e, (lo << 32) | hi
 
 
-def check_mesh(mesh: "o3d.geometry.TriangleMesh") -> MeshCheck:
+def check_mesh(mesh: "o3d.geometry.TriangleMesh | ArrayMesh") -> MeshCheck:
     """Check a mesh: closed, edge- and vertex-manifold, consistently oriented, self-intersections.
 
     The edge checks are exact counts over the triangles; the vertex check is Open3D's
@@ -220,6 +224,8 @@ def check_mesh(mesh: "o3d.geometry.TriangleMesh") -> MeshCheck:
     """
     import open3d as o3d
 
+    if isinstance(mesh, ArrayMesh):
+        mesh = mesh.to_open3d()
     if not isinstance(mesh, o3d.geometry.TriangleMesh):
         raise InputTypeError(f"mesh must be an open3d TriangleMesh, got {type(mesh).__name__}")
     v = np.asarray(mesh.vertices, dtype=np.float64)
@@ -254,82 +260,6 @@ def check_mesh(mesh: "o3d.geometry.TriangleMesh") -> MeshCheck:
     )
 
 
-def clip_to_aabb(vertices: np.ndarray, faces: np.ndarray, lower: Any, upper: Any) -> tuple[np.ndarray, np.ndarray]:
-    """Cut a triangle mesh to a box: triangles outside go, crossing ones are clipped at its planes.
-
-    Each of the six planes in turn: a triangle with all three vertices inside (on the
-    plane counts as inside) is kept, one with none inside goes, and one that crosses is
-    replaced by its inside part (one triangle, or two for a quadrilateral), winding
-    kept. The new vertex on an edge is computed once per edge, so triangles that shared
-    the edge share it: the clipped mesh stays connected, and open only along the cut.
-
-    Parameters
-    ----------
-    vertices : (V, 3) float64, world units; faces : (F, 3) int.
-    lower, upper : the box's corners (see :func:`o3d_fluidsurf.params.check_aabb`).
-
-    Returns
-    -------
-    vertices : (V', 3) float64, only those used; faces : (F', 3) int64 (possibly empty).
-    """
-    lo, hi = check_aabb(lower, upper, name="mesh_aabb")
-    v = np.asarray(vertices, dtype=np.float64)
-    f = np.asarray(faces, dtype=np.int64).reshape(-1, 3)
-    for axis in range(3):
-        for bound, sign in ((lo[axis], 1.0), (hi[axis], -1.0)):
-            if f.shape[0] == 0:
-                break
-            v, f = _clip_plane(v, f, axis, bound, sign)
-    if f.shape[0] == 0:
-        return np.zeros((0, 3), np.float64), np.zeros((0, 3), np.int64)
-    used = np.zeros(v.shape[0], bool)
-    used[f.ravel()] = True
-    remap = np.cumsum(used) - 1
-    return v[used], remap[f]
-
-
-def _clip_plane(v: np.ndarray, f: np.ndarray, axis: int, bound: float, sign: float) -> tuple[np.ndarray, np.ndarray]:
-    """Keep the part of the mesh with ``sign · (x[axis] − bound) ≥ 0``."""
-    dist = sign * (v[:, axis] - bound)
-    inside = dist >= 0.0
-    n_in = inside[f].sum(axis=1)
-    keep = f[n_in == 3]
-    cross = f[(n_in == 1) | (n_in == 2)]
-    if cross.shape[0] == 0:
-        return v, keep
-    ins = inside[cross]
-    ones = ins.sum(axis=1) == 1
-    # rotate each crossing triangle so that its lone vertex (the one inside for one
-    # inside, the one outside for two inside) comes first; rotation keeps the winding
-    lone = np.where(ones, np.argmax(ins, axis=1), np.argmin(ins, axis=1))
-    idx = (lone[:, None] + np.arange(3)[None]) % 3
-    tri = np.take_along_axis(cross, idx, axis=1)
-    a, b, c = tri[:, 0], tri[:, 1], tri[:, 2]
-    # new vertices on edges a-b and a-c (one of their ends is inside, the other not)
-    edges = np.concatenate([np.stack([a, b], 1), np.stack([a, c], 1)])
-    ekey = np.sort(edges, axis=1)
-    uniq, inv = np.unique(ekey, axis=0, return_inverse=True)
-    inv = inv.reshape(-1)
-    d0, d1 = dist[uniq[:, 0]], dist[uniq[:, 1]]
-    t = d0 / (d0 - d1)  # d0, d1 have opposite signs (one ≥ 0, one < 0)
-    new = v[uniq[:, 0]] + t[:, None] * (v[uniq[:, 1]] - v[uniq[:, 0]])
-    new[:, axis] = bound  # exactly on the plane
-    base = v.shape[0]
-    ab = base + inv[: len(tri)]
-    ac = base + inv[len(tri) :]
-    one = ones
-    tris = [keep, np.stack([a[one], ab[one], ac[one]], 1)]
-    two = ~one  # b, c inside, a outside: quad b, c, ac, ab
-    tris += [np.stack([ab[two], b[two], c[two]], 1), np.stack([ab[two], c[two], ac[two]], 1)]
-    out = np.concatenate(tris)
-    v2 = np.concatenate([v, new])
-    # drop triangles collapsed onto the plane (a vertex exactly on it gives a zero-area sliver)
-    ok = (out[:, 0] != out[:, 1]) & (out[:, 1] != out[:, 2]) & (out[:, 0] != out[:, 2])
-    out = out[ok]
-    area2 = np.linalg.norm(np.cross(v2[out[:, 1]] - v2[out[:, 0]], v2[out[:, 2]] - v2[out[:, 0]]), axis=1)
-    return v2, out[area2 > 0.0]
-
-
 def apply_mesh_options(
     mesh: "o3d.geometry.TriangleMesh", surface: LevelSet, options: MeshOptions, report: dict[str, Any] | None = None
 ) -> "o3d.geometry.TriangleMesh":
@@ -350,12 +280,18 @@ def apply_mesh_options(
     MeshError
         The box removes every triangle, or decimation/smoothing left none.
     """
-    import open3d as o3d
+    return apply_mesh_options_arrays(ArrayMesh.from_open3d(mesh), surface, options, report).to_open3d()
 
+
+def apply_mesh_options_arrays(
+    mesh: ArrayMesh, surface: LevelSet, options: MeshOptions, report: dict[str, Any] | None = None
+) -> ArrayMesh:
+    """:func:`apply_mesh_options` on an :class:`ArrayMesh`; Open3D is imported only for
+    decimation, Taubin / Laplacian mesh smoothing and ``check``. ``mesh`` is not modified."""
     if not isinstance(options, MeshOptions):
         raise InputTypeError(f"options must be a MeshOptions, got {type(options).__name__}")
     rep: dict[str, Any] = {} if report is None else report
-    out = o3d.geometry.TriangleMesh(mesh)
+    out = ArrayMesh(mesh.vertices.copy(), mesh.triangles.copy(), mesh.vertex_normals.copy())
     rep["triangles_marching_cubes"] = len(out.triangles)
     if len(out.triangles) == 0:
         if options.aabb is not None:
@@ -365,32 +301,36 @@ def apply_mesh_options(
             rep["check"] = check_mesh(out)
         return out
     if options.decimate is not None and len(out.triangles) > options.decimate:
-        out = out.simplify_quadric_decimation(target_number_of_triangles=options.decimate)
-        out.remove_unreferenced_vertices()
+        o3d_mesh = out.to_open3d().simplify_quadric_decimation(target_number_of_triangles=options.decimate)
+        o3d_mesh.remove_unreferenced_vertices()
+        out = ArrayMesh.from_open3d(o3d_mesh)
         rep["decimated_to"] = len(out.triangles)
     if options.smooth_iters > 0:
         rep["smooth_method"], rep["smooth_iters"] = options.smooth_method, options.smooth_iters
     if options.smooth_iters > 0 and options.smooth_method != "field":
-        before = mesh_volume(np.asarray(out.vertices), np.asarray(out.triangles))
+        before = mesh_volume(out.vertices, out.triangles)
         if options.smooth_method == "taubin":
-            out = out.filter_smooth_taubin(number_of_iterations=options.smooth_iters, lambda_filter=0.5, mu=-0.53)
+            smoothed = out.to_open3d().filter_smooth_taubin(
+                number_of_iterations=options.smooth_iters, lambda_filter=0.5, mu=-0.53
+            )
         else:
             from o3d_fluidsurf.ops.smoothing import smooth_mesh_laplacian
 
-            out, lap = smooth_mesh_laplacian(out, options.smooth_iters, surface)
+            smoothed, lap = smooth_mesh_laplacian(out.to_open3d(), options.smooth_iters, surface)
             rep["smooth_rejected_moves"] = lap["rejected_moves"]
-        after = mesh_volume(np.asarray(out.vertices), np.asarray(out.triangles))
+        out = ArrayMesh.from_open3d(smoothed)
+        after = mesh_volume(out.vertices, out.triangles)
         rep["smooth_volume_change"] = (after - before) / before if before else 0.0
     if options.aabb is not None:
         n0 = len(out.triangles)
-        v, fc = clip_to_aabb(np.asarray(out.vertices), np.asarray(out.triangles), *options.aabb)
+        v, fc = clip_to_aabb(out.vertices, out.triangles, *options.aabb)
         if fc.shape[0] == 0:
             lo, hi = options.aabb
             raise MeshError(f"mesh_aabb {lo} – {hi} removes every triangle of the mesh (no surface inside the box)")
-        out = o3d.geometry.TriangleMesh(o3d.utility.Vector3dVector(v), o3d.utility.Vector3iVector(fc.astype(np.int32)))
+        out = ArrayMesh(v, fc)
         rep["aabb_triangles_removed"] = max(0, n0 - int(fc.shape[0]))
     if options.normals:
-        out.vertex_normals = o3d.utility.Vector3dVector(surface.normals(np.asarray(out.vertices)))
+        out.vertex_normals = np.ascontiguousarray(surface.normals(out.vertices), dtype=np.float64)
     else:
         out.compute_vertex_normals()
     rep["triangles"] = len(out.triangles)
@@ -425,7 +365,7 @@ def prepare_level_set(surface: _L, options: MeshOptions, report: dict[str, Any] 
     t0 = time.perf_counter()
 
     def volume_area(level: LevelSet) -> tuple[float, float]:
-        m = extract_mesh(level, iso=options.iso, clean=False)
+        m = extract_mesh_arrays(level, iso=options.iso, clean=False)
         v, f = np.asarray(m.vertices), np.asarray(m.triangles)
         if f.shape[0] == 0:
             return 0.0, 0.0
@@ -481,20 +421,33 @@ def mesh_level_set(
         checks (:func:`apply_mesh_options`). What they did (triangle counts, the
         smoothing's volume change, the check) is in ``level.stats["mesh"]`` afterwards.
 
+    Returns
+    -------
+    open3d.geometry.TriangleMesh: :func:`mesh_level_set_arrays`'s mesh (the same
+    vertices, triangles and normals).
+
     Raises
     ------
     MeshError
         ``iso`` outside the band; the mesh AABB removes every triangle.
     """
+    return mesh_level_set_arrays(level, iso=iso, clean=clean, options=options).to_open3d()
+
+
+def mesh_level_set_arrays(
+    level: LevelSet, *, iso: float | None = None, clean: bool = True, options: MeshOptions | None = None
+) -> ArrayMesh:
+    """:func:`mesh_level_set` as an :class:`ArrayMesh`: what the writers take, without
+    importing Open3D unless ``options`` need it (decimation, mesh smoothing, ``check``)."""
     if options is not None and not isinstance(options, MeshOptions):
         raise InputTypeError(f"options must be a MeshOptions, got {type(options).__name__}")
     at = (options.iso if options is not None else 0.0) if iso is None else iso
     with small_pages():  # see there: fresh huge pages cost more than they save here
         if options is None:
-            return extract_mesh(level, iso=at, clean=clean)
+            return extract_mesh_arrays(level, iso=at, clean=clean)
         report: dict[str, Any] = {}
         source = prepare_level_set(level, replace(options, iso=at), report)
-        mesh = extract_mesh(source, iso=at, clean=clean)
-        mesh = apply_mesh_options(mesh, source, options, report)
+        mesh = extract_mesh_arrays(source, iso=at, clean=clean)
+        mesh = apply_mesh_options_arrays(mesh, source, options, report)
         level.stats["mesh"] = report
         return mesh

@@ -32,12 +32,13 @@ from o3d_fluidsurf.errors import InputError, InputTypeError, MeshError
 from o3d_fluidsurf.kernels.runtime import use_compiled
 from o3d_fluidsurf.structures.blocks import pack_keys, unpack_keys
 from o3d_fluidsurf.structures.level_set import LevelSet
+from o3d_fluidsurf.structures.mesh import ArrayMesh
 from o3d_fluidsurf.structures.timings import add_seconds
 
 if TYPE_CHECKING:  # pragma: no cover
     import open3d as o3d
 
-__all__ = ["extract_mesh", "marching_cubes_band"]
+__all__ = ["extract_mesh", "extract_mesh_arrays", "marching_cubes_band"]
 
 #: Node values closer than this many ``h`` to the iso value are pushed away from it (to
 #: ``iso ± 1–1.75 margin``). Every vertex then sits clearly inside its edge, about
@@ -451,6 +452,15 @@ def _clean_fast(
 def extract_mesh(surface: "LevelSet", iso: float = 0.0, clean: bool = True) -> "o3d.geometry.TriangleMesh":
     """Mesh the ``iso`` level of ``surface`` (marching cubes over the narrow band).
 
+    :func:`extract_mesh_arrays` as an ``open3d.geometry.TriangleMesh`` (same vertices,
+    triangles and vertex normals); see there for the parameters and errors.
+    """
+    return extract_mesh_arrays(surface, iso, clean).to_open3d()
+
+
+def extract_mesh_arrays(surface: "LevelSet", iso: float = 0.0, clean: bool = True) -> ArrayMesh:
+    """Mesh the ``iso`` level of ``surface`` (marching cubes over the narrow band), without Open3D.
+
     Parameters
     ----------
     surface : FluidSurface, φ negative inside.
@@ -462,9 +472,10 @@ def extract_mesh(surface: "LevelSet", iso: float = 0.0, clean: bool = True) -> "
 
     Returns
     -------
-    open3d.geometry.TriangleMesh, vertices (V, 3) float64 in world coordinates, triangles
-    oriented outwards (towards increasing φ) with vertex normals computed; empty when the
-    surface has no ``iso`` crossing. A closed fluid body gives a closed two-manifold mesh.
+    ArrayMesh, vertices (V, 3) float64 in world coordinates, triangles (T, 3) int32
+    oriented outwards (towards increasing φ), vertex normals (V, 3) float64 (Open3D's
+    area-weighted ones); empty (no vertices) when the surface has no ``iso`` crossing.
+    A closed fluid body gives a closed two-manifold mesh.
 
     Raises
     ------
@@ -475,8 +486,6 @@ def extract_mesh(surface: "LevelSet", iso: float = 0.0, clean: bool = True) -> "
     InputTypeError
         ``surface`` is not a FluidSurface.
     """
-    import open3d as o3d
-
     if not isinstance(surface, LevelSet):
         raise InputTypeError(f"surface must be a FluidSurface, got {type(surface).__name__}")
     if isinstance(iso, bool) or not isinstance(iso, (int, float, np.integer, np.floating)):
@@ -490,12 +499,8 @@ def extract_mesh(surface: "LevelSet", iso: float = 0.0, clean: bool = True) -> "
         vertices, faces, flags = _marching_cubes_band_fast(surface, iso, mck)
     else:
         vertices, faces = _marching_cubes_band_reference(surface, iso)
-    mesh = o3d.geometry.TriangleMesh()
     if faces.shape[0] == 0:
-        return mesh
+        return ArrayMesh(np.zeros((0, 3)), np.zeros((0, 3), np.int32))
     if clean:
         vertices, faces = _clean_fast(vertices, faces, flags, mck) if mck is not None else _clean(vertices, faces)
-    mesh.vertices = o3d.utility.Vector3dVector(np.ascontiguousarray(vertices, dtype=np.float64))
-    mesh.triangles = o3d.utility.Vector3iVector(np.ascontiguousarray(faces, dtype=np.int32))
-    mesh.compute_vertex_normals()
-    return mesh
+    return ArrayMesh(vertices, faces).compute_vertex_normals()
