@@ -614,4 +614,4 @@ def test_bench_vdb_splits_the_write_into_its_parts(tmp_path, capsys):
     with pytest.raises(ValueError):
         bench_vdb.time_write(surface, tmp_path / "b.vdb", repeat=0)
     assert bench_vdb.main(["--particles", "2000", "--repeat", "1"]) == 0
-    assert "_verify_and_fix" in capsys.readouterr().out
+    assert "_check_grid" in capsys.readouterr().out

@@ -159,7 +159,7 @@ def test_round_trip_across_root_nodes(tmp_path: Path) -> None:
     assert back.sample([[0.0, 0.1, 0.25]])[0] == pytest.approx(-0.05, abs=1e-3)
 
 
-def test_truncated_band_round_trips(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
+def test_truncated_band_round_trips(tmp_path: Path) -> None:
     """A field that jumps from inside to +band (not a proper band) still reads back exactly."""
     full = make_sphere_surface((0.5, 0.5, 0.5), 0.3, 0.02)
     origin, h, values = full.to_dense()
@@ -172,18 +172,13 @@ def test_truncated_band_round_trips(tmp_path: Path, monkeypatch: pytest.MonkeyPa
     path = tmp_path / "cut.vdb"
     s.to_vdb(path)
     assert_same_field(s, FluidSurface.from_vdb(path))
-    # Nor does it need the repair step.
-    monkeypatch.setattr(vdb_mod, "_verify_and_fix", lambda *args: None)
-    s.to_vdb(path)
-    assert_same_field(s, FluidSurface.from_vdb(path))
 
 
 @pytest.mark.parametrize("seed", [0, 1, 2])
-def test_noisy_field_needs_no_repair(seed: int, tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
+def test_noisy_field_needs_no_repair(seed: int, tmp_path: Path) -> None:
     """Signed flood fill alone reproduces even a field of random ±band jumps: the writer
     makes the ±band nodes next to a sign change active, so the fill cannot err."""
     s = noisy_field(seed, (30, 27, 25))
-    monkeypatch.setattr(vdb_mod, "_verify_and_fix", lambda *args: None)  # no safety net
     path = tmp_path / "noise.vdb"
     s.to_vdb(path)
     assert_same_field(s, FluidSurface.from_vdb(path))
@@ -202,7 +197,6 @@ def test_grouped_copies_write_what_one_copy_per_leaf_writes(
     speed = np.linalg.norm(nodes * 0.02, axis=1)
     vel = np.stack([speed, -speed, nodes[:, 2] * 0.02], axis=1)
     extra = {"speed": speed, "vel": vel}
-    monkeypatch.setattr(vdb_mod, "_verify_and_fix", lambda *args: None)  # no safety net
 
     calls: list[int] = []
     copy = vdb_mod._copy_groups

@@ -63,6 +63,46 @@ class _Reader:
         return out
 
 
+def _vdb_header(r: _Reader) -> tuple[int, int]:
+    """Read an OpenVDB file's header through its file metadata: (file version, grid count).
+
+    Raises
+    ------
+    ValueError
+        Not an OpenVDB file, a stream without grid offsets, or cut short.
+    """
+    (magic,) = r.unpack("<q")
+    if magic != _VDB_MAGIC:
+        raise ValueError("not an OpenVDB file (no 'VDB' magic number)")
+    version, _major, _minor = r.unpack("<III")
+    (has_offsets,) = r.unpack("<B")
+    if not has_offsets:
+        raise ValueError("no grid offsets (a stream, not a file): cannot be checked cheaply")
+    r.read(36)  # UUID
+    r.metamap()
+    (n_grids,) = r.unpack("<i")
+    return version, n_grids
+
+
+def _grid_descriptor(r: _Reader, version: int) -> tuple[str, int, int, int]:
+    """The next grid descriptor: (name, grid, block and end offsets); the type and
+    instance parent are skipped."""
+    name = r.string().decode("utf-8", errors="replace")
+    r.string()  # grid type
+    if version >= _VDB_FILE_VERSION_INSTANCING:
+        r.string()  # instance parent
+    grid_pos, block_pos, end_pos = r.unpack("<qqq")
+    return name, grid_pos, block_pos, end_pos
+
+
+def _grid_metadata(r: _Reader, version: int, grid_pos: int) -> dict[str, tuple[str, bytes]]:
+    """A grid's metadata, read at its offset ``grid_pos``."""
+    r.fh.seek(grid_pos)
+    if version >= _VDB_FILE_VERSION_NODE_MASK_COMPRESSION:
+        r.unpack("<I")  # compression flags
+    return r.metamap()
+
+
 def check_vdb_file(path: str | os.PathLike[str]) -> str | None:
     """Whether ``path`` is a complete OpenVDB file, from its header and grid table.
 
@@ -70,44 +110,26 @@ def check_vdb_file(path: str | os.PathLike[str]) -> str | None:
     each grid's start, data and end offsets after the grid itself, and the next
     descriptor starts at the previous grid's end, so a file cut short anywhere, or one
     whose grids were never finished, fails the walk. Reads a few hundred bytes, not the
-    voxels (:func:`o3d_fluidsurf.formats.vdb_read.read_vdb` is the full check; the tests compare them).
-
-    Returns
-    -------
-    reason : None if the file is complete, else why not (one line).
+    voxels (what the writer holds is checked before it writes:
+    :func:`o3d_fluidsurf.formats.vdb.write_vdb`; ``tests/test_vdb_checks.py`` shows that
+    the two catch what a full read-back catches). Returns None if the file is complete,
+    else why not (one line).
     """
-    p = Path(path)
     try:
-        size = p.stat().st_size
-        with open(p, "rb") as fh:
+        with open(path, "rb") as fh:
+            size = os.fstat(fh.fileno()).st_size
             r = _Reader(fh, size)
-            (magic,) = r.unpack("<q")
-            if magic != _VDB_MAGIC:
-                return "not an OpenVDB file (no 'VDB' magic number)"
-            version, _major, _minor = r.unpack("<III")
-            (has_offsets,) = r.unpack("<B")
-            if not has_offsets:
-                return "no grid offsets (a stream, not a file): cannot be checked cheaply"
-            r.read(36)  # UUID
-            r.metamap()
-            (n_grids,) = r.unpack("<i")
+            version, n_grids = _vdb_header(r)
             if n_grids < 1:
                 return f"holds {n_grids} grids"
             for g in range(n_grids):
-                name = r.string().decode("utf-8", errors="replace")
-                r.string()  # grid type
-                if version >= _VDB_FILE_VERSION_INSTANCING:
-                    r.string()  # instance parent
-                grid_pos, block_pos, end_pos = r.unpack("<qqq")
+                name, grid_pos, block_pos, end_pos = _grid_descriptor(r, version)
                 here = fh.tell()
                 if not here <= grid_pos <= block_pos <= end_pos:
                     return f"grid {g} ({name!r}) has inconsistent offsets {grid_pos}, {block_pos}, {end_pos}"
                 if end_pos > size:
                     return f"truncated: grid {name!r} ends at byte {end_pos:,}, the file has {size:,}"
-                fh.seek(grid_pos)
-                if version >= _VDB_FILE_VERSION_NODE_MASK_COMPRESSION:
-                    r.unpack("<I")  # compression flags
-                r.metamap()
+                _grid_metadata(r, version, grid_pos)
                 fh.seek(end_pos)
     except OSError as exc:
         return f"cannot read ({exc.strerror or exc})"
@@ -123,21 +145,9 @@ def vdb_feature_voxel_size(path: str | os.PathLike[str]) -> float | None:
     try:
         with open(path, "rb") as fh:
             r = _Reader(fh, os.fstat(fh.fileno()).st_size)
-            r.unpack("<q")
-            version, _major, _minor = r.unpack("<III")
-            r.unpack("<B")
-            r.read(36)
-            r.metamap()
-            r.unpack("<i")
-            r.string()
-            r.string()
-            if version >= _VDB_FILE_VERSION_INSTANCING:
-                r.string()
-            grid_pos, _block, _end = r.unpack("<qqq")
-            fh.seek(grid_pos)
-            if version >= _VDB_FILE_VERSION_NODE_MASK_COMPRESSION:
-                r.unpack("<I")
-            meta = r.metamap()
+            version, _n = _vdb_header(r)
+            _name, grid_pos, _block, _end = _grid_descriptor(r, version)
+            meta = _grid_metadata(r, version, grid_pos)
     except (OSError, ValueError, struct.error):
         return None
     kind, data = meta.get(META_FEATURE_VOXEL_SIZE, ("", b""))
@@ -161,8 +171,9 @@ def check_mesh_file(path: str | os.PathLike[str]) -> str | None:
     Binary PLY (what :func:`o3d_fluidsurf.formats.mesh_files.write_mesh` writes) and binary STL are
     checked from their headers: the file size must be exactly what the header's
     counts imply for a triangle mesh, and every PLY face must have three corners.
-    OBJ must end with a newline and have a face line. Other formats are read back (Open3D; meshio for VTK/VTU; the glTF's own counts)
-    and must hold at least one triangle.
+    OBJ must end with a newline and have a face line. Other formats are read back
+    (Open3D; meshio for VTK/VTU; the glTF's own counts) and must hold at least one
+    triangle.
 
     Returns
     -------

@@ -18,11 +18,8 @@ from o3d_fluidsurf.formats.vdb_read import (
     META_FEATURE_VOXEL_SIZE,
     META_VERSION,
     VELOCITY_GRID_NAMES,
-    collect_blocks,
     import_openvdb,
-    log2dims,
 )
-from o3d_fluidsurf.params import DEFAULT_MEMORY_BUDGET_BYTES
 from o3d_fluidsurf.structures.blocks import BLOCK, BlockGrid
 from o3d_fluidsurf.structures.level_set import LevelSet
 
@@ -209,7 +206,7 @@ def _build_grid(vdb: Any, surface: "LevelSet", name: str) -> Any:
     face-adjacent neighbour, so the few ``±band`` nodes that touch a node of the other
     sign (where a field jumps, e.g. a band cut off by the stored region or a noisy
     network output) are written as *active* voxels: with them in place the fill is
-    exact everywhere (see :func:`_sign_violations`).
+    exact everywhere (see :func:`_sign_violations`); :func:`_check_grid` checks the result.
     """
     h = float(surface.voxel_size)
     band = float(surface.band)
@@ -243,7 +240,7 @@ def _build_grid(vdb: Any, surface: "LevelSet", name: str) -> Any:
     grid.signedFloodFill()
     grid.prune(0)  # constant inactive leaves (e.g. all -band) become tiles
 
-    _verify_and_fix(grid, surface, data, origins)
+    _check_grid(grid, data, keep_on, len(outside_on), origins)
 
     grid[META_BAND_VOXELS] = band / h
     grid[META_BAND] = band
@@ -312,72 +309,53 @@ def _sign_violations(sgrid: BlockGrid, data: np.ndarray, band32: np.float32) -> 
     return mark, nodes
 
 
-def _verify_and_fix(grid: Any, surface: "LevelSet", data: np.ndarray, origins: np.ndarray) -> None:
-    """Make sure the grid reads back exactly as ``surface``; repair it where it does not.
+#: Inactive nodes whose value :func:`_check_grid` reads back from the built grid.
+_SPOT_CHECKS = 4096
 
-    A safety net under the flood-fill argument of :func:`_sign_violations`: everything
-    beyond the leaves must be background (every non-``+band`` node of the surface lies
-    within them), and around the leaves the grid is read back the way :func:`read_vdb`
-    does and compared with the surface both ways; differing voxels are rewritten.
+
+def _check_grid(grid: Any, data: np.ndarray, keep_on: np.ndarray, n_outside: int, origins: np.ndarray) -> None:
+    """Check the built grid against the data we hold, cheaply (it replaced a full read-back).
+
+    The flood fill's signs need no read-back: :func:`_sign_violations` made active every
+    inactive node with a face neighbour of the other sign, and under that condition the
+    fill is exact (``tests/test_vdb.py`` compares whole grids read back from files). What
+    is checked here, without walking the voxels: the grid has exactly the active voxels
+    written (a group copy lost or doubled, a voxel written as background, shows in the
+    count), and a fixed sample of inactive nodes reads back as the surface's ``±band``
+    (a fill gone wrong flips whole regions, which a sample finds).
 
     Parameters
     ----------
     data : (K, 8, 8, 8) float32, the surface's block values clamped to ±band.
+    keep_on : (K, 8, 8, 8) bool, ``±band`` nodes written as active voxels.
+    n_outside : int, absent nodes written as active ``+band`` voxels.
     origins : (K, 3) int64, voxel ijk of local node 0 of each block.
+
+    Raises
+    ------
+    VDBError
+        The grid differs from the surface ("internal error": a bug, not bad input).
     """
-    band32 = np.float32(surface.band)
-    bg32 = np.float32(grid.background)
-    span2 = 1 << sum(log2dims(grid)[1:])
-    if grid.leafCount() > 0:
-        llo, lhi = (np.asarray(c, dtype=np.int64) for c in grid.evalLeafBoundingBox())
-        lo = np.floor_divide(llo, span2) * span2
-        hi = (np.floor_divide(lhi, span2) + 1) * span2
-        rest = grid.deepCopy()
-        rest.fill(tuple(int(x) for x in lo), tuple(int(x) for x in hi - 1), float(bg32), False)
-        rest.prune(0)
-    else:
-        rest = grid
-    if not rest.empty():
-        stray = [(item.min, item.max) for item in rest.citerAllValues() if np.float32(item.value) != bg32]
-        for vmin, vmax in stray:
-            grid.fill(tuple(vmin), tuple(vmax), float(bg32), False)
-    budget = max(DEFAULT_MEMORY_BUDGET_BYTES, 4 * int(data.nbytes))
+    band32 = np.float32(grid.background)
+    active = (np.abs(data) < band32) | keep_on
+    expected = int(np.count_nonzero(active)) + int(n_outside)
+    got = int(grid.activeVoxelCount())
+    if got != expected:
+        raise VDBError(f"internal error: the written grid has {got:,} active voxels, the surface {expected:,}")
+    if data.size == 0:
+        return
+    flat = np.random.default_rng(0).integers(0, data.size, _SPOT_CHECKS)
+    flat = flat[~active.reshape(-1)[flat]]
+    k, i, j, l = np.unravel_index(flat, data.shape)
+    nodes = origins[k] + np.stack([i, j, l], axis=1)
     acc = grid.getAccessor()
-    r = np.arange(BLOCK, dtype=np.int64)
-    rel = np.stack(np.meshgrid(r, r, r, indexing="ij"), axis=-1)  # (B, B, B, 3)
-    batch = 4096
-    for attempt in range(2):
-        bad_nodes: list[np.ndarray] = [np.zeros((0, 3), np.int64)]
-        bad_vals: list[np.ndarray] = [np.zeros(0, np.float32)]
-        coords, got = collect_blocks(grid, budget, beyond_leaves=False)
-        readback = BlockGrid.from_blocks(coords, got, fill=float(bg32))  # indexed by voxel ijk
-        # Every block read back against the surface ...
-        for s in range(0, coords.shape[0], batch):
-            lows = coords[s : s + batch] * BLOCK
-            want = surface.grid.gather_boxes(lows - surface.origin_index, BLOCK).astype(np.float32)
-            want = np.clip(want, -band32, band32)
-            k, i, j, l = np.nonzero(want != got[s : s + batch])
-            bad_nodes.append(lows[k] + rel[i, j, l])
-            bad_vals.append(want[k, i, j, l])
-        # ... and every block the surface holds against the grid.
-        for s in range(0, origins.shape[0], batch):
-            lows = origins[s : s + batch]
-            have = readback.gather_boxes(lows, BLOCK)
-            k, i, j, l = np.nonzero(have != data[s : s + batch])
-            bad_nodes.append(lows[k] + rel[i, j, l])
-            bad_vals.append(data[s : s + batch][k, i, j, l])
-        nodes = np.concatenate(bad_nodes)
-        if nodes.shape[0] == 0:
-            return
-        if attempt == 1:
-            raise VDBError(f"internal error: {nodes.shape[0]} voxels of the written grid differ from the surface")
-        nodes, first = np.unique(nodes, axis=0, return_index=True)
-        vals = np.concatenate(bad_vals)[first]
-        for ijk, v in zip(nodes.tolist(), vals.tolist()):
-            if -band32 < v < band32:
-                acc.setValueOn(tuple(ijk), v)
-            else:
-                acc.setValueOff(tuple(ijk), v)
+    got_values = np.array([acc.getValue(tuple(ijk)) for ijk in nodes.tolist()], dtype=np.float32)
+    wrong = np.flatnonzero(got_values != data[k, i, j, l])
+    if wrong.size:
+        raise VDBError(
+            f"internal error: {wrong.size} of {flat.size} sampled inactive voxels of the written grid differ "
+            f"from the surface (first at ijk {tuple(nodes[wrong[0]].tolist())})"
+        )
 
 
 def write_vdb(

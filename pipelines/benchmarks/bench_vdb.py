@@ -4,7 +4,7 @@
 
 One reconstruction of the synthetic dam break (:mod:`pipelines.benchmarks.scenes`), then
 ``--repeat`` writes of its VDB with the parts of :mod:`o3d_fluidsurf.formats.vdb` timed
-(``_sign_violations``, ``_copy_blocks``, ``_verify_and_fix`` and the bindings' ``write``; "rest" is
+(``_sign_violations``, ``_copy_blocks``, ``_check_grid`` and the bindings' ``write``; "rest" is
 the clip and finiteness check of the data, the flood fill, prune, fsync and rename). The
 table gives the fastest of the repeats, each part's seconds and share in it.
 """
@@ -21,7 +21,7 @@ from pathlib import Path
 from typing import Any
 
 #: The writer's functions timed, in the order they run.
-PARTS = ("_sign_violations", "_copy_blocks", "_verify_and_fix", "openvdb.write")
+PARTS = ("_sign_violations", "_copy_blocks", "_check_grid", "openvdb.write")
 _FUNCTIONS = PARTS[:3]  # the writer's own functions; the last part is the bindings' write
 
 
