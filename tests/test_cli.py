@@ -275,7 +275,7 @@ def test_mesh_failure_leaves_no_vdb_either(in_tmp, fake_reconstruct, capsys, mon
     def fail(*args, **kwargs):
         raise MeshError("iso value outside the band")
 
-    monkeypatch.setattr(frame_mod, "mesh_level_set", fail)
+    monkeypatch.setattr(frame_mod, "mesh_level_set_arrays", fail)
     (in_tmp / "old.vdb").write_bytes(b"previous run")
     assert main(["reconstruct", str(VTK_125), "-o", "old.vdb", "--mesh", "new.ply", "--no-progress"]) == 2
     assert "iso value outside the band" in _one_error_line(capsys.readouterr().err)

@@ -179,3 +179,46 @@ def test_cli_reconstruct_writes_vdb_and_meshes_without_importing_open3d(tmp_path
     for ext in (".ply", ".obj", ".stl"):
         back = o3d.io.read_triangle_mesh(str(tmp_path / f"f{ext}"))
         assert len(back.triangles) > 1000, ext
+
+
+_EXIT_CODE = """
+import atexit, sys, threading, time
+from o3d_fluidsurf.cli.safety import exit_now
+atexit.register(lambda: print("atexit ran", flush=True))
+sys.stdout.write("buffered, no newline")  # must reach the pipe
+if sys.argv[1] == "thread":
+    threading.Thread(target=time.sleep, args=(0.5,)).start()
+exit_now(3)
+"""
+
+
+@pytest.mark.parametrize("case", ["fast", "thread", "slow-env"])
+def test_exit_now_skips_the_teardown_only_when_safe(case):
+    env = {**__import__("os").environ}
+    if case == "slow-env":
+        env["O3D_FLUIDSURF_SLOW_EXIT"] = "1"
+    proc = subprocess.run([sys.executable, "-c", _EXIT_CODE, case], capture_output=True, text=True, env=env, timeout=60)
+    assert proc.returncode == 3, proc.stderr
+    assert proc.stdout.startswith("buffered, no newline")
+    # the normal shutdown (atexit handlers, thread joins) only where something may need it
+    assert ("atexit ran" in proc.stdout) == (case != "fast"), proc.stdout
+
+
+def test_the_console_script_keeps_its_output_and_status(tmp_path):
+    """``python -m o3d_fluidsurf`` through the fast exit: every line and the exit status arrive."""
+    ok = subprocess.run([sys.executable, "-m", "o3d_fluidsurf", "--version"], capture_output=True, text=True)
+    assert ok.returncode == 0 and ok.stdout.startswith("o3d-fluidsurf ")
+    bad = subprocess.run(
+        [
+            sys.executable,
+            "-m",
+            "o3d_fluidsurf",
+            "reconstruct",
+            str(tmp_path / "none.bgeo"),
+            "-o",
+            str(tmp_path / "f.vdb"),
+        ],
+        capture_output=True,
+        text=True,
+    )
+    assert bad.returncode == 2 and bad.stderr.startswith("o3d-fluidsurf: error: ") and bad.stderr.endswith("\n")

@@ -51,6 +51,7 @@ from o3d_fluidsurf.cli.options import (
 from o3d_fluidsurf.cli.safety import (
     check_output_folders,
     cli_words,
+    exit_now,
     interrupts_as_exceptions,
     is_io_error,
     one_line_warnings,
@@ -151,8 +152,9 @@ def main(argv: Sequence[str] | None = None, *, exiting: bool = False) -> int:
 
 
 def run() -> None:
-    """The ``o3d-fluidsurf`` console script and ``python -m o3d_fluidsurf``: exit with :func:`main`'s status."""
-    raise SystemExit(main(exiting=True))
+    """The ``o3d-fluidsurf`` console script and ``python -m o3d_fluidsurf``: exit with :func:`main`'s status
+    (through :func:`~o3d_fluidsurf.cli.safety.exit_now`: without the interpreter's ~1–2 s teardown)."""
+    exit_now(main(exiting=True))
 
 
 def _run(argv: Sequence[str] | None) -> int:

@@ -23,6 +23,7 @@ __all__ = [
     "BYTES_PER_PARTICLE",
     "check_output_folders",
     "cli_words",
+    "exit_now",
     "interrupts_as_exceptions",
     "is_io_error",
     "one_line_warnings",
@@ -35,6 +36,36 @@ BYTES_PER_PARTICLE = {"vdb": 73, "mesh": 102}
 
 _NO_SPACE = {errno.ENOSPC, errno.EDQUOT, errno.EFBIG, errno.EIO}
 _READ_ONLY = {errno.EACCES, errno.EPERM, errno.EROFS}
+
+
+#: Set (to anything but "" or "0") to end the console script through the interpreter's
+#: normal shutdown instead of :func:`exit_now` (e.g. for coverage tools, which write at exit).
+SLOW_EXIT_ENV = "O3D_FLUIDSURF_SLOW_EXIT"
+
+
+def exit_now(status: int) -> None:
+    """End the process with ``status`` without the interpreter's finalisation, where that is safe.
+
+    Tearing down the imported modules costs about 1.3 s after ``import torch`` alone (and
+    ~2 s after a reconstruction, measured: ``docs/performance.md``, "Start-up"), for
+    nothing: the outputs are synced and renamed by then. So once the command is done,
+    stdout and stderr are flushed and the process ends with :func:`os._exit`, unless
+    something could still need the normal shutdown: another live thread, a child process
+    of :mod:`multiprocessing` (a sequence's workers), or :data:`SLOW_EXIT_ENV` set. Then
+    (and if a stream cannot be flushed) it raises :class:`SystemExit` as before.
+    """
+    slow = os.environ.get(SLOW_EXIT_ENV, "") not in ("", "0")
+    mp = sys.modules.get("multiprocessing")
+    children = bool(mp.active_children()) if mp is not None else False
+    if slow or children or threading.active_count() > 1:
+        raise SystemExit(status)
+    try:
+        for stream in (sys.stdout, sys.stderr):
+            if stream is not None:
+                stream.flush()
+    except (OSError, ValueError):  # a closed or broken stream: let the interpreter report it
+        raise SystemExit(status) from None
+    os._exit(status)
 
 
 @contextlib.contextmanager
