@@ -4,8 +4,8 @@
 
 For each checkout (``--tree``, default: this one; each tree's numba cache must be warm,
 ``o3d-fluidsurf warmup``), ``python -m o3d_fluidsurf reconstruct FRAME -o f.vdb --mesh
-f.ply --no-progress`` and ``python -m o3d_fluidsurf --help`` run as fresh processes with
-that tree first on ``PYTHONPATH``, one untimed run each first, then ``--repeat`` rounds
+f.ply --no-progress`` and ``python -m o3d_fluidsurf --help`` run as fresh processes in
+that tree (its folder the working directory and ``PYTHONPATH``), one untimed run each first, then ``--repeat`` rounds
 with the trees alternating. Printed per tree: the wall times, their median, the in-process
 seconds the command reports, the peak RSS, and the median ``--help`` time.
 """
@@ -23,31 +23,29 @@ from collections.abc import Sequence
 from pathlib import Path
 
 
-def timed(cmd: Sequence[str], env: dict[str, str]) -> tuple[float, str]:
-    """(wall seconds, stdout) of one run; raises if it fails."""
-    t0 = time.perf_counter()
-    proc = subprocess.run(cmd, env=env, capture_output=True, text=True)
-    wall = time.perf_counter() - t0
-    if proc.returncode != 0:
-        raise RuntimeError(f"{' '.join(cmd)} exited {proc.returncode}: {proc.stderr.strip()[-500:]}")
-    return wall, proc.stdout
+def timed(cmd: Sequence[str], env: dict[str, str], cwd: Path) -> tuple[float, int, str]:
+    """(wall seconds, peak RSS bytes, stdout) of one run (``wait4``'s rusage); raises if it fails."""
+    with tempfile.TemporaryFile("w+") as out, tempfile.TemporaryFile("w+") as err:
+        t0 = time.perf_counter()
+        proc = subprocess.Popen(cmd, env=env, cwd=cwd, stdout=out, stderr=err, text=True)
+        _pid, status, usage = os.wait4(proc.pid, 0)
+        wall = time.perf_counter() - t0
+        proc.returncode = os.waitstatus_to_exitcode(status)
+        out.seek(0)
+        err.seek(0)
+        if proc.returncode != 0:
+            raise RuntimeError(f"{' '.join(cmd)} exited {proc.returncode}: {err.read().strip()[-500:]}")
+        return wall, int(usage.ru_maxrss) * 1024, out.read()
 
 
 def run_tree(tree: Path, frame: Path, out: Path, mesh_ext: str) -> tuple[float, float, int, float]:
     """(wall s, in-process s, peak RSS bytes, --help s) of one reconstruct and one --help in ``tree``."""
     env = {**os.environ, "PYTHONPATH": str(tree)}
-    code = (
-        "import resource, runpy, sys; sys.argv = ['o3d_fluidsurf'] + sys.argv[1:]\n"
-        "try:\n    runpy.run_module('o3d_fluidsurf', run_name='__main__')\n"
-        "finally:\n    print('maxrss', resource.getrusage(resource.RUSAGE_SELF).ru_maxrss)\n"
-    )
-    cmd = [sys.executable, "-c", code, "reconstruct", str(frame), "-o", str(out / "f.vdb")]
+    cmd = [sys.executable, "-m", "o3d_fluidsurf", "reconstruct", str(frame), "-o", str(out / "f.vdb")]
     cmd += ["--mesh", str(out / f"f{mesh_ext}"), "--no-progress"]
-    wall, text = timed(cmd, env)
-    lines = text.splitlines()
-    own = next(float(w.split()[-2]) for w in lines if w.endswith(" s") and "particles" in w)
-    rss = next(int(w.split()[1]) for w in lines if w.startswith("maxrss")) * 1024
-    help_s, _ = timed([sys.executable, "-m", "o3d_fluidsurf", "--help"], env)
+    wall, rss, text = timed(cmd, env, tree)  # cwd too: ``-m`` puts it before PYTHONPATH
+    own = next(float(w.split()[-2]) for w in text.splitlines() if w.endswith(" s") and "particles" in w)
+    help_s, _, _ = timed([sys.executable, "-m", "o3d_fluidsurf", "--help"], env, tree)
     return wall, own, rss, help_s
 
 
