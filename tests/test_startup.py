@@ -186,13 +186,13 @@ import atexit, sys, threading, time
 from o3d_fluidsurf.cli.safety import exit_now
 atexit.register(lambda: print("atexit ran", flush=True))
 sys.stdout.write("buffered, no newline")  # must reach the pipe
-if sys.argv[1] == "thread":
-    threading.Thread(target=time.sleep, args=(0.5,)).start()
+if sys.argv[1] in ("thread", "daemon"):  # the interpreter joins the first, not the second
+    threading.Thread(target=time.sleep, args=(0.5,), daemon=sys.argv[1] == "daemon").start()
 exit_now(3)
 """
 
 
-@pytest.mark.parametrize("case", ["fast", "thread", "slow-env"])
+@pytest.mark.parametrize("case", ["fast", "daemon", "thread", "slow-env"])
 def test_exit_now_skips_the_teardown_only_when_safe(case):
     env = {**__import__("os").environ}
     if case == "slow-env":
@@ -201,7 +201,7 @@ def test_exit_now_skips_the_teardown_only_when_safe(case):
     assert proc.returncode == 3, proc.stderr
     assert proc.stdout.startswith("buffered, no newline")
     # the normal shutdown (atexit handlers, thread joins) only where something may need it
-    assert ("atexit ran" in proc.stdout) == (case != "fast"), proc.stdout
+    assert ("atexit ran" in proc.stdout) == (case in ("thread", "slow-env")), proc.stdout
 
 
 def test_the_console_script_keeps_its_output_and_status(tmp_path):

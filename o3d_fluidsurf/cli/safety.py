@@ -50,14 +50,18 @@ def exit_now(status: int) -> None:
     ~2 s after a reconstruction, measured: ``docs/performance.md``, "Start-up"), for
     nothing: the outputs are synced and renamed by then. So once the command is done,
     stdout and stderr are flushed and the process ends with :func:`os._exit`, unless
-    something could still need the normal shutdown: another live thread, a child process
-    of :mod:`multiprocessing` (a sequence's workers), or :data:`SLOW_EXIT_ENV` set. Then
-    (and if a stream cannot be flushed) it raises :class:`SystemExit` as before.
+    something could still need the normal shutdown: another live non-daemon thread (the
+    interpreter would join it; daemon threads, such as tqdm's monitor, it would not), a
+    child process of :mod:`multiprocessing` (a sequence's workers), or
+    :data:`SLOW_EXIT_ENV` set. Then (and if a stream cannot be flushed) it raises
+    :class:`SystemExit` as before.
     """
     slow = os.environ.get(SLOW_EXIT_ENV, "") not in ("", "0")
     mp = sys.modules.get("multiprocessing")
     children = bool(mp.active_children()) if mp is not None else False
-    if slow or children or threading.active_count() > 1:
+    me = threading.current_thread()
+    joined = [t for t in threading.enumerate() if t is not me and not t.daemon and t.is_alive()]
+    if slow or children or joined:
         raise SystemExit(status)
     try:
         for stream in (sys.stdout, sys.stderr):

@@ -11,7 +11,6 @@ convert.
 
 from __future__ import annotations
 
-from dataclasses import dataclass
 from typing import TYPE_CHECKING, Any
 
 import numpy as np
@@ -53,7 +52,6 @@ def vertex_normals(vertices: np.ndarray, triangles: np.ndarray) -> np.ndarray:
     return n
 
 
-@dataclass
 class ArrayMesh:
     """A triangle mesh of numpy arrays, read like an ``open3d.geometry.TriangleMesh``.
 
@@ -67,6 +65,10 @@ class ArrayMesh:
     vertices: np.ndarray
     triangles: np.ndarray
     vertex_normals: np.ndarray
+
+    def __repr__(self) -> str:
+        normals = ", normals" if self.has_vertex_normals() else ""
+        return f"ArrayMesh({len(self.vertices):,} vertices, {len(self.triangles):,} triangles{normals})"
 
     def __init__(self, vertices: Any, triangles: Any, vertex_normals: Any = None) -> None:
         self.vertices = np.ascontiguousarray(np.asarray(vertices, dtype=np.float64).reshape(-1, 3))
