@@ -38,11 +38,11 @@ from o3d_fluidsurf.cli.options import (
     Parser,
     ParserExit,
     UsageError,
+    VersionAction,
     add_domain_and_mesh_options,
     check_normals_format,
     model_arg,
     model_help,
-    package_version,
     parse_options,
     positive_float,
     positive_int,
@@ -71,7 +71,7 @@ def build_parser() -> argparse.ArgumentParser:
         prog=PROG,
         description="Smooth fluid surfaces from particles: a narrow-band SDF (OpenVDB) and optionally a mesh.",
     )
-    parser.add_argument("--version", action="version", version=f"{PROG} {package_version()}")
+    parser.add_argument("--version", action=VersionAction)
     sub = parser.add_subparsers(dest="command", metavar="COMMAND", parser_class=Parser)
     sub.required = True
 

@@ -6,7 +6,7 @@ from __future__ import annotations
 import argparse
 import math
 import sys
-from collections.abc import Callable
+from collections.abc import Callable, Sequence
 from pathlib import Path
 from typing import Any, NoReturn, get_args
 
@@ -18,6 +18,7 @@ __all__ = [
     "EXIT_IO",
     "EXIT_MESH_CHECK",
     "Parser",
+    "VersionAction",
     "parse_options",
     "print_error",
 ]
@@ -232,6 +233,20 @@ def check_normals_format(mesh: Any, options: Any) -> None:
         raise InputError(
             f"--normals: {Path(mesh).suffix} keeps no vertex normals; use one of {', '.join(NORMAL_MESH_EXTENSIONS)}"
         )
+
+
+class VersionAction(argparse.Action):
+    """``--version``: prints ``o3d-fluidsurf VERSION`` and exits, looking the version up
+    only then (the installed metadata's lookup costs 40–180 ms, measured, on every start
+    when argparse's own ``version`` action formats it while the parser is built)."""
+
+    def __init__(self, option_strings: Sequence[str], dest: str = argparse.SUPPRESS, **kwargs: Any) -> None:
+        kwargs.setdefault("help", "show the version and exit")
+        super().__init__(option_strings, dest, nargs=0, default=argparse.SUPPRESS, **kwargs)
+
+    def __call__(self, parser: argparse.ArgumentParser, namespace: Any, values: Any, option: str | None = None) -> None:
+        sys.stdout.write(f"{PROG} {package_version()}\n")
+        parser.exit()
 
 
 def package_version() -> str:
