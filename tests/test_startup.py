@@ -186,13 +186,13 @@ import atexit, sys, threading, time
 from o3d_fluidsurf.cli.safety import exit_now
 atexit.register(lambda: print("atexit ran", flush=True))
 sys.stdout.write("buffered, no newline")  # must reach the pipe
-if sys.argv[1] in ("thread", "daemon"):  # the interpreter joins the first, not the second
+if sys.argv[1] in ("thread", "daemon", "forced"):  # the interpreter joins all but the daemon
     threading.Thread(target=time.sleep, args=(0.5,), daemon=sys.argv[1] == "daemon").start()
-exit_now(3)
+exit_now(3, force=sys.argv[1] == "forced")
 """
 
 
-@pytest.mark.parametrize("case", ["fast", "daemon", "thread", "slow-env"])
+@pytest.mark.parametrize("case", ["fast", "daemon", "thread", "slow-env", "forced"])
 def test_exit_now_skips_the_teardown_only_when_safe(case):
     env = {**__import__("os").environ}
     if case == "slow-env":

@@ -43,7 +43,7 @@ _READ_ONLY = {errno.EACCES, errno.EPERM, errno.EROFS}
 SLOW_EXIT_ENV = "O3D_FLUIDSURF_SLOW_EXIT"
 
 
-def exit_now(status: int) -> None:
+def exit_now(status: int, *, force: bool = False) -> None:
     """End the process with ``status`` without the interpreter's finalisation, where that is safe.
 
     Tearing down the imported modules costs about 1.3 s after ``import torch`` alone (and
@@ -54,21 +54,23 @@ def exit_now(status: int) -> None:
     interpreter would join it; daemon threads, such as tqdm's monitor, it would not), a
     child process of :mod:`multiprocessing` (a sequence's workers), or
     :data:`SLOW_EXIT_ENV` set. Then (and if a stream cannot be flushed) it raises
-    :class:`SystemExit` as before.
+    :class:`SystemExit` as before. ``force``: end at once whatever runs beside (after
+    SIGINT/SIGTERM, the staged files already removed: nothing should be waited for).
     """
     slow = os.environ.get(SLOW_EXIT_ENV, "") not in ("", "0")
     mp = sys.modules.get("multiprocessing")
     children = bool(mp.active_children()) if mp is not None else False
     me = threading.current_thread()
     joined = [t for t in threading.enumerate() if t is not me and not t.daemon and t.is_alive()]
-    if slow or children or joined:
+    if not force and (slow or children or joined):
         raise SystemExit(status)
     try:
         for stream in (sys.stdout, sys.stderr):
             if stream is not None:
                 stream.flush()
     except (OSError, ValueError):  # a closed or broken stream: let the interpreter report it
-        raise SystemExit(status) from None
+        if not force:
+            raise SystemExit(status) from None
     os._exit(status)
 
 
