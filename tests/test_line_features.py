@@ -22,3 +22,22 @@ def test_midpoint_is_empty_beyond_twice_the_kernel_radius():
 def test_profile_falls_off_the_axis():
     a, b = feature_profile(2.0)
     assert all(x > y for x, y in zip(a, a[1:])) and all(x > y for x, y in zip(b, b[1:]))
+
+
+def test_unnormalised_sum_has_the_shepard_features_contrast():
+    # on the line every particle near the middle has the same ρ_p, so Σ W is m_c times it
+    from pipelines.investigations.line_features import candidate_profile, contrast
+
+    m = contrast(*candidate_profile("m_c", 2.0))
+    rho = contrast(*candidate_profile("rho_c", 2.0))
+    assert rho == pytest.approx(m, rel=1e-9)
+    assert m < 0.06
+
+
+def test_small_support_sees_the_spacing_and_count_flickers():
+    from pipelines.investigations.line_features import candidate_profile, contrast, sampling_steadiness
+
+    assert contrast(*candidate_profile("rho_R1.5", 2.0)) > 0.5
+    assert contrast(*candidate_profile("rho_R1.5", 1.5)) > 10 * contrast(*candidate_profile("m_c", 1.5))
+    assert sampling_steadiness("count", trials=64)[1] == 1.0  # a cell face crossed: a step of the whole value
+    assert sampling_steadiness("rho_R1.5", trials=64)[1] < 0.05
