@@ -3,6 +3,15 @@
 Everything here works in *cell units*: positions are divided by ``Δx`` and taken
 relative to a world-aligned origin. ``m_c`` is a ratio of two kernel sums, so the
 kernel's ``1/Δx³`` normalisation cancels and the features do not depend on the unit.
+
+The absolute-density channel of issue #25, ``rho_R1.5``: ``ρ_c·Δx³ = Σ_p W(|x_c − u_p|, R')``
+with the smaller support ``R' = 1.5Δx`` (:data:`DENSITY_RADIUS`) and *not* divided by
+``ρ_p``. In cell units it is the particle number density in particles per cell: deep
+inside fluid sampled uniformly at ``n`` particles per cell it is ``≈ n`` (it scales
+linearly with the density, where ``m_c`` stays ≈ 1), at an isolated particle's own
+position ``W(0, R') = 315/(64π·1.5³) ≈ 0.464``, and 0 farther than ``R'`` from every
+particle. Along a line of particles it tells a 2Δx spacing from a 1.5Δx one, which
+``m_c`` cannot (training/MODEL_CARD.md, issue #25's ablation).
 """
 
 from __future__ import annotations
@@ -25,6 +34,7 @@ __all__ = [
     "stagger_features",
     "StaggeredFeatures",
     "FINE_BLOCK",
+    "DENSITY_RADIUS",
 ]
 
 #: Fine-lattice points per axis of one 8³ coarse block of all eight staggers.
@@ -36,7 +46,17 @@ KERNEL_RADIUS = 3.0
 # Cell offsets a particle can reach: centres (c + ½) within R of u need
 # c ∈ (u − R − ½, u + R − ½), i.e. 2R = 6 integers from floor(u − R − ½) + 1.
 _REACH = int(2 * KERNEL_RADIUS)
-_STENCIL = np.stack(np.meshgrid(*(np.arange(_REACH),) * 3, indexing="ij"), axis=-1).reshape(-1, 3).astype(np.int64)
+
+
+def _stencil(reach: int) -> np.ndarray:
+    """(reach³, 3) int64: the cell offsets ``[0, reach)³``."""
+    return np.stack(np.meshgrid(*(np.arange(reach),) * 3, indexing="ij"), axis=-1).reshape(-1, 3).astype(np.int64)
+
+
+_STENCIL = _stencil(_REACH)
+
+#: Support ``R'`` (Δx) of the absolute-density channel ``rho_R1.5`` (issue #25; see the module docstring).
+DENSITY_RADIUS = 1.5
 
 #: Particles per batch when splatting (bounds the (P, 216) temporaries to ~100 MB).
 _SPLAT_CHUNK = 16_384
@@ -96,18 +116,25 @@ def cell_features(
     return _cell_features_numpy(u, inv_rho, blocks)
 
 
-def _cell_features_numpy(u: np.ndarray, inv_rho: np.ndarray, blocks: np.ndarray | None) -> BlockGrid:
-    """The reference of :func:`cell_features`: a vectorised numpy splat (the same values up to summation order)."""
+def _cell_features_numpy(
+    u: np.ndarray, inv_rho: np.ndarray, blocks: np.ndarray | None, radius: float = KERNEL_RADIUS
+) -> BlockGrid:
+    """The reference of :func:`cell_features`: a vectorised numpy splat (the same values up to summation order).
+
+    ``radius``: the kernel's support (cells); :data:`DENSITY_RADIUS` with ``inv_rho`` all ones
+    is the reference of the ``rho_R1.5`` channel."""
     keys_parts: list[np.ndarray] = []
     sums_parts: list[np.ndarray] = []
-    base_all = np.floor(u - (KERNEL_RADIUS + 0.5)).astype(np.int64) + 1
+    reach = math.ceil(2 * radius)
+    stencil = _STENCIL if reach == _REACH else _stencil(reach)
+    base_all = np.floor(u - (radius + 0.5)).astype(np.int64) + 1
     # Spatially sorted batches touch compact sets of cells, so per-batch sums shrink.
     order = np.argsort(pack_keys(np.floor_divide(base_all, 8)), kind="stable")
     for start in range(0, u.shape[0], _SPLAT_CHUNK):
         sel = order[start : start + _SPLAT_CHUNK]
-        cells = base_all[sel][:, None, :] + _STENCIL[None, :, :]
+        cells = base_all[sel][:, None, :] + stencil[None, :, :]
         d = (cells + 0.5) - u[sel][:, None, :]
-        w = poly6((d * d).sum(axis=-1)) * inv_rho[sel][:, None]
+        w = poly6((d * d).sum(axis=-1), radius) * inv_rho[sel][:, None]
         live = w > 0.0
         k = pack_keys(cells[live])
         uk, inv = np.unique(k, return_inverse=True)
@@ -175,11 +202,37 @@ class StaggeredFeatures:
     data : (2, 2, 2, K, 8, 8, 8) float32, ``data[a, b, c, k]`` the features of block
         ``keys[k]`` on stagger ``(a, b, c)``: each stagger's blocks are contiguous.
     fill : float, the features of every cell outside the stored blocks (0).
+    density : None, or (2, 2, 2, K, 8, 8, 8) float32: the absolute-density channel
+        ``rho_R1.5`` of every stagger (issue #25; the module docstring), laid out as ``data``.
     """
 
     keys: np.ndarray
     data: np.ndarray
     fill: float = 0.0
+    density: np.ndarray | None = None
+
+    @property
+    def channels(self) -> int:
+        """Channels of :meth:`gather_channels`: 8 (``m_c`` of each stagger), 16 with ``density``."""
+        return 8 if self.density is None else 16
+
+    def _by_channel(self) -> np.ndarray:
+        """(channels, K, 8, 8, 8): ``data``'s staggers, then ``density``'s; a view when the two
+        are the halves of one buffer (as :func:`stagger_features` makes them), else a copy."""
+        first = self.data.reshape((8,) + self.data.shape[3:])
+        if self.density is None:
+            return first
+        second = self.density.reshape(first.shape)
+        if (
+            first.flags.c_contiguous
+            and second.flags.c_contiguous
+            and first.dtype == second.dtype
+            and second.ctypes.data == first.ctypes.data + first.nbytes
+        ):
+            return np.lib.stride_tricks.as_strided(
+                first, (16,) + first.shape[1:], (first.nbytes // 8,) + first.strides[1:]
+            )
+        return np.concatenate([first, second])
 
     def __len__(self) -> int:
         return int(self.keys.shape[0])
@@ -209,10 +262,11 @@ class StaggeredFeatures:
 
         Returns
         -------
-        (T, 8, size, size, size) float32: channel ``4a + 2b + c`` is, bit for bit,
-        ``self.stagger((a, b, c)).gather_boxes(lows, size)``, the box the staggered path
-        gives stagger ``(a, b, c)``. The compiled kernel reads the eight staggers' blocks
-        through one view of ``data`` (no copy per stagger) and looks each block up once.
+        (T, C, size, size, size) float32, C = :attr:`channels`: channel ``4a + 2b + c`` is, bit
+        for bit, ``self.stagger((a, b, c)).gather_boxes(lows, size)``, the box the staggered path
+        gives stagger ``(a, b, c)``; with ``density``, channel ``8 + 4a + 2b + c`` is that
+        stagger's ``rho_R1.5`` box. The compiled kernel reads the staggers' blocks through one
+        view of ``data`` (no copy per stagger) and looks each block up once.
         """
         lows = np.ascontiguousarray(np.asarray(lows, np.int64).reshape(-1, 3))
         size = int(size)
@@ -220,16 +274,24 @@ class StaggeredFeatures:
             raise InputError(f"size must be a positive number of cells, got {size}")
         if _compiled(compiled) and len(self) > 0:
             kernel = gather_channel_boxes if parallel else gather_channel_boxes_serial
-            by_stagger = self.data.reshape((8,) + self.data.shape[3:])  # a view: data is contiguous
-            return kernel(self.keys, by_stagger, np.float32(self.fill), lows, size)  # type: ignore[no-any-return]
-        out = np.empty((lows.shape[0], 8, size, size, size), np.float32)
+            return kernel(self.keys, self._by_channel(), np.float32(self.fill), lows, size)  # type: ignore[no-any-return]
+        out = np.empty((lows.shape[0], self.channels, size, size, size), np.float32)
         for k in range(8):
-            out[:, k] = self.stagger((k >> 2, (k >> 1) & 1, k & 1)).gather_boxes(lows, size, parallel=parallel)
+            abc = (k >> 2, (k >> 1) & 1, k & 1)
+            out[:, k] = self.stagger(abc).gather_boxes(lows, size, parallel=parallel)
+            if self.density is not None:
+                grid = BlockGrid(self.keys, self.density[abc], self.fill)
+                out[:, 8 + k] = grid.gather_boxes(lows, size, parallel=parallel)
         return out
 
 
 def stagger_features(
-    u: np.ndarray, inv_rho: np.ndarray, *, blocks: np.ndarray | None = None, compiled: bool | None = None
+    u: np.ndarray,
+    inv_rho: np.ndarray,
+    *,
+    blocks: np.ndarray | None = None,
+    compiled: bool | None = None,
+    density: bool = False,
 ) -> StaggeredFeatures:
     """The features of all eight staggers (docs/method.md §5) in one pass over the particles.
 
@@ -242,6 +304,10 @@ def stagger_features(
     inv_rho : (N,) float64, ``1 / ρ_p`` (0 for particles that need not be summed).
     blocks : (K, 3) int64 or None, coordinates of the 8³ coarse blocks to compute (on
         every stagger). None: every block within reach of a particle.
+    density : also the ``rho_R1.5`` channel of every stagger (issue #25), in the same splat
+        over the particles (the compiled kernel; the reference splats it separately). The
+        particles with ``inv_rho == 0`` are left out of it too. ``m_c`` is bit for bit the
+        same with and without it.
 
     Returns
     -------
@@ -254,30 +320,35 @@ def stagger_features(
     g = 2.0 * u[live] - 1.0  # the fine frame: point G at G + 1 half-cells
     if blocks is None:
         if g.shape[0] == 0:
-            return StaggeredFeatures(np.zeros(0, np.int64), np.zeros((2, 2, 2, 0, 8, 8, 8), np.float32))
+            empty = np.zeros((2, 2, 2, 0, 8, 8, 8), np.float32)
+            return StaggeredFeatures(np.zeros(0, np.int64), empty, density=empty.copy() if density else None)
         starts = unpack_keys(np.unique(pack_keys(np.floor_divide(np.floor(g).astype(np.int64), FINE_BLOCK))))
         around = np.array(list(np.ndindex(3, 3, 3)), np.int64) - 1
         keys = np.unique(pack_keys((starts[:, None, :] + around[None]).reshape(-1, 3)))
     else:
         keys = np.unique(pack_keys(np.asarray(blocks, np.int64).reshape(-1, 3)))
     if _compiled(compiled):
-        data = _stagger_splat_compiled(g, inv_rho[live], keys)
-    else:  # the reference: eight numpy splats, one per stagger
-        data = np.zeros((2, 2, 2, keys.shape[0], 8, 8, 8), np.float32)
+        both = _stagger_splat_compiled(g, inv_rho[live], keys, density)
+    else:  # the reference: eight numpy splats per channel, one per stagger
+        both = np.zeros((2 if density else 1, 2, 2, 2, keys.shape[0], 8, 8, 8), np.float32)
+        ones = live.astype(np.float64)
         for abc in np.ndindex(2, 2, 2):
-            shifted = _cell_features_numpy(u - 0.5 * np.asarray(abc, np.float64), inv_rho, unpack_keys(keys))
-            data[abc] = shifted.data
+            shifted = u - 0.5 * np.asarray(abc, np.float64)
+            both[(0, *abc)] = _cell_features_numpy(shifted, inv_rho, unpack_keys(keys)).data
+            if density:
+                both[(1, *abc)] = _cell_features_numpy(shifted, ones, unpack_keys(keys), DENSITY_RADIUS).data
     if blocks is None:
-        nonzero = data.reshape(8, len(keys), -1).any(axis=(0, 2))
-        return StaggeredFeatures(keys[nonzero], np.ascontiguousarray(data[:, :, :, nonzero]))
-    return StaggeredFeatures(keys, data)
+        nonzero = both[0].reshape(8, len(keys), -1).any(axis=(0, 2))
+        both = np.ascontiguousarray(both[:, :, :, :, nonzero])
+        keys = keys[nonzero]
+    return StaggeredFeatures(keys, both[0], density=both[1] if density else None)
 
 
-def _stagger_splat_compiled(g: np.ndarray, inv_rho: np.ndarray, keys: np.ndarray) -> np.ndarray:
+def _stagger_splat_compiled(g: np.ndarray, inv_rho: np.ndarray, keys: np.ndarray, density: bool) -> np.ndarray:
     """All eight staggers' blocks ``keys`` in one compiled splat on the fine lattice.
 
     g : (N, 3) float64, particles in half-cells (fine frame); inv_rho : (N,) float64 > 0.
-    Returns (2, 2, 2, K, 8, 8, 8) float32.
+    Returns (F, 2, 2, 2, K, 8, 8, 8) float32: ``[0]`` m_c, ``[1]`` (``density``: F = 2) rho_R1.5.
     """
     pkeys_all = pack_keys(np.floor_divide(np.floor(g).astype(np.int64), FINE_BLOCK))
     order = np.argsort(pkeys_all, kind="stable")
@@ -286,6 +357,8 @@ def _stagger_splat_compiled(g: np.ndarray, inv_rho: np.ndarray, keys: np.ndarray
     radius = 2.0 * KERNEL_RADIUS  # in half-cells
     # W in cell units: (R² − r²)³ = ((2R)² − (2r)²)³ / 64
     w = inv_rho[order] * (315.0 / (64.0 * math.pi * KERNEL_RADIUS**9) / 64.0)
+    w2 = 315.0 / (64.0 * math.pi * DENSITY_RADIUS**9) / 64.0
+    radius2 = 2.0 * DENSITY_RADIUS if density else 0.0
     return splat_fine(  # type: ignore[no-any-return]
-        np.ascontiguousarray(g[order]), np.ascontiguousarray(w), pk[pstarts[:-1]], pstarts, keys, radius
+        np.ascontiguousarray(g[order]), np.ascontiguousarray(w), pk[pstarts[:-1]], pstarts, keys, radius, w2, radius2
     )

@@ -1,4 +1,5 @@
-"""Compiled kernels of the feature stage: cell splat, particle density, the fine splat of all eight staggers."""
+"""Compiled kernels of the feature stage: cell splat, particle density, the fine splat of all eight staggers
+(and of the absolute-density channel, issue #25)."""
 
 from __future__ import annotations
 
@@ -166,7 +167,7 @@ def _row_sum_py(px, py, pz, xs, ys, zs, q0, q1, R2):  # pragma: no cover - compi
     return acc
 
 
-def _splat_fine_py(g, w, pkeys, pstarts, bkeys, radius):  # pragma: no cover - compiled below
+def _splat_fine_py(g, w, pkeys, pstarts, bkeys, radius, w2, radius2):  # pragma: no cover - compiled below
     """Kernel sums on the fine lattice of all eight staggers at once, per 16³ block.
 
     Fine point ``G`` (integer, per axis) sits at ``G + 1`` half-cells from the origin:
@@ -177,12 +178,18 @@ def _splat_fine_py(g, w, pkeys, pstarts, bkeys, radius):  # pragma: no cover - c
     blocks around it is tried, in a fixed order, and summed into a local block, so
     blocks run in parallel and the sums do not depend on the thread count.
 
-    Returns (2, 2, 2, len(bkeys), 8, 8, 8) float32 of ``Σ_p w_p · max(radius² − |G − g_p|², 0)³``
-    at ``G = 16 b + 2 (i, j, k) + (a, b', c)`` in ``[a, b', c, block, i, j, k]``.
+    Returns (F, 2, 2, 2, len(bkeys), 8, 8, 8) float32: ``[0]`` holds
+    ``Σ_p w_p · max(radius² − |G − g_p|², 0)³`` at ``G = 16 b + 2 (i, j, k) + (a, b', c)`` in
+    ``[0, a, b', c, block, i, j, k]``. With ``0 < radius2 ≤ radius`` (F = 2), ``[1]`` holds the
+    second sum ``Σ_p w2 · max(radius2² − |G − g_p|², 0)³`` (one weight for every particle), in
+    the same pass over the particles; ``radius2 ≤ 0``: F = 1. The first sum's arithmetic does
+    not depend on the second (the same operations in the same order: bit for bit the same).
     """
     nb = bkeys.shape[0]
-    out = np.empty((2, 2, 2, nb, 8, 8, 8), np.float32)
+    two = radius2 > 0.0
+    out = np.empty((2 if two else 1, 2, 2, 2, nb, 8, 8, 8), np.float32)
     R2 = radius * radius
+    gap2 = R2 - radius2 * radius2  # base − gap2 = radius2² − ex² − ey²
     npk = pkeys.shape[0]
     mask = (1 << KEY_BITS) - 1
     for bi in prange(nb):
@@ -191,6 +198,7 @@ def _splat_fine_py(g, w, pkeys, pstarts, bkeys, radius):  # pragma: no cover - c
         by = ((key0 >> KEY_BITS) & mask) - KEY_OFFSET
         bz = (key0 & mask) - KEY_OFFSET
         acc = np.zeros((16, 16, 16), np.float64)
+        acc2 = np.zeros((16, 16, 16) if two else (1, 1, 1), np.float64)
         ex2 = np.empty(16)
         ey2 = np.empty(16)
         for nx in range(-1, 2):
@@ -233,12 +241,22 @@ def _splat_fine_py(g, w, pkeys, pstarts, bkeys, radius):  # pragma: no cover - c
                                     d = base - e * e
                                     d = d if d > 0.0 else 0.0
                                     row[k] += wq * (d * d * d)
+                                base2 = base - gap2
+                                if two and base2 > 0.0:
+                                    row2 = acc2[i, j]
+                                    for k in range(16):
+                                        e = k - uz
+                                        d = base2 - e * e
+                                        d = d if d > 0.0 else 0.0
+                                        row2[k] += w2 * (d * d * d)
         # stagger-major: each stagger's 8³ block contiguous, so that gathering one
         # stagger reads only its own values (not every other one of each cache line)
         for i in range(16):
             for j in range(16):
                 for k in range(16):
-                    out[i & 1, j & 1, k & 1, bi, i >> 1, j >> 1, k >> 1] = acc[i, j, k]
+                    out[0, i & 1, j & 1, k & 1, bi, i >> 1, j >> 1, k >> 1] = acc[i, j, k]
+                    if two:
+                        out[1, i & 1, j & 1, k & 1, bi, i >> 1, j >> 1, k >> 1] = acc2[i, j, k]
     return out
 
 

@@ -91,7 +91,9 @@ def candidate_profile(name: str, s: float, radii: tuple[float, ...] = RADII) -> 
     def f(p: np.ndarray) -> float:
         return float(np.sum(poly6(np.sum((u - p) ** 2, axis=1), support) * weight))
 
-    return np.array([f(centre + [0.0, r, 0.0]) for r in radii]), np.array([f(centre + [0.5 * s, r, 0.0]) for r in radii])
+    return np.array([f(centre + [0.0, r, 0.0]) for r in radii]), np.array(
+        [f(centre + [0.5 * s, r, 0.0]) for r in radii]
+    )
 
 
 def contrast(a: np.ndarray, b: np.ndarray) -> float:
@@ -160,10 +162,13 @@ def candidates_report() -> str:
         vals = [contrast(*candidate_profile(name, s)) for s in CANDIDATE_SPACINGS]
         cells = " | ".join(f"{v * 100:.1f} %" for v in vals)
         cv, jump = sampling_steadiness(name)
-        L.append(f"| `{name}` | {support:g}Δx | {'yes' if shepard else 'no'} | {cells} | {cv * 100:.1f} % | {jump * 100:.2f} % |")
+        L.append(
+            f"| `{name}` | {support:g}Δx | {'yes' if shepard else 'no'} | {cells} | {cv * 100:.1f} % | {jump * 100:.2f} % |"
+        )
     cv, jump = sampling_steadiness("count")
     L.append(
-        "| count per cell | 1 cell | no | " + " | ".join("see below" for _ in CANDIDATE_SPACINGS)
+        "| count per cell | 1 cell | no | "
+        + " | ".join("see below" for _ in CANDIDATE_SPACINGS)
         + f" | {cv * 100:.1f} % | {jump * 100:.2f} % |"
     )
     L.append("")
