@@ -151,6 +151,11 @@ class OnePassNetwork:
         return self.prepared.net.inputs
 
     @property
+    def features(self) -> tuple[str, ...]:
+        """The input features the network reads (``("m_c",)`` or ``("m_c", "rho_R1.5")``)."""
+        return self.prepared.net.features
+
+    @property
     def precision(self) -> Precision:
         return self.prepared.precision
 

@@ -9,6 +9,8 @@ The checkpoint's head (``metadata["head"]``, format version 2; version 1 means
   (as for doubling); each job gathers them as the 8 channels of one coarse-lattice box
   (:meth:`~o3d_fluidsurf.engine.features.StaggeredFeatures.gather_channels`: channel
   ``4a + 2b + c`` is bit for bit the box the staggered path gives stagger ``(a, b, c)``);
+  a network on ``("m_c", "rho_R1.5")`` (issue #25) has 16 channels, channel ``8 + k`` stagger
+  ``k``'s absolute-density channel, computed by the same splat (``stagger_features(density=True)``);
 - ``"one_pass_coarse"``: the features once on the coarse lattice (:func:`cell_features`,
   bit for bit stagger (0, 0, 0) of the staggered features), one channel.
 
@@ -134,15 +136,16 @@ def run_one_pass_job(ctx: OnePassJobs, job: Job) -> JobCounts:
         big = ctx.feats.gather_channels(lows, size, parallel=ctx.parallel, compiled=ctx.network.compiled)
     else:  # the coarse variant: one channel (a view)
         big = ctx.feats.gather_boxes(lows, size, parallel=ctx.parallel)[:, None]
-    deep: list[np.ndarray | None] = [None] * big.shape[1]
+    staggers = 1 if big.shape[1] == 1 else 8  # the m_c channels; rho_R1.5's (8 more) are not pruned on
+    deep: list[np.ndarray | None] = [None] * staggers
     if ctx.k:
         deep = [
             pruning.feature_inside(
                 big[:, ch], edge, ctx.feature_min, parallel=ctx.parallel, compiled=ctx.network.compiled
             )
-            for ch in range(big.shape[1])
+            for ch in range(staggers)
         ]
-    subs = [_load(ctx, job, abc, deep[i if len(deep) == 8 else 0]) for i, abc in enumerate(STAGGERS)]
+    subs = [_load(ctx, job, abc, deep[i if staggers == 8 else 0]) for i, abc in enumerate(STAGGERS)]
     infer = np.stack([s == pruning.INFER for s in subs])  # (8, S, e, e, e): per stagger
     nodes = infer.any(axis=0)  # the coarse nodes the trunk runs on
     run = np.flatnonzero(nodes.reshape(len(job.origins), -1).any(axis=1))

@@ -33,7 +33,7 @@ from o3d_fluidsurf.kernels.memory import small_pages
 from o3d_fluidsurf.kernels.runtime import kernel_threads, set_thread_count, thread_count
 from o3d_fluidsurf.model.inference import resolve_device, resolve_precision, torch_threads
 from o3d_fluidsurf.model.network import FluidSDFNet
-from o3d_fluidsurf.model.one_pass import OnePassSDFNet
+from o3d_fluidsurf.model.one_pass import FEATURE_DENSITY, OnePassSDFNet
 from o3d_fluidsurf.params import ReconstructionParams
 from o3d_fluidsurf.structures.blocks import BlockGrid, unpack_keys
 from o3d_fluidsurf.structures.particles import as_positions, check_voxel_size, crop_to_aabb, suggest_voxel_size
@@ -174,6 +174,8 @@ def run_stages(
     compiled = network.compiled  # the kernels' one backend choice, made with the network's
     one_pass = isinstance(network, OnePassNetwork)
     coarse_only = not p.doubling or (isinstance(network, OnePassNetwork) and network.inputs == 1)
+    # issue #25: the absolute-density channel, for the one-pass networks that read it
+    density = isinstance(network, OnePassNetwork) and FEATURE_DENSITY in network.features
     with stages.stage("pruning"):
         pruned = pruning.prune(positions, dx, p, compiled=compiled)
     with stages.stage("neighbours"):
@@ -190,7 +192,7 @@ def run_stages(
     with stages.stage("features"):
         blocks = unpack_keys(keys)
         feats: StaggeredFeatures | BlockGrid = (
-            stagger_features(pruned.u, inv_rho, blocks=blocks, compiled=compiled)
+            stagger_features(pruned.u, inv_rho, blocks=blocks, compiled=compiled, density=density)
             if not coarse_only  # the features of all eight staggers in one pass over the particles
             else cell_features(pruned.u, inv_rho, blocks=blocks, compiled=compiled)
         )

@@ -15,11 +15,23 @@ import torch
 from o3d_fluidsurf.errors import ModelError
 from o3d_fluidsurf.model import registry
 from o3d_fluidsurf.model.network import FORMAT, FORMAT_VERSION, FluidSDFNet
-from o3d_fluidsurf.model.one_pass import HEAD_STAGGER, HEADS, OnePassSDFNet, check_head, head_of, inputs_of_head
+from o3d_fluidsurf.model.one_pass import (
+    FEATURES_DEFAULT,
+    HEAD_STAGGER,
+    HEADS,
+    OnePassSDFNet,
+    check_features,
+    check_head,
+    features_of,
+    head_of,
+    inputs_of_head,
+)
 
 #: Format version of one-pass checkpoints (issue #24): version 1 plus ``head`` and
-#: ``inputs``. Per-stagger networks are still written as version 1 (no ``head`` key:
-#: it means ``"stagger"``), so every earlier release reads them; this library reads both.
+#: ``inputs``, and (issue #25) ``features``, the input features in channel order (absent:
+#: ``("m_c",)``, what every earlier checkpoint was trained on). Per-stagger networks are
+#: still written as version 1 (no ``head`` key: it means ``"stagger"``), so every earlier
+#: release reads them; this library reads both.
 FORMAT_VERSION_HEAD = 2
 _VERSIONS = (FORMAT_VERSION, FORMAT_VERSION_HEAD)
 
@@ -27,8 +39,8 @@ Network = FluidSDFNet | OnePassSDFNet
 
 
 def save_checkpoint(model: Network, path: str | os.PathLike[str], metadata: Mapping[str, Any] | None = None) -> Path:
-    """Write ``model`` with its widths (and, for a one-pass network, its head and input
-    channels: format version 2) and ``metadata`` (str/number/bool/list values) atomically."""
+    """Write ``model`` with its widths (and, for a one-pass network, its head, input channels
+    and input features: format version 2) and ``metadata`` (str/number/bool/list values) atomically."""
     path = Path(path)
     meta = dict(metadata or {})
     _check_plain(meta, "metadata")
@@ -36,6 +48,8 @@ def save_checkpoint(model: Network, path: str | os.PathLike[str], metadata: Mapp
     payload: dict[str, Any] = {"format": FORMAT, "version": FORMAT_VERSION}
     if head != HEAD_STAGGER:
         payload.update(version=FORMAT_VERSION_HEAD, head=head, inputs=int(model.conv0.in_channels))
+        if features_of(model) != FEATURES_DEFAULT:  # absent means m_c: files every release reads
+            payload["features"] = list(features_of(model))
     payload.update(
         {
             "channels": list(model.channels),
@@ -82,7 +96,8 @@ def load_checkpoint(
     ``head`` is the head kind the caller can run (``"stagger"``, ``"one_pass"``,
     ``"one_pass_coarse"``, a tuple of them, or None for any); a file of another head is
     refused with one error naming both. Version-1 files (every checkpoint before issue
-    #24) are ``"stagger"`` networks. ``metadata["head"]`` is the file's head.
+    #24) are ``"stagger"`` networks. ``metadata["head"]`` is the file's head and
+    ``metadata["features"]`` its input features (a list; ``["m_c"]`` when the file has none).
 
     Raises
     ------
@@ -110,14 +125,15 @@ def load_checkpoint(
     if got not in HEADS or (got == HEAD_STAGGER) != (version == FORMAT_VERSION):
         raise ModelError(f"{path} has an unknown network head {got!r}; this library reads {', '.join(HEADS)}")
     check_head(str(got), head, str(path))
+    features = check_features(payload.get("features", list(FEATURES_DEFAULT)), str(got), str(path))
     try:
         model: Network
         if got == HEAD_STAGGER:
             model = FluidSDFNet(payload["channels"], payload["hidden"])
         else:
-            if int(payload["inputs"]) != inputs_of_head(str(got)):
+            if int(payload["inputs"]) != inputs_of_head(str(got), features):
                 raise ModelError(f"{path}: head {got!r} with {payload['inputs']} input channels")
-            model = OnePassSDFNet(int(payload["inputs"]), payload["channels"], payload["hidden"])
+            model = OnePassSDFNet(int(payload["inputs"]), payload["channels"], payload["hidden"], features)
         model.load_state_dict(payload["state_dict"], strict=True)
     except (KeyError, RuntimeError, TypeError) as exc:
         raise ModelError(f"{path}: weights do not match the stored widths ({str(exc).splitlines()[0]})") from None
@@ -125,6 +141,7 @@ def load_checkpoint(
     meta = dict(payload.get("metadata") or {})
     meta.setdefault("sha256", hashlib.sha256(path.read_bytes()).hexdigest())
     meta["head"] = str(got)
+    meta["features"] = list(features)
     return model, meta
 
 

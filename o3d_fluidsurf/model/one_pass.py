@@ -51,6 +51,12 @@ __all__ = [
     "deinterleave",
     "stagger_channels",
     "one_pass_dense_macs",
+    "FEATURE_MC",
+    "FEATURE_DENSITY",
+    "FEATURES_DEFAULT",
+    "engine_features",
+    "check_features",
+    "features_of",
 ]
 
 #: Head kinds (checkpoint metadata ``head``): today's per-stagger network (1 input, 1 output,
@@ -65,6 +71,49 @@ HEADS = (HEAD_STAGGER, HEAD_ONE_PASS, HEAD_ONE_PASS_COARSE)
 STAGGERS: tuple[tuple[int, int, int], ...] = tuple((a, b, c) for a in (0, 1) for b in (0, 1) for c in (0, 1))
 
 _INPUTS = {HEAD_ONE_PASS: 8, HEAD_ONE_PASS_COARSE: 1}
+
+#: Input features (checkpoint metadata ``features``, issue #25): ``m_c`` is SPEC §3's Shepard
+#: feature; ``rho_R1.5`` the absolute-density channel (a Poly6 sum of support 1.5Δx, not
+#: divided by ρ_p; :mod:`o3d_fluidsurf.engine.features`). A one-pass network's input channels
+#: are the features in this order, each on the 8 staggers: channel ``8f + k`` is feature
+#: ``f`` of stagger ``STAGGERS[k]`` (16 channels for ``("m_c", "rho_R1.5")``).
+FEATURE_MC = "m_c"
+FEATURE_DENSITY = "rho_R1.5"
+#: What a checkpoint without a ``features`` field (every one before issue #25) was trained on.
+FEATURES_DEFAULT: tuple[str, ...] = (FEATURE_MC,)
+#: The feature sets the engine computes, per head.
+_ENGINE_FEATURES: dict[str, tuple[tuple[str, ...], ...]] = {
+    HEAD_STAGGER: (FEATURES_DEFAULT,),
+    HEAD_ONE_PASS: (FEATURES_DEFAULT, (FEATURE_MC, FEATURE_DENSITY)),
+    HEAD_ONE_PASS_COARSE: (FEATURES_DEFAULT,),
+}
+
+
+def engine_features(head: str) -> tuple[tuple[str, ...], ...]:
+    """The input feature sets the engine computes for a network of ``head``."""
+    if head not in _ENGINE_FEATURES:
+        raise ModelError(f"unknown head {head!r}; heads: {', '.join(HEADS)}")
+    return _ENGINE_FEATURES[head]
+
+
+def _features_text(features: Sequence[str]) -> str:
+    return "(" + ", ".join(repr(str(f)) for f in features) + ")"
+
+
+def check_features(features: Sequence[str], head: str, where: str) -> tuple[str, ...]:
+    """``features`` as a tuple, or one :class:`ModelError` naming them and what the engine computes for ``head``."""
+    if isinstance(features, str) or not all(isinstance(f, str) for f in features):
+        raise ModelError(f"{where}: input features must be a list of names, got {features!r}")
+    got = tuple(features)
+    allowed = engine_features(head)
+    if got not in allowed:
+        raise ModelError(
+            f"{where} has input features {_features_text(got)}, but the engine computes "
+            f"{' or '.join(_features_text(a) for a in allowed)} for head {head!r}"
+        )
+    return got
+
+
 _DESCRIPTION = {
     HEAD_STAGGER: "one pass per stagger: 1 input channel, 1 output",
     HEAD_ONE_PASS: "one pass for all staggers: 8 input channels (the staggers), 8 fine outputs",
@@ -77,22 +126,35 @@ class OnePassSDFNet(nn.Module):
 
     Parameters
     ----------
-    inputs : 8 (every stagger, head ``"one_pass"``) or 1 (stagger (0, 0, 0) only, head
-        ``"one_pass_coarse"``).
+    inputs : 8 per feature (every stagger, head ``"one_pass"``) or 1 (stagger (0, 0, 0) only,
+        head ``"one_pass_coarse"``).
     channels : (C0, C1, C2, C3), widths of conv0..conv3.
     hidden : (H0, H1), widths of linear0 and linear1.
+    features : the input features (:data:`FEATURES_DEFAULT`, or ``("m_c", "rho_R1.5")`` with
+        ``inputs = 16``: channel ``8f + k`` is feature ``f`` of stagger ``STAGGERS[k]``).
     """
 
     outputs = 8
 
     def __init__(
-        self, inputs: int = 8, channels: Sequence[int] = (16, 32, 32, 64), hidden: Sequence[int] = (64, 32)
+        self,
+        inputs: int = 8,
+        channels: Sequence[int] = (16, 32, 32, 64),
+        hidden: Sequence[int] = (64, 32),
+        features: Sequence[str] = FEATURES_DEFAULT,
     ) -> None:
         super().__init__()
         channels = tuple(int(c) for c in channels)
         hidden = tuple(int(h) for h in hidden)
-        if int(inputs) not in (1, 8):
-            raise ModelError(f"a one-pass network has 8 input channels (the staggers) or 1 (coarse), got {inputs}")
+        feats = tuple(features)
+        if int(inputs) not in (1, 8 * len(feats)):
+            raise ModelError(
+                f"a one-pass network on features {_features_text(feats)} has {8 * len(feats)} input channels "
+                f"(the staggers of each feature) or 1 (coarse), got {inputs}"
+            )
+        self.features = check_features(
+            feats, HEAD_ONE_PASS if int(inputs) != 1 else HEAD_ONE_PASS_COARSE, "the network"
+        )
         if len(channels) != 4 or len(hidden) != 2 or min(channels + hidden) < 1:
             raise ModelError(f"channels must be 4 and hidden 2 positive widths, got {channels} and {hidden}")
         self.inputs = int(inputs)
@@ -110,8 +172,8 @@ class OnePassSDFNet(nn.Module):
 
     @property
     def head(self) -> str:
-        """``"one_pass"`` (8 inputs) or ``"one_pass_coarse"`` (1 input)."""
-        return HEAD_ONE_PASS if self.inputs == 8 else HEAD_ONE_PASS_COARSE
+        """``"one_pass"`` (8 inputs per feature) or ``"one_pass_coarse"`` (1 input)."""
+        return HEAD_ONE_PASS_COARSE if self.inputs == 1 else HEAD_ONE_PASS
 
     def forward(self, windows: torch.Tensor) -> torch.Tensor:
         """Per-node form: ``(B, inputs, 8, 8, 8)`` windows → ``(B, 8)``, output ``k`` the fine node
@@ -265,11 +327,19 @@ def check_head(got: str, want: str | Sequence[str] | None, where: str) -> None:
         raise ModelError(f"{where} has head {describe_head(got)}, but this caller expects head {wanted}")
 
 
-def inputs_of_head(head: str) -> int:
-    """Input channels of a one-pass head (8 or 1)."""
+def inputs_of_head(head: str, features: Sequence[str] = FEATURES_DEFAULT) -> int:
+    """Input channels of a one-pass head on ``features``: 8 per feature, or 1 (coarse)."""
     if head not in _INPUTS:
         raise ModelError(f"{head!r} is no one-pass head ({HEAD_ONE_PASS}, {HEAD_ONE_PASS_COARSE})")
-    return _INPUTS[head]
+    return _INPUTS[head] * (len(tuple(features)) if head == HEAD_ONE_PASS else 1)
+
+
+def features_of(model: nn.Module) -> tuple[str, ...]:
+    """The input features of a network (:data:`FEATURES_DEFAULT` for a :class:`FluidSDFNet`)."""
+    if isinstance(model, OnePassSDFNet):
+        return model.features
+    head_of(model)  # a foreign module: one ModelError
+    return FEATURES_DEFAULT
 
 
 def one_pass_dense_macs(
