@@ -38,7 +38,7 @@ from typing import Any
 import numpy as np
 import yaml
 
-from ._pkg import STAGGERS, atomic_output, cell_features, particle_density, stagger_features
+from ._pkg import atomic_output, cell_features, particle_density, stagger_features
 from .loss import FINE_OFFSETS, OFFSETS
 
 __all__ = ["DatasetSpec", "load_spec", "generate_shard", "generate", "load_split", "benchmark", "BLOCK_CELLS"]
@@ -70,8 +70,15 @@ V2_DEFAULTS: dict[str, dict[str, Any]] = {
         "spacing": [1.0, 5.0],
         "count": [3, 8],
         "jitter": 0.1,
+        # the spray kinds (issue #25; training/sparse.py): planes and clouds of droplets
+        "plane_size": [3, 6],
+        "droplets": [2, 8],
+        "droplet_size": [1, 20],
+        "droplet_spacing": [0.7, 1.1],
     },
 }
+#: Input features a one-pass spec may ask for (``features:``; issue #25), in channel order.
+FEATURE_SETS = (("m_c",), ("m_c", "rho_R1.5"))
 DEFORMATION_DEFAULTS: dict[str, Any] = {
     "maps": {"affine": 0.4, "flow": 0.6},
     "affine_stretch": [1.0, 4.0],
@@ -102,6 +109,9 @@ class DatasetSpec:
     deformation: dict[str, Any] = field(default_factory=dict)
     #: One-pass samples (issue #24): 8 staggered feature blocks and 216 fine targets.
     one_pass: bool = False
+    #: Input features of one-pass samples (issue #25): ``("m_c", "rho_R1.5")`` gives 16
+    #: channels, the 8 staggers of m_c, then the 8 of the absolute-density channel.
+    features: tuple[str, ...] = ("m_c",)
 
     @property
     def v2(self) -> bool:
@@ -162,7 +172,17 @@ def load_spec(path: str | os.PathLike[str]) -> DatasetSpec:
         digest=hashlib.sha256(raw).hexdigest(),
         deformation=deformation,
         one_pass=bool(d.get("one_pass", False)),
+        features=_features(path, d),
     )
+
+
+def _features(path: str | os.PathLike[str], d: dict[str, Any]) -> tuple[str, ...]:
+    feats = tuple(d.get("features", ("m_c",)))
+    if feats not in FEATURE_SETS:
+        raise ValueError(f"{path}: features must be one of {[list(f) for f in FEATURE_SETS]}, got {list(feats)}")
+    if feats != ("m_c",) and not d.get("one_pass", False):
+        raise ValueError(f"{path}: features {list(feats)} need a one-pass spec (one_pass: true)")
+    return feats
 
 
 def _pick(rng: np.random.Generator, table: dict[Any, float]) -> Any:
@@ -260,7 +280,15 @@ def _body_v2(spec: DatasetSpec, rng: np.random.Generator):
     if strategy == "sparse":
         kind = _pick(rng, st["kinds"])
         particles, body = sparse.sample_sparse(
-            rng, kind, tuple(st["spacing"]), tuple(st["count"]), jitter=float(st["jitter"])
+            rng,
+            kind,
+            tuple(st["spacing"]),
+            tuple(st["count"]),
+            jitter=float(st["jitter"]),
+            plane_size=tuple(st["plane_size"]),
+            droplets=tuple(st["droplets"]),
+            droplet_size=tuple(st["droplet_size"]),
+            droplet_spacing=tuple(st["droplet_spacing"]),
         )
         return particles, body, None, f"sparse/{kind}"
     ppc = _pick(rng, st["ppc"])
@@ -351,9 +379,11 @@ def _samples_from_body_one_pass(spec, rng, particles, body, valid, limit):
     """One-pass samples (issue #24) of one body: as :func:`_samples_from_body_v2`, with
 
     - features ``(S, 8, 10, 10, 10)``: channel ``k`` the block of stagger ``STAGGERS[k]``
-      (the engine's :func:`stagger_features`, the same cells ``j − 5 … j + 4`` on every
-      stagger), so that channel ``k`` of each of the 27 windows is what the stagger-``k``
-      pass of the engine reads; channel 0 alone is the coarse variant's input;
+      (the engine's :func:`stagger_features` and ``gather_channels``, the same cells
+      ``j − 5 … j + 4`` on every stagger), so that channel ``k`` of each of the 27 windows is
+      what the stagger-``k`` pass of the engine reads; channel 0 alone is the coarse
+      variant's input; with ``features: [m_c, rho_R1.5]`` ``(S, 16, …)``, channel ``8 + k``
+      stagger ``k``'s absolute-density channel (issue #25), what the engine's 16-channel box holds;
     - targets ``(S, 216)``: ``φ/Δx`` at :data:`FINE_OFFSETS` around the centre node ``j``,
       the fine nodes ``2n + (a, b, c)`` of the 27 nodes ``n = j + {−1, 0, 1}³``.
 
@@ -386,8 +416,9 @@ def _samples_from_body_one_pass(spec, rng, particles, body, valid, limit):
     # a 10-cell box spans 2 or 3 blocks per axis, and cells 0, 5, 9 of it hit every one
     corners = np.array(list(itertools.product((0, 5, BLOCK_CELLS - 1), repeat=3)), np.int64)
     need = np.unique(np.floor_divide(lows[:, None, :] + corners[None], 8).reshape(-1, 3), axis=0)
-    feats = stagger_features(particles, 1.0 / particle_density(particles), blocks=need)
-    blocks = np.stack([feats.stagger(abc).gather_boxes(lows, BLOCK_CELLS) for abc in STAGGERS], axis=1)
+    density = "rho_R1.5" in spec.features
+    feats = stagger_features(particles, 1.0 / particle_density(particles), blocks=need, density=density)
+    blocks = feats.gather_channels(lows, BLOCK_CELLS)
     where = (centres[:, None, :] + FINE_OFFSETS[None]).reshape(-1, 3).astype(np.float64)
     targets = sdf(where).reshape(-1, FINE_OFFSETS.shape[0])
     return blocks.astype(np.float32), targets.astype(np.float32), centres

@@ -1,6 +1,8 @@
 """Sparse particle configurations and their target: a union of radius-Δx spheres (v2 data).
 
-Pairs, lines and small clusters of particles 1–5Δx apart. The target is the same as the
+Pairs, lines and small clusters of particles 1–5Δx apart; for spray (issue #25) also planes
+(a jittered square patch of particles ``s`` apart) and clouds (random droplets of 1–20
+particles each, the droplets 1–5Δx apart). The target is the same as the
 isolated particles' (paper §3.4): the union of spheres of radius Δx around the
 particles, so two particles join exactly below 2Δx. Closer than 2Δx the spheres overlap
 and ``min_k |x − c_k| − r`` is no longer the distance inside the union (it underrates
@@ -20,7 +22,7 @@ from .shapes import Shape
 
 __all__ = ["SphereUnion", "sample_sparse", "SPARSE_KINDS"]
 
-SPARSE_KINDS = ("pair", "line", "cluster")
+SPARSE_KINDS = ("pair", "line", "cluster", "plane", "cloud")
 # A boundary point lying on another sphere (within this, Δx) still counts as exposed.
 _EXPOSED_TOL = 1e-9
 
@@ -132,6 +134,10 @@ def sample_sparse(
     *,
     jitter: float = 0.1,
     radius: float = 1.0,
+    plane_size: tuple[int, int] = (3, 6),
+    droplets: tuple[int, int] = (2, 8),
+    droplet_size: tuple[int, int] = (1, 20),
+    droplet_spacing: tuple[float, float] = (0.7, 1.1),
 ) -> tuple[np.ndarray, SphereUnion]:
     """One sparse configuration (cell units) and its target.
 
@@ -139,7 +145,13 @@ def sample_sparse(
     * ``line``: ``n`` (uniform in ``count``) particles on a line, spacing ``s``, each moved
       by a displacement uniform in a ball of ``jitter·s``;
     * ``cluster``: ``n`` particles grown one at a time, each ``s`` (drawn afresh) from a
-      random earlier one and at least ``spacing[0]`` from all of them.
+      random earlier one and at least ``spacing[0]`` from all of them;
+    * ``plane``: a ``k × k`` patch (``k`` uniform in ``plane_size``) of a square lattice of
+      spacing ``s``, each particle moved as the line's are;
+    * ``cloud``: ``D`` droplets (uniform in ``droplets``), each ``m`` particles (uniform in
+      ``droplet_size``) grown as a cluster with spacings in ``droplet_spacing`` (a droplet
+      at ~1–2 particles per cell), the droplets placed one at a time, at least ``s`` (drawn
+      afresh) from the nearest particle of the earlier ones (a gap of about ``s``).
 
     The configuration has a random orientation and a random sub-cell position.
     """
@@ -157,17 +169,61 @@ def sample_sparse(
         d /= np.linalg.norm(d, axis=1, keepdims=True)
         pts += d * (jitter * s * np.cbrt(rng.random((n, 1))))
     elif kind == "cluster":
-        n = int(rng.integers(int(count[0]), int(count[1]) + 1))
-        pts = np.zeros((1, 3))
-        for _ in range(200 * n):
-            if pts.shape[0] == n:
-                break
-            d = rng.standard_normal(3)
-            cand = pts[int(rng.integers(pts.shape[0]))] + float(rng.uniform(lo, hi)) * d / np.linalg.norm(d)
-            if np.linalg.norm(pts - cand, axis=1).min() >= lo:
-                pts = np.vstack([pts, cand])
+        pts = _grow(rng, int(rng.integers(int(count[0]), int(count[1]) + 1)), lo, hi)
+    elif kind == "plane":
+        k = int(rng.integers(int(plane_size[0]), int(plane_size[1]) + 1))
+        s = float(rng.uniform(lo, hi))
+        g = s * np.arange(k)
+        pts = np.stack(np.meshgrid(g, g, [0.0], indexing="ij"), -1).reshape(-1, 3)
+        d = rng.standard_normal(pts.shape)
+        d /= np.linalg.norm(d, axis=1, keepdims=True)
+        pts += d * (jitter * s * np.cbrt(rng.random((pts.shape[0], 1))))
+    elif kind == "cloud":
+        pts = _cloud(rng, (lo, hi), droplets, droplet_size, droplet_spacing)
     else:
         raise ValueError(f"unknown sparse kind {kind!r}; expected one of {SPARSE_KINDS}")
     pts = pts - pts.mean(axis=0)
     pts = pts @ Rotation.random(rng=rng).as_matrix().T + rng.random(3)
     return pts, SphereUnion(pts, radius)
+
+
+def _grow(rng: np.random.Generator, n: int, lo: float, hi: float) -> np.ndarray:
+    """(≤ n, 3): particles grown one at a time, each ``U(lo, hi)`` from a random earlier one and ≥ ``lo`` from all."""
+    pts = np.zeros((1, 3))
+    for _ in range(200 * n):
+        if pts.shape[0] == n:
+            break
+        d = rng.standard_normal(3)
+        cand = pts[int(rng.integers(pts.shape[0]))] + float(rng.uniform(lo, hi)) * d / np.linalg.norm(d)
+        if np.linalg.norm(pts - cand, axis=1).min() >= lo:
+            pts = np.vstack([pts, cand])
+    return pts
+
+
+def _cloud(
+    rng: np.random.Generator,
+    gap: tuple[float, float],
+    droplets: tuple[int, int],
+    size: tuple[int, int],
+    spacing: tuple[float, float],
+) -> np.ndarray:
+    """Spray: droplets of ``size`` particles (spacings ``spacing``), each placed at least a gap ``U(gap)``
+    from the nearest earlier particle, in a random direction from a random earlier droplet."""
+    count = int(rng.integers(int(droplets[0]), int(droplets[1]) + 1))
+    out = _grow(rng, int(rng.integers(int(size[0]), int(size[1]) + 1)), *spacing)
+    for _ in range(count - 1):
+        drop = _grow(rng, int(rng.integers(int(size[0]), int(size[1]) + 1)), *spacing)
+        drop -= drop.mean(axis=0)
+        d = rng.standard_normal(3)
+        d /= np.linalg.norm(d)
+        anchor = out[int(rng.integers(out.shape[0]))]
+        want = float(rng.uniform(*gap))
+        # slide the droplet out along d until its nearest particle is ``want`` from the cloud
+        t = 0.0
+        for _ in range(64):
+            near = float(cKDTree(out).query(drop + anchor + t * d)[0].min())
+            if near >= want - 1e-6:
+                break
+            t += want - near + 1e-3
+        out = np.vstack([out, drop + anchor + t * d])
+    return out

@@ -102,6 +102,30 @@ def _plot(history: list[dict], path: Path) -> None:
     plt.close(fig)
 
 
+def widened_state(start: torch.nn.Module, net: torch.nn.Module) -> dict[str, torch.Tensor]:
+    """``start``'s weights for ``net``; a one-pass ``start`` on m_c (8 inputs) into a ``net`` on
+    ``("m_c", "rho_R1.5")`` (16 inputs, issue #25): conv0's m_c channels copied, its new
+    channels' weights zero, so the fine-tuning starts from ``start``'s outputs exactly."""
+    state = {k: v.clone() for k, v in start.state_dict().items()}
+    want = net.state_dict()["conv0.weight"]
+    have = state["conv0.weight"]
+    if have.shape != want.shape:
+        if not (
+            isinstance(start, OnePassSDFNet)
+            and isinstance(net, OnePassSDFNet)
+            and net.features[: len(start.features)] == start.features
+            and have.shape[1] == start.inputs < want.shape[1]
+        ):
+            raise ValueError(
+                f"--init has conv0 {tuple(have.shape)} on features {getattr(start, 'features', ('m_c',))}, "
+                f"this run {tuple(want.shape)}: only an 8-input one-pass model widens to the density channels"
+            )
+        wide = torch.zeros_like(want)
+        wide[:, : have.shape[1]] = have
+        state["conv0.weight"] = wide
+    return state
+
+
 def train(
     spec_path: str,
     *,
@@ -151,6 +175,7 @@ def train(
         generate(spec_path, data_root, jobs=2, progress=progress)
     one_pass = spec.one_pass
     keep = int(inputs) if one_pass else None
+    features = spec.features if one_pass and int(inputs) == 8 * len(spec.features) else ("m_c",)
     train_x, train_y = load_split(data_root, spec, "train", keep)
     val_x, val_y = load_split(data_root, spec, "val", keep)
     if train_limit is not None:  # ablations: the first samples of the same data
@@ -174,7 +199,7 @@ def train(
         torch.set_num_threads(threads)
     torch.manual_seed(seed)
     net: FluidSDFNet | OnePassSDFNet = (
-        OnePassSDFNet(inputs, channels, hidden) if one_pass else FluidSDFNet(channels, hidden)
+        OnePassSDFNet(inputs, channels, hidden, features) if one_pass else FluidSDFNet(channels, hidden)
     ).to(dev)
     init_sha = ""
     if init is not None:
@@ -184,7 +209,7 @@ def train(
                 f"--init {init} has widths {list(start.channels)} / {list(start.hidden)}, "
                 f"this run {list(channels)} / {list(hidden)}: pass the same --channels and --hidden"
             )
-        net.load_state_dict(start.state_dict())
+        net.load_state_dict(widened_state(start, net))
         net.train()
         init_sha = hashlib.sha256(Path(init).read_bytes()).hexdigest()
     loss_fn = (OnePassLoss(lam, k_mode) if one_pass else SDFLoss(lam)).to(dev)
@@ -336,7 +361,13 @@ def train(
         **({"init": Path(init).name, "init_sha256": init_sha} if init is not None else {}),
         **({"oversample": [f"{k}={v}" for k, v in sorted(oversample.items())]} if oversample else {}),
         **(
-            {"head": net.head, "inputs": int(inputs), "k_mode": k_mode, "fine_outputs": int(train_y.shape[1])}
+            {
+                "head": net.head,
+                "inputs": int(inputs),
+                "features": list(net.features),
+                "k_mode": k_mode,
+                "fine_outputs": int(train_y.shape[1]),
+            }
             if isinstance(net, OnePassSDFNet)
             else {}
         ),
@@ -386,7 +417,13 @@ def main(argv: list[str] | None = None) -> int:
         help="PREFIX=K[,PREFIX=K]: samples whose tag starts with PREFIX appear K times an epoch",
     )
     ap.add_argument("--no-generate", action="store_true", help="fail if shards are missing instead of generating them")
-    ap.add_argument("--inputs", type=int, default=8, choices=[1, 8], help="one-pass specs: staggers as input channels")
+    ap.add_argument(
+        "--inputs",
+        type=int,
+        default=8,
+        choices=[1, 8, 16],
+        help="one-pass specs: staggers as input channels (16: m_c and rho_R1.5 of a spec with both features)",
+    )
     ap.add_argument(
         "--k-mode",
         default="fine",
