@@ -5,15 +5,16 @@
 # The sparse strategy carries the spray: pairs, lines, planes and small clusters 1–5Δx apart
 # and clouds of 2–8 droplets of 1–20 particles each, 1–5Δx apart (training/sparse.py), all
 # with the union-of-spheres target of radius Δx; it weighs 2.0 here (0.5 in onepass_small),
-# about 26 % of the bodies. Sized for the 23 GB, 2-core machine it was generated on: 16
-# channels are 64 KB per sample, 3.1 GB for the training split in memory.
+# about 26 % of the bodies. Sized for the 23 GB, 2-core machine it was generated on, shared with
+# other jobs (the generation ran at the lowest priority): 16 channels are 64 KB per sample,
+# 1 GB for the training split in memory; the member is a fine-tuning (training/run_spray.sh).
 name: spray_small
 one_pass: true
 features: [m_c, rho_R1.5]
 seed: 25
 samples:
-  train: 49152
-  val: 4096
+  train: 16384
+  val: 2048
 shard_size: 4096
 samples_per_body: 48
 shapes: [sphere, capped_cone, torus, capped_cylinder]

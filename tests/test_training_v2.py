@@ -200,7 +200,7 @@ def test_sparse_pairs_join_below_two_cells():
 
 def test_sparse_configurations_spacing():
     rng = np.random.default_rng(2)
-    for kind in SP.SPARSE_KINDS:
+    for kind in ("pair", "line", "cluster"):  # the spray kinds: tests/test_spray_training.py
         for _ in range(20):
             pts, body = SP.sample_sparse(rng, kind, (1.0, 5.0), (3, 8), jitter=0.1)
             d = cKDTree(pts).query(pts, k=2)[0][:, 1]

@@ -8,7 +8,7 @@
 #   echo 19 > /proc/$!/autogroup; renice 19 -p $!
 #
 # Environment (all optional): SPEC, DATA (/work/spray2/datasets), MODELS (/work/spray2/runs),
-# PY, CODE (a frozen copy of o3d_fluidsurf/, training/, data_specs/), STEPS (3000), LR (3e-4).
+# PY, CODE (a frozen copy of o3d_fluidsurf/, training/, data_specs/), STEPS (1500), LR (3e-4).
 set -euo pipefail
 REPO="$(cd "$(dirname "$0")/.." && pwd)"
 SPEC="${SPEC:-data_specs/spray_small.yaml}"
@@ -26,9 +26,9 @@ log "generation done in $(( $(date +%s) - t0 )) s"
 out="$MODELS/spray-ft"
 if [[ -f "$out/DONE" && -f "$out/model.pt" ]]; then log "spray-ft: finished earlier"; exit 0; fi
 t=$(date +%s)
-log "spray-ft: fine-tune onepass-reference widened to 16 inputs, ${STEPS:-3000} steps into $out"
+log "spray-ft: fine-tune onepass-reference widened to 16 inputs, ${STEPS:-1500} steps into $out"
 nice -n 19 "$PY" -m training.train --spec "$SPEC" --data "$DATA" --out "$out" \
-  --epochs 1000 --max-steps "${STEPS:-3000}" --batch 256 --lr "${LR:-3e-4}" --schedule cosine --warmup 100 \
+  --epochs 1000 --max-steps "${STEPS:-1500}" --batch 256 --lr "${LR:-3e-4}" --schedule cosine --warmup 100 \
   --inputs 16 --k-mode fine --channels 16,32,32,64 --hidden 64,32 --seed 0 --threads 1 --save-every 100 \
   --init o3d_fluidsurf/model/weights/onepass-reference.pt --no-generate --no-progress
 date -u +%FT%TZ > "$out/DONE"

@@ -25,6 +25,8 @@ __all__ = ["SphereUnion", "sample_sparse", "SPARSE_KINDS"]
 SPARSE_KINDS = ("pair", "line", "cluster", "plane", "cloud")
 # A boundary point lying on another sphere (within this, Δx) still counts as exposed.
 _EXPOSED_TOL = 1e-9
+# Closer than this (× radius) to the axis of two balls, the point is on the axis (its rim direction is arbitrary).
+_AXIS_TOL = 1e-9
 
 
 class SphereUnion(Shape):
@@ -107,7 +109,12 @@ class SphereUnion(Shape):
             w = (y - m) - ((y - m) @ u)[:, None] * u
             nw = np.linalg.norm(w, axis=1, keepdims=True)
             e = np.cross(u, [1.0, 0.0, 0.0] if abs(u[0]) < 0.9 else [0.0, 1.0, 0.0])
-            w = np.where(nw > 0.0, w / np.maximum(nw, 1e-300), e / np.linalg.norm(e))
+            # on (or within rounding of) the axis every rim point is equally near: w's direction
+            # is rounding noise there and need not be normal to u (a q off the rim, nearer than
+            # any boundary point); so a fixed normal below 1e-9 r, and w made normal to u again
+            w = np.where(nw > _AXIS_TOL * r, w / np.maximum(nw, 1e-300), e / np.linalg.norm(e))
+            w -= (w @ u)[:, None] * u
+            w /= np.linalg.norm(w, axis=1, keepdims=True)
             q = m + rho * w
             ok = self._exposed(q, (i, j))
             best = np.where(ok, np.minimum(best, np.linalg.norm(y - q, axis=1)), best)
