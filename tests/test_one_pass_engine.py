@@ -16,7 +16,8 @@ from o3d_fluidsurf.engine.one_pass import prepare_engine_network
 from o3d_fluidsurf.errors import ModelError
 from o3d_fluidsurf.kernels.runtime import reference_kernels
 from o3d_fluidsurf.model.checkpoints import save_checkpoint
-from o3d_fluidsurf.model.one_pass import STAGGERS, OnePassSDFNet
+from o3d_fluidsurf.model.one_pass import FEATURE_DENSITY, FEATURE_MC, STAGGERS, OnePassSDFNet
+from o3d_fluidsurf.structures.blocks import BlockGrid
 from tests.conftest import ball_particles
 
 DX = 0.05
@@ -28,8 +29,10 @@ def ball() -> np.ndarray:
 
 
 def _net(inputs: int) -> OnePassSDFNet:
+    """A random one-pass network: 8 inputs (m_c), 16 (m_c and rho_R1.5, issue #25) or 1 (coarse)."""
     torch.manual_seed(inputs)
-    return OnePassSDFNet(inputs, (8, 16, 16, 32), (32, 16)).eval()
+    features = (FEATURE_MC, FEATURE_DENSITY) if inputs == 16 else (FEATURE_MC,)
+    return OnePassSDFNet(inputs, (8, 16, 16, 32), (32, 16), features).eval()
 
 
 def _spy(monkeypatch: pytest.MonkeyPatch) -> list:
@@ -45,17 +48,26 @@ def _spy(monkeypatch: pytest.MonkeyPatch) -> list:
     return seen
 
 
+def _channel_boxes(feats: StaggeredFeatures, lows: np.ndarray, size: int) -> np.ndarray:
+    """What the staggered path's job of each stagger gathers at ``lows``, as channels: m_c of the 8
+    staggers, then (a density network, issue #25) their rho_R1.5 boxes."""
+    boxes = [feats.stagger(abc).gather_boxes(lows, size) for abc in STAGGERS]
+    if feats.density is not None:
+        boxes += [BlockGrid(feats.keys, feats.density[abc], feats.fill).gather_boxes(lows, size) for abc in STAGGERS]
+    return np.stack(boxes, axis=1)
+
+
+@pytest.mark.parametrize("density", [False, True])
 @pytest.mark.parametrize("compiled", [True, False])
-def test_gathered_channels_are_the_staggers_boxes_bit_for_bit(ball, compiled):
+def test_gathered_channels_are_the_staggers_boxes_bit_for_bit(ball, compiled, density):
     u = ball / DX + 20.0
-    feats = stagger_features(u, 1.0 / particle_density(u))
+    feats = stagger_features(u, 1.0 / particle_density(u), density=density)
     rng = np.random.default_rng(1)
     lows = rng.integers(int(u.min()) - 12, int(u.max()) + 4, size=(40, 3))
     got = feats.gather_channels(lows, 19, compiled=compiled, parallel=compiled)
-    assert got.shape == (40, 8, 19, 19, 19) and got.dtype == np.float32
-    for k, abc in enumerate(STAGGERS):
-        want = feats.stagger(abc).gather_boxes(lows, 19)
-        assert np.array_equal(got[:, k], want), abc  # bit for bit (NaN-free features)
+    assert got.shape == (40, 16 if density else 8, 19, 19, 19) and got.dtype == np.float32
+    # bit for bit (NaN-free features)
+    assert np.array_equal(got, _channel_boxes(feats, lows, 19))
 
 
 def test_coarse_features_are_stagger_000_bit_for_bit(ball):
@@ -69,7 +81,7 @@ def test_coarse_features_are_stagger_000_bit_for_bit(ball):
         assert np.array_equal(coarse.data, s0.data)
 
 
-@pytest.mark.parametrize("inputs", [8, 1])
+@pytest.mark.parametrize("inputs", [8, 16, 1])
 def test_engine_feeds_the_staggers_features(ball, inputs, monkeypatch):
     """In a reconstruction, the boxes the jobs read are the staggered path's (or stagger (0, 0, 0)'s)."""
     import o3d_fluidsurf.engine.reconstruct as engine_reconstruct
@@ -106,14 +118,15 @@ def test_engine_feeds_the_staggers_features(ball, inputs, monkeypatch):
         ctx, job = seen[i]
         # what the staggered path's job of stagger abc gathers at the same lows, as channels
         assert isinstance(ctx.feats, StaggeredFeatures)
+        assert (ctx.feats.density is not None) == (inputs == 16)
         edge = job.members.shape[1] * ctx.tile
         lows, size = job.origins - 4 - ctx.k, edge + 7 + 2 * ctx.k
-        want = np.stack([ctx.feats.stagger(abc).gather_boxes(lows, size) for abc in STAGGERS], axis=1)
+        want = _channel_boxes(ctx.feats, lows, size)
         known = {w.tobytes() for w in want}
         assert boxes.shape[1:] == want.shape[1:] and all(b.tobytes() in known for b in boxes)
 
 
-@pytest.mark.parametrize("inputs", [8, 1])
+@pytest.mark.parametrize("inputs", [8, 16, 1])
 def test_engine_dense_output_matches_per_node_form(ball, inputs, monkeypatch):
     net = _net(inputs)
     seen = _spy(monkeypatch)
@@ -127,7 +140,7 @@ def test_engine_dense_output_matches_per_node_form(ball, inputs, monkeypatch):
     pick = np.random.default_rng(0).choice(blk.size, 200, replace=False)
     fine = g.coords[blk[pick]] * g.block + np.stack([i, j, l], 1)[pick]  # local fine nodes
     n, abc = np.floor_divide(fine, 2), fine % 2
-    if inputs == 8:
+    if inputs > 1:
         windows = feats.gather_channels(n - 4, 8)
     else:
         windows = feats.gather_boxes(n - 4, 8)[:, None]
@@ -139,14 +152,32 @@ def test_engine_dense_output_matches_per_node_form(ball, inputs, monkeypatch):
     np.testing.assert_allclose(got, want, rtol=1e-4, atol=1e-6 * DX)
 
 
-def test_compiled_and_reference_label_kernels_agree(ball):
-    net = _net(8)
+@pytest.mark.parametrize("inputs", [8, 16])
+def test_compiled_and_reference_label_kernels_agree(ball, inputs):
+    net = _net(inputs)
     a = fs.reconstruct(ball, DX, model=net, device="cpu")
     with reference_kernels():
         b = fs.reconstruct(ball, DX, model=net, device="cpu")
     assert np.array_equal(a.grid.keys, b.grid.keys)
     np.testing.assert_allclose(a.grid.data, b.grid.data, atol=1e-6)
     assert a.stats["nodes_inferred"] == b.stats["nodes_inferred"]
+
+
+def test_a_density_network_with_zero_density_weights_is_the_8_input_network(ball):
+    # the 16-channel path end to end: the density channels only ever add conv0 terms
+    small = _net(8)
+    wide = OnePassSDFNet(16, small.channels, small.hidden, (FEATURE_MC, FEATURE_DENSITY)).eval()
+    state = small.state_dict()
+    weight = torch.zeros_like(wide.conv0.weight)
+    weight[:, :8] = state["conv0.weight"]
+    wide.load_state_dict({**state, "conv0.weight": weight})
+    params = fs.ReconstructionParams(precision="float32")
+    a = fs.reconstruct(ball, DX, model=small, device="cpu", params=params)
+    b = fs.reconstruct(ball, DX, model=wide, device="cpu", params=params)
+    assert np.array_equal(a.grid.keys, b.grid.keys)
+    np.testing.assert_allclose(b.grid.data, a.grid.data, atol=1e-6 * DX + 1e-6)
+    assert b.stats["nodes_inferred"] == a.stats["nodes_inferred"]
+    assert a.stats["features"] == [FEATURE_MC] and b.stats["features"] == [FEATURE_MC, FEATURE_DENSITY]
 
 
 def test_head_that_does_not_match_the_engine_is_one_model_error(ball, tmp_path):

@@ -37,7 +37,11 @@ FEATURE_REACH_FINE = int(2 * KERNEL_RADIUS)
 
 
 def estimate_memory(
-    n_particles: int, n_tiles: int, params: ReconstructionParams, feature_blocks: int | None = None
+    n_particles: int,
+    n_tiles: int,
+    params: ReconstructionParams,
+    feature_blocks: int | None = None,
+    feature_channels: int = 1,
 ) -> int:
     """Upper estimate (bytes) of the peak memory of a reconstruction.
 
@@ -47,6 +51,8 @@ def estimate_memory(
     number of its blocks (``feature_blocks``, known once pruning is done) it is counted
     exactly; before that, as one stagger's input boxes per tile, which underestimates
     scattered particles: the neighbours stage checks the budget again with the count.
+    ``feature_channels``: 2 for a network that also reads the absolute-density channel
+    (issue #25), whose grid is as large as ``m_c``'s.
     """
     t = params.tile_nodes
     fine = 2 * t if params.doubling else t
@@ -54,7 +60,7 @@ def estimate_memory(
     if feature_blocks is None:
         features = n_tiles * (t + SHRINK + BLOCK) ** 3 * 4 * 2
     else:
-        features = int(feature_blocks) * (2 * BLOCK if params.doubling else BLOCK) ** 3 * 4
+        features = int(feature_blocks) * (2 * BLOCK if params.doubling else BLOCK) ** 3 * 4 * int(feature_channels)
     per_particle = 3 * 8 * 6 + 8 * 4
     return int(n_tiles * per_tile + features + n_particles * per_particle + _FIXED_BYTES)
 

@@ -24,7 +24,7 @@ from o3d_fluidsurf.kernels.network_stage import job_labels, job_store
 from o3d_fluidsurf.kernels.runtime import use_compiled
 from o3d_fluidsurf.model.inference import PreparedNetwork, PreparedOnePass, prepare_network, prepare_one_pass, run_dense
 from o3d_fluidsurf.model.network import SHRINK, FluidSDFNet, dense_macs, head_rows
-from o3d_fluidsurf.model.one_pass import HEAD_STAGGER, OnePassSDFNet, one_pass_dense_macs
+from o3d_fluidsurf.model.one_pass import FEATURES_DEFAULT, HEAD_STAGGER, OnePassSDFNet, one_pass_dense_macs
 from o3d_fluidsurf.structures.blocks import BlockGrid
 
 __all__ = ["JobCounts", "Network", "OnePassNetwork", "StaggerJobs", "run_job"]
@@ -72,6 +72,11 @@ class Network:
     def head(self) -> str:
         """``"stagger"``: the network runs once per stagger."""
         return HEAD_STAGGER
+
+    @property
+    def features(self) -> tuple[str, ...]:
+        """The input features: ``("m_c",)``, SPEC §3's (a per-stagger network reads nothing else)."""
+        return FEATURES_DEFAULT
 
     @property
     def precision(self) -> Precision:

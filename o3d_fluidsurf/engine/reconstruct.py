@@ -183,7 +183,9 @@ def run_stages(
         active = pruned.infer_any.reshape(len(pruned.tiles), -1).any(axis=1)
         keys = feature_blocks(pruned.tiles[active], p.tile_nodes, feature_margin(p))
         check_budget(
-            estimate_memory(len(pruned.u), len(pruned.tiles), p, feature_blocks=len(keys)),
+            estimate_memory(
+                len(pruned.u), len(pruned.tiles), p, feature_blocks=len(keys), feature_channels=1 + density
+            ),
             p,
             dx,
             f"{len(keys):,} feature blocks for {len(pruned.tiles):,} tiles and {len(pruned.u):,} particles",
@@ -240,6 +242,7 @@ def _stats(
         "params": p.as_dict(),
         "precision": network.precision,
         "head": network.head,
+        "features": list(network.features),
     }
     if skip is not None and p.doubling and p.band_skipping:
         stats["nodes_band_skipped"] = skip.inside + skip.outside
