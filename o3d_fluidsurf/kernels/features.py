@@ -234,21 +234,10 @@ def _splat_fine_py(g, w, pkeys, pstarts, bkeys, radius, w2, radius2):  # pragma:
                                 base = ex2[i] - ey2[j]
                                 if base <= 0.0:
                                     continue
-                                row = acc[i, j]
-                                # a whole row of 16, branch-free: vectorised (SLP)
-                                for k in range(16):
-                                    e = k - uz
-                                    d = base - e * e
-                                    d = d if d > 0.0 else 0.0
-                                    row[k] += wq * (d * d * d)
+                                _row_add(acc[i, j], base, uz, wq)
                                 base2 = base - gap2
                                 if two and base2 > 0.0:
-                                    row2 = acc2[i, j]
-                                    for k in range(16):
-                                        e = k - uz
-                                        d = base2 - e * e
-                                        d = d if d > 0.0 else 0.0
-                                        row2[k] += w2 * (d * d * d)
+                                    _row_add(acc2[i, j], base2, uz, w2)
         # stagger-major: each stagger's 8³ block contiguous, so that gathering one
         # stagger reads only its own values (not every other one of each cache line)
         for i in range(16):
@@ -260,7 +249,18 @@ def _splat_fine_py(g, w, pkeys, pstarts, bkeys, radius, w2, radius2):  # pragma:
     return out
 
 
+def _row_add_py(row, base, uz, wq):  # pragma: no cover - compiled below
+    """``row[k] += wq · max(base − (k − uz)², 0)³`` for the 16 points of a row: branch-free, so
+    that it vectorises (SLP) when inlined into :func:`_splat_fine_py`."""
+    for k in range(16):
+        e = k - uz
+        d = base - e * e
+        d = d if d > 0.0 else 0.0
+        row[k] += wq * (d * d * d)
+
+
 _splat_range = njit(cache=True, nogil=True)(_splat_range_py)
+_row_add = njit(inline="always")(_row_add_py)
 splat = serialised(njit(cache=True, nogil=True, parallel=True)(_splat_py))
 touches = serialised(njit(cache=True, nogil=True, parallel=True)(_touches_py))
 # reassociation lets the inner sums vectorise; no other fast-math liberties
