@@ -11,25 +11,13 @@
 # PY, CODE (a frozen copy of o3d_fluidsurf/, training/, data_specs/), STEPS (1500), LR (3e-4).
 set -euo pipefail
 REPO="$(cd "$(dirname "$0")/.." && pwd)"
-SPEC="${SPEC:-data_specs/spray_small.yaml}"
-DATA="${DATA:-/work/spray2/datasets}"
-MODELS="${MODELS:-/work/spray2/runs}"
-PY="${PY:-/work/main/.venv/bin/python}"
-CODE="${CODE:-$REPO}"
-cd "$CODE"
-export OMP_NUM_THREADS=1 MKL_NUM_THREADS=1 OPENBLAS_NUM_THREADS=1 PYTHONUNBUFFERED=1 PYTHONPATH="$CODE"
-log() { echo "[$(date -u +%FT%TZ)] $*"; }
-log "code $CODE ($(cat "$CODE/COMMIT" 2>/dev/null || git -C "$CODE" rev-parse --short HEAD)), python $PY"
-t0=$(date +%s)
-nice -n 19 "$PY" -m training.dataset --spec "$SPEC" --out "$DATA" --jobs 1
-log "generation done in $(( $(date +%s) - t0 )) s"
-out="$MODELS/spray-ft"
-if [[ -f "$out/DONE" && -f "$out/model.pt" ]]; then log "spray-ft: finished earlier"; exit 0; fi
-t=$(date +%s)
-log "spray-ft: fine-tune onepass-reference widened to 16 inputs, ${STEPS:-1500} steps into $out"
-nice -n 19 "$PY" -m training.train --spec "$SPEC" --data "$DATA" --out "$out" \
-  --epochs 1000 --max-steps "${STEPS:-1500}" --batch 256 --lr "${LR:-3e-4}" --schedule cosine --warmup 100 \
-  --inputs 16 --k-mode fine --channels 16,32,32,64 --hidden 64,32 --seed 0 --threads 1 --save-every 100 \
-  --init o3d_fluidsurf/model/weights/onepass-reference.pt --no-generate --no-progress
-date -u +%FT%TZ > "$out/DONE"
-log "spray-ft: done in $(( $(date +%s) - t )) s this run"
+SPEC="${SPEC:-data_specs/spray_small.yaml}" DATA="${DATA:-/work/spray2/datasets}"
+MODELS="${MODELS:-/work/spray2/runs}" PY="${PY:-/work/main/.venv/bin/python}" CODE="${CODE:-$REPO}"
+# shellcheck source=training/family_lib.sh
+source "$REPO/training/family_lib.sh"
+
+generate_data
+# the later options override family_lib's (--lr 1e-3, --warmup 300): a fine-tuning
+member ft "${STEPS:-1500}" "onepass-reference widened to 16 inputs (m_c, rho_R1.5)" \
+  --lr "${LR:-3e-4}" --warmup 100 --inputs 16 --k-mode fine --channels 16,32,32,64 --hidden 64,32 \
+  --init o3d_fluidsurf/model/weights/onepass-reference.pt
