@@ -47,7 +47,17 @@ from o3d_fluidsurf.errors import InputError
 
 from . import common as C
 
-__all__ = ["BASELINES", "CONFIGS", "EXPERIMENTS_USED", "gates", "main", "merge_distance", "run", "write_markdown"]
+__all__ = [
+    "BASELINES",
+    "CONFIGS",
+    "EXPERIMENTS_USED",
+    "collision_topology",
+    "gates",
+    "main",
+    "merge_distance",
+    "run",
+    "write_markdown",
+]
 
 #: The experiments of the table (report order), and the baselines run beside the models.
 EXPERIMENTS_USED = ("enright", "rigid", "density", "merging")
@@ -180,7 +190,7 @@ def merge_distance(
 COLLISION_FRAME = "double_dam_break_frame_26_4732_particles.vtk"
 
 
-def _collision(method: Any, name: str, panels: Path) -> dict[str, Any]:
+def collision_topology(method: Any, name: str, panels: Path) -> dict[str, Any]:
     """One method on the collision frame → pieces and handles of its mesh, its picture."""
     import o3d_fluidsurf as fs
     from o3d_fluidsurf.formats.particle_files import read_particles
@@ -299,7 +309,7 @@ def run(
             fam / f"collision_{m}.json",
             {"frame": COLLISION_FRAME, "method": m, **C.method_identity(m)},
             force,
-            lambda m=m: _collision(selected[m], m, fam / "panels"),
+            lambda m=m: collision_topology(selected[m], m, fam / "panels"),
             fam / "panels",
         )
         for m in methods
