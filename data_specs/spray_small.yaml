@@ -6,14 +6,16 @@
 # and clouds of 2–8 droplets of 1–20 particles each, 1–5Δx apart (training/sparse.py), all
 # with the union-of-spheres target of radius Δx; it weighs 2.0 here (0.5 in onepass_small),
 # about 26 % of the bodies. Sized for the 23 GB, 2-core machine it was generated on, shared with
-# other jobs (the generation ran at the lowest priority): 16 channels are 64 KB per sample,
-# 1 GB for the training split in memory; the member is a fine-tuning (training/run_spray.sh).
+# other jobs (the generation and training ran at the lowest priority, autogroup nice 19, and got
+# 2-15 % of a core): 16 channels are 64 KB per sample, 0.5 GB for the training split in memory;
+# the member is a short fine-tuning (training/run_spray.sh). Shards are seeded by (seed, split,
+# index), so a larger train count keeps these shards and adds more.
 name: spray_small
 one_pass: true
 features: [m_c, rho_R1.5]
 seed: 25
 samples:
-  train: 16384
+  train: 8192
   val: 2048
 shard_size: 4096
 samples_per_body: 48

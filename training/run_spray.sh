@@ -8,7 +8,7 @@
 #   echo 19 > /proc/$!/autogroup; renice 19 -p $!
 #
 # Environment (all optional): SPEC, DATA (/work/spray2/datasets), MODELS (/work/spray2/runs),
-# PY, CODE (a frozen copy of o3d_fluidsurf/, training/, data_specs/), STEPS (1500), LR (3e-4).
+# PY, CODE (a frozen copy of o3d_fluidsurf/, training/, data_specs/), STEPS (400), LR (3e-4).
 set -euo pipefail
 REPO="$(cd "$(dirname "$0")/.." && pwd)"
 SPEC="${SPEC:-data_specs/spray_small.yaml}" DATA="${DATA:-/work/spray2/datasets}"
@@ -18,6 +18,6 @@ source "$REPO/training/family_lib.sh"
 
 generate_data
 # the later options override family_lib's (--lr 1e-3, --warmup 300): a fine-tuning
-member ft "${STEPS:-1500}" "onepass-reference widened to 16 inputs (m_c, rho_R1.5)" \
+member ft "${STEPS:-400}" "onepass-reference widened to 16 inputs (m_c, rho_R1.5)" \
   --lr "${LR:-3e-4}" --warmup 100 --inputs 16 --k-mode fine --channels 16,32,32,64 --hidden 64,32 \
   --init o3d_fluidsurf/model/weights/onepass-reference.pt
