@@ -146,6 +146,15 @@ MODELS: dict[str, ModelEntry] = {
             ),
             "one_pass_coarse",
         ),
+        _member(
+            "spray-ft",
+            REFERENCE_WIDTHS,
+            "879b65c891e2bf5958921f0218cf8de7e25a3147a96f4e64743b511022d14266",
+            "issue #25, reference widths, 16 input channels (m_c and the absolute-density channel rho_R1.5 "
+            "of the 8 staggers), 8 fine outputs: onepass-reference fine-tuned on data_specs/spray_small.yaml, "
+            "400 steps, cosine from 3e-4, seed 0; fails the issue's gates (training/MODEL_CARD.md)",
+            "one_pass",
+        ),
     )
 }
 
