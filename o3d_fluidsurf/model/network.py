@@ -41,16 +41,23 @@ _HEAD_ROWS = 1024  # granularity of the masked head's row count (see FluidSDFNet
 SHRINK = WINDOW - 1  # the dense form maps L cells to L − 7 nodes per axis
 
 
-class FluidSDFNet(nn.Module):
-    """Per-node SDF network: an 8³ feature window → ``φ_n / Δx``.
+class SDFTrunk(nn.Module):
+    """The layers and the two training forms both networks share (SPEC §4).
+
+    conv0..conv3 (2³ kernels, ``inputs`` input channels), a 2×2×2 max-pool after conv1,
+    then linear0..linear2 with tanh, ``outputs`` values per node. :class:`FluidSDFNet`
+    (1 input, 1 output) and :class:`~o3d_fluidsurf.model.one_pass.OnePassSDFNet` (8 or
+    16 inputs, 8 fine outputs) differ only in these two widths and in their inference
+    forms.
 
     Parameters
     ----------
+    inputs, outputs : input channels of conv0, outputs of linear2.
     channels : (C0, C1, C2, C3), widths of conv0..conv3.
     hidden : (H0, H1), widths of linear0 and linear1.
     """
 
-    def __init__(self, channels: Sequence[int] = (16, 32, 32, 64), hidden: Sequence[int] = (64, 32)) -> None:
+    def __init__(self, inputs: int, outputs: int, channels: Sequence[int], hidden: Sequence[int]) -> None:
         super().__init__()
         channels = tuple(int(c) for c in channels)
         hidden = tuple(int(h) for h in hidden)
@@ -60,37 +67,63 @@ class FluidSDFNet(nn.Module):
         self.hidden = hidden
         c0, c1, c2, c3 = channels
         h0, h1 = hidden
-        self.conv0 = nn.Conv3d(1, c0, 2)
+        self.conv0 = nn.Conv3d(int(inputs), c0, 2)
         self.conv1 = nn.Conv3d(c0, c1, 2)
         self.conv2 = nn.Conv3d(c1, c2, 2)
         self.conv3 = nn.Conv3d(c2, c3, 2)
         self.linear0 = nn.Linear(c3, h0)
         self.linear1 = nn.Linear(h0, h1)
-        self.linear2 = nn.Linear(h1, 1)
+        self.linear2 = nn.Linear(h1, int(outputs))
 
     def forward(self, windows: torch.Tensor) -> torch.Tensor:
-        """Per-node form: ``(B, 1, 8, 8, 8)`` windows → ``(B, 1)`` values ``φ/Δx``."""
+        """Per-node form: ``(B, inputs, 8, 8, 8)`` windows → ``(B, outputs)`` values ``φ/Δx``."""
         x = F.relu(self.conv0(windows))
         x = self.conv1(x)
         x = F.relu(F.max_pool3d(x, 2, 2))
         x = F.relu(self.conv2(x))
         x = F.relu(self.conv3(x))
-        return self._head(x.flatten(1))
+        return self.mlp(x.flatten(1))
 
     def dense(self, cells: torch.Tensor) -> torch.Tensor:
         """Dense (shift-and-stitch) form on blocks of cells.
 
-        ``(B, 1, L, L, L)`` features → ``(B, 1, L−7, L−7, L−7)``; output ``u`` is the
-        node whose window starts at cell ``u`` (node ``u + 4``). Same weights and the
-        same arithmetic as :meth:`forward`, for every node at once.
+        ``(B, inputs, L, L, L)`` features → ``(B, outputs, L−7, L−7, L−7)``; output ``u`` is
+        the node whose window starts at cell ``u`` (node ``u + 4``). Same weights and the
+        same arithmetic as :meth:`forward` (up to float summation order), for every node at once.
         """
         x = F.relu(self.conv0(cells))
         x = self.conv1(x)
         x = F.relu(max_pool_2_stride_1(x))
         x = F.relu(F.conv3d(x, self.conv2.weight, self.conv2.bias, dilation=2))
         x = F.relu(F.conv3d(x, self.conv3.weight, self.conv3.bias, dilation=2))
-        y = self._head(x.movedim(1, -1))  # linear layers act on channels, i.e. 1×1×1 convs
+        y = self.mlp(x.movedim(1, -1))  # linear layers act on channels, i.e. 1×1×1 convs
         return y.movedim(-1, 1)
+
+    def mlp(self, x: torch.Tensor) -> torch.Tensor:
+        """linear0..linear2 on ``(..., C3)`` trunk channels → ``(..., outputs)``.
+
+        A bfloat16 trunk hands over to a float32 head here (see inference.prepare_model):
+        tanh is ~3× cheaper in float32 on the CPU, and the output more accurate.
+        """
+        x = torch.tanh(self.linear0(x).to(self.linear1.weight.dtype))
+        x = torch.tanh(self.linear1(x))
+        return self.linear2(x)
+
+    def num_parameters(self) -> int:
+        return sum(p.numel() for p in self.parameters())
+
+
+class FluidSDFNet(SDFTrunk):
+    """Per-node SDF network: an 8³ feature window → ``φ_n / Δx`` (1 input, 1 output).
+
+    Parameters
+    ----------
+    channels : (C0, C1, C2, C3), widths of conv0..conv3.
+    hidden : (H0, H1), widths of linear0 and linear1.
+    """
+
+    def __init__(self, channels: Sequence[int] = (16, 32, 32, 64), hidden: Sequence[int] = (64, 32)) -> None:
+        super().__init__(1, 1, channels, hidden)
 
     def dense_values(
         self, cells: torch.Tensor, mask: torch.Tensor | None = None, *, head: Head | None = None
@@ -183,16 +216,6 @@ class FluidSDFNet(nn.Module):
         with torch.inference_mode():
             x, mask = head.conv0(boxes, k, lo, want, crop)
             return self._compiled_after_conv0(x, mask, head).numpy()
-
-    def _head(self, x: torch.Tensor) -> torch.Tensor:
-        # A bfloat16 trunk hands over to a float32 head here (see inference.prepare_model):
-        # tanh is ~3× cheaper in float32 on the CPU, and the output more accurate.
-        x = torch.tanh(self.linear0(x).to(self.linear1.weight.dtype))
-        x = torch.tanh(self.linear1(x))
-        return self.linear2(x)
-
-    def num_parameters(self) -> int:
-        return sum(p.numel() for p in self.parameters())
 
 
 def max_pool_2_stride_1(x: torch.Tensor) -> torch.Tensor:

@@ -34,7 +34,7 @@ import torch.nn.functional as F
 from torch import nn
 
 from o3d_fluidsurf.errors import ModelError
-from o3d_fluidsurf.model.network import SHRINK, WINDOW, FluidSDFNet, head_rows, max_pool_2_stride_1
+from o3d_fluidsurf.model.network import SHRINK, WINDOW, FluidSDFNet, SDFTrunk, head_rows, max_pool_2_stride_1
 from o3d_fluidsurf.structures.blocks import BlockGrid
 
 __all__ = [
@@ -121,7 +121,7 @@ _DESCRIPTION = {
 }
 
 
-class OnePassSDFNet(nn.Module):
+class OnePassSDFNet(SDFTrunk):
     """One-pass SDF network: the ``inputs`` staggers' 8³ windows → the 8 fine values ``φ/Δx``.
 
     Parameters
@@ -143,63 +143,21 @@ class OnePassSDFNet(nn.Module):
         hidden: Sequence[int] = (64, 32),
         features: Sequence[str] = FEATURES_DEFAULT,
     ) -> None:
-        super().__init__()
-        channels = tuple(int(c) for c in channels)
-        hidden = tuple(int(h) for h in hidden)
         feats = tuple(features)
         if int(inputs) not in (1, 8 * len(feats)):
             raise ModelError(
                 f"a one-pass network on features {_features_text(feats)} has {8 * len(feats)} input channels "
                 f"(the staggers of each feature) or 1 (coarse), got {inputs}"
             )
-        self.features = check_features(
-            feats, HEAD_ONE_PASS if int(inputs) != 1 else HEAD_ONE_PASS_COARSE, "the network"
-        )
-        if len(channels) != 4 or len(hidden) != 2 or min(channels + hidden) < 1:
-            raise ModelError(f"channels must be 4 and hidden 2 positive widths, got {channels} and {hidden}")
+        checked = check_features(feats, HEAD_ONE_PASS if int(inputs) != 1 else HEAD_ONE_PASS_COARSE, "the network")
+        super().__init__(int(inputs), self.outputs, channels, hidden)
+        self.features = checked
         self.inputs = int(inputs)
-        self.channels = channels
-        self.hidden = hidden
-        c0, c1, c2, c3 = channels
-        h0, h1 = hidden
-        self.conv0 = nn.Conv3d(self.inputs, c0, 2)
-        self.conv1 = nn.Conv3d(c0, c1, 2)
-        self.conv2 = nn.Conv3d(c1, c2, 2)
-        self.conv3 = nn.Conv3d(c2, c3, 2)
-        self.linear0 = nn.Linear(c3, h0)
-        self.linear1 = nn.Linear(h0, h1)
-        self.linear2 = nn.Linear(h1, self.outputs)
 
     @property
     def head(self) -> str:
         """``"one_pass"`` (8 inputs per feature) or ``"one_pass_coarse"`` (1 input)."""
         return HEAD_ONE_PASS_COARSE if self.inputs == 1 else HEAD_ONE_PASS
-
-    def forward(self, windows: torch.Tensor) -> torch.Tensor:
-        """Per-node form: ``(B, inputs, 8, 8, 8)`` windows → ``(B, 8)``, output ``k`` the fine node
-        ``2n + STAGGERS[k]``."""
-        x = F.relu(self.conv0(windows))
-        x = self.conv1(x)
-        x = F.relu(F.max_pool3d(x, 2, 2))
-        x = F.relu(self.conv2(x))
-        x = F.relu(self.conv3(x))
-        return self._head(x.flatten(1))
-
-    def dense(self, cells: torch.Tensor) -> torch.Tensor:
-        """Dense (shift-and-stitch) form: ``(B, inputs, L, L, L)`` → ``(B, 8, L−7, L−7, L−7)``.
-
-        Output ``[:, k, u]`` belongs to the node whose window starts at cell ``u`` (node
-        ``u + 4`` of the block), fine node ``2(u + 4) + STAGGERS[k]``. The same weights
-        and arithmetic as :meth:`forward` (up to float summation order), as for
-        :meth:`FluidSDFNet.dense`.
-        """
-        x = F.relu(self.conv0(cells))
-        x = self.conv1(x)
-        x = F.relu(max_pool_2_stride_1(x))
-        x = F.relu(F.conv3d(x, self.conv2.weight, self.conv2.bias, dilation=2))
-        x = F.relu(F.conv3d(x, self.conv3.weight, self.conv3.bias, dilation=2))
-        y = self._head(x.movedim(1, -1))  # linear layers act on channels, i.e. 1×1×1 convs
-        return y.movedim(-1, 1)
 
     def dense_fine(self, cells: torch.Tensor) -> torch.Tensor:
         """:meth:`dense` on the fine lattice: ``(B, inputs, L, L, L)`` → ``(B, 2(L−7), 2(L−7), 2(L−7))``;
@@ -226,21 +184,13 @@ class OnePassSDFNet(nn.Module):
         x = F.relu(F.conv3d(x, self.conv3.weight, self.conv3.bias, dilation=2))
         x = x.movedim(1, -1)  # (B, n, n, n, C): channels last for the per-node head
         if mask is None:
-            return self._head(x).float().movedim(-1, 1)
+            return self.mlp(x).float().movedim(-1, 1)
         x = x[mask]
         rows = x.shape[0]
         padded = head_rows(rows)  # few distinct row counts (oneDNN caches a primitive per shape)
         if padded != rows:
             x = torch.cat([x, x.new_zeros(padded - rows, x.shape[1])])
-        return self._head(x)[:rows].float()
-
-    def _head(self, x: torch.Tensor) -> torch.Tensor:
-        x = torch.tanh(self.linear0(x).to(self.linear1.weight.dtype))
-        x = torch.tanh(self.linear1(x))
-        return self.linear2(x)
-
-    def num_parameters(self) -> int:
-        return sum(p.numel() for p in self.parameters())
+        return self.mlp(x)[:rows].float()
 
 
 def interleave(values: torch.Tensor) -> torch.Tensor:
