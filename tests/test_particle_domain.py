@@ -123,9 +123,9 @@ def test_a_sequence_given_a_domain_treats_every_frame_alike(tmp_path, frame, ran
     assert a.grid.data.tobytes() == b.grid.data.tobytes()
 
 
-def test_sequence_bar_shows_done_skipped_failed_and_time_per_frame():
+def test_sequence_bar_shows_done_skipped_failed_and_frames_per_second():
     from o3d_fluidsurf.cli.sequence import bar_postfix as _bar_postfix
 
-    assert _bar_postfix({"done": 0, "skipped": 2, "failed": 0}, 0.0) == "0 done, 2 skipped, - s/frame"
+    assert _bar_postfix({"done": 0, "skipped": 2, "failed": 0}, 3.0) == "0 done, 2 skipped, - frames/s"
     text = _bar_postfix({"done": 4, "skipped": 1, "failed": 2}, 10.0)
-    assert text == "4 done, 1 skipped, 2 failed, 2.5 s/frame"
+    assert text == "4 done, 1 skipped, 2 failed, 0.40 frames/s"

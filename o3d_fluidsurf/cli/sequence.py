@@ -74,6 +74,12 @@ def add_sequence_parser(sub: Any) -> None:
     seq.add_argument("--model", metavar="NAME|PATH", type=model_arg, help=model_help())
     seq.add_argument("--device", choices=("auto", "cpu", "cuda"), default="auto", help="where the network runs")
     seq.add_argument("--no-progress", action="store_true", help="no progress bar on stderr")
+    seq.add_argument(
+        "--no-pipeline",
+        action="store_true",
+        help="in this process (no --jobs): read, reconstruct and write each frame one after the other, instead of "
+        "reading frame i+1 and writing frame i-1 while frame i reconstructs (the same files; slower)",
+    )
     add_domain_and_mesh_options(seq, " (the same box for every frame)")
     seq.set_defaults(func=cmd_sequence)
 
@@ -114,6 +120,7 @@ def cmd_sequence(args: argparse.Namespace) -> int:
         keep_surfaces=False,
         mesh_options=mesh_options,
         on_start=report.started,
+        pipelined=not args.no_pipeline,
     )
     # closing(): an interrupt in this loop must stop the workers now, not at garbage collection
     with contextlib.closing(results), report.bar:
@@ -139,7 +146,7 @@ class _Report:
         self.counts = {"done": 0, "skipped": 0, "failed": 0}
         self.checks_failed = 0
         self.io_failed = 0  # frames whose outputs could not be written (exit 4)
-        self.frame_seconds = 0.0
+        self.started_at = time.perf_counter()  # when the frames began (reset by on_start)
         self.removed_temps = 0
         self.dx: float | None = args.voxel_size  # the run's Δx, once known
         self.bar = tqdm(
@@ -160,6 +167,7 @@ class _Report:
         frames = self.frames
         span = f"frames {frames[0].label}–{frames[-1].label}" if len(frames) > 1 else f"frame {frames[0].label}"
         kept = "--force: redoing every frame" if self.force else f"{len(frames) - run.todo} with complete outputs"
+        self.started_at = time.perf_counter()
         self.log(f"{len(frames)} frames ({span}): {run.todo} to reconstruct, {kept}")
         self.removed_temps = len(run.removed_temps)
         if run.removed_temps:
@@ -179,7 +187,6 @@ class _Report:
         """One frame's result: its line, its mesh report, the bar."""
         self.counts[r.status] += 1
         if r.status == "done":
-            self.frame_seconds += r.seconds
             n = r.particles or 0
             dropped = f" ({r.particles_dropped:,} outside --particle-aabb dropped)" if self.boxed else ""
             self.log(f"frame {r.label}: {n:,} particles{dropped}, {r.seconds:.2f} s → {', '.join(map(str, r.outputs))}")
@@ -200,7 +207,7 @@ class _Report:
             self.bar.clear()
             self.io_failed += r.error is not None and is_io_error(r.error)
             print_error(f"frame {r.label}: {cli_words(r.message)}")
-        self.bar.set_postfix_str(bar_postfix(self.counts, self.frame_seconds), refresh=False)
+        self.bar.set_postfix_str(bar_postfix(self.counts, time.perf_counter() - self.started_at), refresh=False)
         self.bar.update(1)
 
     def summary(self, seconds: float, checked: bool) -> None:
@@ -213,9 +220,11 @@ class _Report:
         )
 
 
-def bar_postfix(counts: dict[str, int], frame_seconds: float) -> str:
-    """The progress bar's tail: frames done, skipped, failed and the mean time per reconstructed frame."""
-    per = f"{frame_seconds / counts['done']:.1f} s/frame" if counts["done"] else "- s/frame"
+def bar_postfix(counts: dict[str, int], wall_seconds: float) -> str:
+    """The progress bar's tail: frames done, skipped, failed, and the frames reconstructed
+    per second of wall time since the run began its frames (pipelined frames overlap, so
+    this is the throughput, not one frame's time)."""
+    per = f"{counts['done'] / wall_seconds:.2f} frames/s" if counts["done"] and wall_seconds > 0 else "- frames/s"
     failed = f", {counts['failed']} failed" if counts["failed"] else ""
     return f"{counts['done']} done, {counts['skipped']} skipped{failed}, {per}"
 

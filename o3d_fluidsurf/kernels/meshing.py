@@ -19,7 +19,7 @@ import base64
 
 import numpy as np
 
-from o3d_fluidsurf.kernels.runtime import njit, prange
+from o3d_fluidsurf.kernels.runtime import njit, prange, serialised
 
 __all__ = [
     "TRI_HAS_CENTRE",
@@ -435,6 +435,7 @@ def _condition_block(c: int, grid: tuple, cand: np.ndarray, origin: np.ndarray, 
     straddle[c] = lo < iso and hi > iso
 
 
+@serialised  # the launch lock: a sequence's pipeline meshes while the next frame reconstructs
 @njit(cache=True, parallel=True)
 def condition_boxes(grid: tuple, cand: np.ndarray, origin: np.ndarray, levels: tuple, out: tuple) -> None:
     """9³ node boxes of the candidate blocks, conditioned as ``mesh._condition`` does.
@@ -497,6 +498,7 @@ def _count_block(c: int, boxes: np.ndarray, iso: float, out: tuple) -> None:
     n_centre[c] = nc
 
 
+@serialised  # the launch lock: a sequence's pipeline meshes while the next frame reconstructs
 @njit(cache=True, parallel=True)
 def count_cells(boxes: np.ndarray, straddle: np.ndarray, iso: float, out: tuple) -> None:
     """Number the sign-changing edges each block owns, and triangulate its cells.
@@ -613,6 +615,7 @@ def _emit_block(c: int, blocks: tuple, iso: float, origin: np.ndarray, h: float,
             ti += 1
 
 
+@serialised  # the launch lock: a sequence's pipeline meshes while the next frame reconstructs
 @njit(cache=True, parallel=True)
 def emit_mesh(straddle: np.ndarray, blocks: tuple, iso: float, origin: np.ndarray, h: float, out: tuple) -> None:
     """Write the vertices and triangles :func:`count_cells` counted.
@@ -652,6 +655,7 @@ def check_faces(faces: np.ndarray, n_vertices: int) -> tuple[int, int]:
     return repeated, n_vertices - int(used.sum())
 
 
+@serialised  # the launch lock: a sequence's pipeline meshes while the next frame reconstructs
 @njit(cache=True, parallel=True)
 def count_zero_area(vertices: np.ndarray, faces: np.ndarray) -> int:
     """Triangles whose edge vectors' cross product is exactly zero (MeshLab's null faces).

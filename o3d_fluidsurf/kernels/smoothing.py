@@ -12,7 +12,7 @@ import math
 
 import numpy as np
 
-from o3d_fluidsurf.kernels.runtime import njit, prange
+from o3d_fluidsurf.kernels.runtime import njit, prange, serialised
 
 __all__ = ["curvature_step", "reinit_step"]
 
@@ -51,6 +51,7 @@ def _curvature_box(p, h, dt, out):  # pragma: no cover - compiled
                 out[i - 1, j - 1, k - 1] = m + dt * speed
 
 
+@serialised  # the launch lock: a sequence's pipeline meshes while the next frame reconstructs
 @njit(cache=True, parallel=True)
 def curvature_step(p: np.ndarray, h: float, dt: float) -> np.ndarray:  # pragma: no cover - compiled
     """``φ + dt · κ|∇φ|`` at the inner nodes of each halo box."""
@@ -101,6 +102,7 @@ def _reinit_box(p, p0, h, dtau, out):  # pragma: no cover - compiled
                     out[i - 1, j - 1, k - 1] = m - dtau * sign * (math.sqrt(sq) - 1.0)
 
 
+@serialised  # the launch lock: a sequence's pipeline meshes while the next frame reconstructs
 @njit(cache=True, parallel=True)
 def reinit_step(p: np.ndarray, p0: np.ndarray, h: float, dtau: float) -> np.ndarray:  # pragma: no cover - compiled
     """One Godunov reinitialisation step with the sub-cell fix at the inner nodes."""

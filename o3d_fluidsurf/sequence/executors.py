@@ -3,111 +3,47 @@
 from __future__ import annotations
 
 import dataclasses
-import hashlib
-import io as _io
 import os
-import pickle
 import signal
 import sys
 import time
 import warnings
-from collections.abc import Callable, Sequence
-from pathlib import Path
-from typing import TYPE_CHECKING, Any, Protocol
+from collections.abc import Callable
+from typing import Any, Protocol
 
 import numpy as np
 
-from o3d_fluidsurf._types import Device
 from o3d_fluidsurf.errors import InputError, InputTypeError, InputWarning, Interrupted, show_warning_line
-from o3d_fluidsurf.formats.particle_files import read_particle_data, read_particles
 from o3d_fluidsurf.kernels.runtime import thread_env
-from o3d_fluidsurf.ops.mesh_options import MeshOptions
-from o3d_fluidsurf.params import ReconstructionParams
-from o3d_fluidsurf.sequence.frames import Frame, FrameResult
+from o3d_fluidsurf.sequence.frames import FrameResult
+from o3d_fluidsurf.sequence.stages import (
+    FrameTask,
+    ModelRef,
+    done_result,
+    failed_result,
+    portable,
+    read_frame,
+    read_stage,
+    reconstruct_stage,
+    write_stage,
+)
 from o3d_fluidsurf.sequence.watchdog import PARENT_ENV, die_with_parent
 
-if TYPE_CHECKING:  # pragma: no cover
-    from o3d_fluidsurf.model.network import FluidSDFNet
-    from o3d_fluidsurf.model.one_pass import OnePassSDFNet
+__all__ = [
+    "FrameExecutor",
+    "FrameTask",
+    "Future",
+    "ModelRef",
+    "check_executor_args",
+    "default_threads",
+    "make_executor",
+    "portable",
+    "process_frame",
+    "read_frame",
+]
 
 
-@dataclasses.dataclass(frozen=True)
-class ModelRef:
-    """A model that workers can load: None (the default member), a shipped name, a path, or serialised weights."""
-
-    key: str
-    path: str | None = None
-    blob: bytes | None = None
-
-    @classmethod
-    def of(cls, model: FluidSDFNet | OnePassSDFNet | str | os.PathLike[str] | None) -> ModelRef:
-        from o3d_fluidsurf.model import registry
-
-        if model is None:
-            return cls("shipped")
-        if isinstance(model, (str, os.PathLike)):
-            # Names and paths are resolved and the file read once here, so that an unknown
-            # name or a missing, corrupt or foreign file is one error before any frame
-            # (and before any output), not one per frame from every worker.
-            from o3d_fluidsurf.model.checkpoints import load_model
-
-            path, _ = registry.resolve(model)
-            load_model(model, None)  # any head: the engine checks it against the parameters
-            absolute = os.path.abspath(os.fspath(path))
-            return cls(f"path:{absolute}", path=absolute)
-        from o3d_fluidsurf.model.network import FluidSDFNet
-        from o3d_fluidsurf.model.one_pass import OnePassSDFNet
-
-        if isinstance(model, (FluidSDFNet, OnePassSDFNet)):
-            import torch
-
-            buf = _io.BytesIO()
-            torch.save(model, buf)
-            blob = buf.getvalue()
-            return cls(f"blob:{hashlib.sha256(blob).hexdigest()}", blob=blob)
-        from o3d_fluidsurf.errors import ModelError
-
-        raise ModelError(
-            f"model must be a FluidSDFNet or OnePassSDFNet, a shipped model's name ({registry.choices_text()}), a path to a model "
-            f"file or None, got {type(model).__name__}"
-        )
-
-    def load(self) -> FluidSDFNet | OnePassSDFNet:
-        from o3d_fluidsurf.model.checkpoints import load_model
-
-        if self.blob is not None:
-            import torch
-
-            return torch.load(_io.BytesIO(self.blob), weights_only=False).eval()
-        return load_model(self.path, None)
-
-
-@dataclasses.dataclass(frozen=True)
-class FrameTask:
-    """Everything a worker needs for one frame (picklable)."""
-
-    frame: Frame
-    voxel_size: float | None  # None only while planning
-    params: ReconstructionParams
-    model: ModelRef
-    device: Device
-    threads: int | None
-    vdb: str | None
-    mesh: str | None
-    attributes: tuple[str, ...]
-    keep_surface: bool
-    # The source and outputs as the caller wrote them; the paths above are absolute,
-    # since a Dask worker runs in another directory (or on another machine).
-    given_source: str = ""
-    given_outputs: tuple[Path, ...] = ()
-    mesh_options: MeshOptions | None = None
-
-
-# Per worker process: the loaded models (so each is read once per worker) and the torch
-# thread count its executor chose.
-_MODELS: dict[str, FluidSDFNet | OnePassSDFNet] = {}
-
-
+# Per worker process: the torch thread count its executor chose.
 _WORKER_THREADS: int | None = None
 
 
@@ -150,7 +86,8 @@ def _worker_init(threads: int, parent: int) -> None:
         numba.core.config.reload_config()
 
 
-def _default_threads() -> int | None:
+def default_threads() -> int | None:
+    """Torch threads for a frame whose task names none: the worker's share of the cores, or None."""
     if _WORKER_THREADS is not None:
         return _WORKER_THREADS
     try:  # inside a Dask worker: share the machine's cores among its task threads
@@ -162,101 +99,27 @@ def _default_threads() -> int | None:
     return max(1, (os.cpu_count() or 1) // max(1, int(worker.state.nthreads)))
 
 
-def read_frame(source: Any, attributes: Sequence[str] = (), aabb: Any = None) -> tuple[np.ndarray, Any]:
-    """Positions and particle data of one frame.
-
-    The one adapter between sequences and the particle readers: with attributes asked
-    for, ``o3d_fluidsurf.formats.particle_files.read_particle_data`` (positions plus per-particle
-    attributes) is used; otherwise :func:`o3d_fluidsurf.formats.particle_files.read_particles`.
-    With a particle domain ``aabb``, non-finite positions are read as they are (the
-    reconstruction drops them); with attributes too, the reader drops the particles
-    outside the box (their count is the data's ``dropped``).
-
-    Returns
-    -------
-    positions : (N, 3) float64.
-    particles : what :func:`o3d_fluidsurf.formats.frame.write_frame` takes as ``particles``
-        (the reader's data object, or the positions).
-    """
-    if not isinstance(source, Path):
-        return source, source
-    if attributes:
-        data = read_particle_data(source, aabb=aabb)
-        return np.asarray(data.positions, dtype=np.float64), data
-    positions = read_particles(source, finite=aabb is None)
-    return positions, positions
-
-
-def portable(exc: BaseException) -> BaseException:
-    """``exc`` if it survives pickling (to come back from a worker), else a RuntimeError saying what it was."""
-    try:
-        pickle.loads(pickle.dumps(exc))
-        return exc
-    except Exception:
-        return RuntimeError(f"{type(exc).__name__}: {exc}")
-
-
 def process_frame(task: FrameTask) -> FrameResult:
-    """Read, reconstruct and write one frame; every failure becomes a failed result."""
+    """Read, reconstruct and write one frame, one stage after the other (the stages of
+    :mod:`o3d_fluidsurf.sequence.stages`); every failure becomes a failed result."""
     t0 = time.perf_counter()
-    frame = task.frame
-    base: dict[str, Any] = {
-        "index": frame.index,
-        "number": frame.number,
-        "label": frame.label,
-        "source": frame.describe(),
-        "voxel_size": task.voxel_size,
-    }
     n: int | None = None
     _IN_FRAME[0] = _IN_WORKER[0]
     try:
-        positions, particles = read_frame(frame.source, task.attributes, task.params.particle_aabb)
-        n = int(positions.shape[0])
-        from o3d_fluidsurf.engine.reconstruct import reconstruct
-        from o3d_fluidsurf.formats.frame import check_attributes, write_frame
-
-        if task.attributes:
-            # a misspelt name fails here, not after a whole reconstruction
-            check_attributes(particles, task.attributes, vdb_path=task.vdb, mesh_path=task.mesh)
-
-        net = _MODELS.get(task.model.key)
-        if net is None:
-            net = _MODELS[task.model.key] = task.model.load()
-        threads = task.threads if task.threads is not None else _default_threads()
-        with warnings.catch_warnings():
-            # the sequence checked its voxel size on the first frame and warned there, once
-            warnings.simplefilter("ignore", InputWarning)
-            surface = reconstruct(
-                positions, task.voxel_size, params=task.params, model=net, device=task.device, threads=threads
-            )
-        written: list[Path] = []
-        if task.vdb is not None or task.mesh is not None:
-            written = write_frame(
-                surface,
-                vdb_path=task.vdb,
-                mesh_path=task.mesh,
-                particles=particles,
-                attributes=task.attributes,
-                mesh_options=task.mesh_options,
-            )
+        data = read_stage(task)
+        n = data.count
+        threads = task.threads if task.threads is not None else default_threads()
+        surface = reconstruct_stage(task, data, threads)
+        written = write_stage(task, data, surface)
     except Interrupted as exc:
         if _IN_WORKER[0]:  # the staged outputs are gone (the with-blocks unwound): leave
             os._exit(128 + exc.signum)
         raise
     except Exception as exc:
-        return FrameResult(**base, status="failed", error=portable(exc), particles=n, seconds=time.perf_counter() - t0)
+        return failed_result(task, exc, n, time.perf_counter() - t0)
     finally:
         _IN_FRAME[0] = False
-    return FrameResult(
-        **base,
-        status="done",
-        surface=surface if task.keep_surface else None,
-        particles=n - int(surface.stats.get("particles_dropped", 0)),  # those reconstructed
-        seconds=time.perf_counter() - t0,
-        outputs=tuple(written),
-        particles_dropped=int(surface.stats.get("particles_dropped", 0)) + int(getattr(particles, "dropped", 0)),
-        mesh=surface.stats.get("mesh") if task.mesh is not None and task.mesh_options is not None else None,
-    )
+    return done_result(task, data, surface, written, time.perf_counter() - t0)
 
 
 # ------------------------------------------------------------------------- executors
@@ -282,9 +145,9 @@ class FrameExecutor:
 
     def submit(self, fn: Callable[[FrameTask], FrameResult], task: FrameTask) -> Future:
         """Start ``fn(task)``; the inline executor runs it when the result is asked for."""
-        return _Deferred(fn, self._with_threads(task))
+        return _Deferred(fn, self.with_threads(task))
 
-    def _with_threads(self, task: FrameTask) -> FrameTask:
+    def with_threads(self, task: FrameTask) -> FrameTask:
         """The task with this executor's thread count, unless the task has its own."""
         if task.threads is None and self.threads is not None:
             return dataclasses.replace(task, threads=self.threads)
@@ -326,7 +189,7 @@ class _ProcessExecutor(FrameExecutor):
         self.description = f"on {jobs} worker processes × {threads} torch thread{'s' if threads > 1 else ''}"
 
     def submit(self, fn: Callable[[FrameTask], FrameResult], task: FrameTask) -> Future:
-        return self.pool.submit(fn, self._with_threads(task))
+        return self.pool.submit(fn, self.with_threads(task))
 
     def close(self, cancel: bool = False) -> None:
         if not cancel:
@@ -408,7 +271,7 @@ class _DaskExecutor(FrameExecutor):
 
     def submit(self, fn: Callable[[FrameTask], FrameResult], task: FrameTask) -> Future:
         key = f"o3d-fluidsurf-frame-{task.frame.label}-{os.urandom(4).hex()}"
-        return self.client.submit(fn, self._with_threads(task), key=key, pure=False)
+        return self.client.submit(fn, self.with_threads(task), key=key, pure=False)
 
     def close(self, cancel: bool = False) -> None:
         if self.own_client:

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import collections
+import contextlib
 import dataclasses
 import os
 from collections.abc import Callable, Generator, Iterable, Sequence
@@ -21,6 +22,7 @@ from o3d_fluidsurf.sequence.executors import (
     Future,
     ModelRef,
     check_executor_args,
+    default_threads,
     make_executor,
     portable,
     process_frame,
@@ -166,8 +168,17 @@ def _plan(
     return _Plan(items, tuple(removed))
 
 
-def _run(plan: _Plan, executor: FrameExecutor, *, own: bool) -> Generator[FrameResult, None, None]:
-    """Run the plan's tasks on ``executor``; results in frame order."""
+def _run(
+    plan: _Plan, executor: FrameExecutor, *, own: bool, pipelined: bool = False
+) -> Generator[FrameResult, None, None]:
+    """Run the plan's tasks on ``executor``; results in frame order.
+
+    ``pipelined`` and the executor is this process's: read, reconstruct and write overlap
+    across frames (:mod:`o3d_fluidsurf.sequence.pipeline`); the same files result.
+    """
+    if pipelined and type(executor) is FrameExecutor:
+        yield from _run_pipelined(plan, executor)
+        return
     window = 1 if type(executor) is FrameExecutor else 2 * executor.workers
     pending: collections.deque[tuple[FrameTask | FrameResult, Future | None]] = collections.deque()
     items = iter(plan.items)
@@ -215,6 +226,23 @@ def _run(plan: _Plan, executor: FrameExecutor, *, own: bool) -> Generator[FrameR
             executor.close(cancel=not finished)
 
 
+def _run_pipelined(plan: _Plan, executor: FrameExecutor) -> Generator[FrameResult, None, None]:
+    """The plan's results in frame order, its tasks through one pipeline in this process."""
+    from o3d_fluidsurf.sequence.pipeline import pipelined_results
+
+    tasks = [executor.with_threads(i) for i in plan.items if isinstance(i, FrameTask)]
+    results = pipelined_results(tasks, lambda t: t.threads if t.threads is not None else default_threads())
+    with contextlib.closing(results):
+        for item in plan.items:
+            if isinstance(item, FrameResult):
+                yield item
+                continue
+            result = next(results)
+            yield dataclasses.replace(
+                result, source=item.given_source or result.source, outputs=item.given_outputs if result.outputs else ()
+            )
+
+
 def reconstruct_sequence(
     frames: Iterable[Any] | str | os.PathLike[str],
     voxel_size: float | None = None,
@@ -233,6 +261,7 @@ def reconstruct_sequence(
     keep_surfaces: bool = True,
     mesh_options: MeshOptions | None = None,
     on_start: Callable[[SequenceStart], None] | None = None,
+    pipelined: bool = True,
 ) -> Generator[FrameResult, None, None]:
     """Reconstruct every frame of a sequence with one voxel size; results in frame order.
 
@@ -266,6 +295,10 @@ def reconstruct_sequence(
     on_start : called once with a :class:`SequenceStart` when the run has planned (frames
         to do, stale temporaries removed, the voxel size and where it came from, the
         executor), before the first result: what a progress display needs up front.
+    pipelined : with the frames in this process (``jobs=1``, no Dask): frame i+1 is read
+        while frame i reconstructs and frame i−1 is written, one frame in each stage
+        (:mod:`o3d_fluidsurf.sequence.pipeline`); the same files as ``False``, which runs
+        each frame's read, reconstruction and write one after the other.
 
     Returns
     -------
@@ -284,6 +317,8 @@ def reconstruct_sequence(
         voxel_size = check_voxel_size(voxel_size)
     model_ref = ModelRef.of(model)
     attrs = _check_attributes(attributes)
+    if not isinstance(pipelined, bool):
+        raise InputTypeError(f"pipelined must be a bool, got {type(pipelined).__name__}")
     if mesh_options is not None and not isinstance(mesh_options, MeshOptions):
         raise InputTypeError(f"mesh_options must be a MeshOptions, got {type(mesh_options).__name__}")
     vdb_s = None if vdb is None else os.fspath(vdb)
@@ -307,33 +342,37 @@ def reconstruct_sequence(
         "keep_surfaces": keep_surfaces,
         "mesh_options": mesh_options,
     }
-    return _generate(frame_list, voxel_size, plan_args, make_executor_args, on_start)
+    return _generate(_Request(frame_list, voxel_size, plan_args, make_executor_args, on_start, pipelined))
 
 
-def _generate(
-    frame_list: list[Frame],
-    voxel_size: float | None,
-    plan_args: dict[str, Any],
-    executor_args: dict[str, Any],
-    on_start: Callable[[SequenceStart], None] | None,
-) -> Generator[FrameResult, None, None]:
+@dataclasses.dataclass(frozen=True)
+class _Request:
+    """A checked :func:`reconstruct_sequence` call: its frames, Δx (None: suggested), the
+    keywords of :func:`_plan` and :func:`make_executor`, the callback, the pipeline switch."""
+
+    frames: list[Frame]
+    voxel_size: float | None
+    plan_args: dict[str, Any]
+    executor_args: dict[str, Any]
+    on_start: Callable[[SequenceStart], None] | None
+    pipelined: bool
+
+
+def _generate(request: _Request) -> Generator[FrameResult, None, None]:
     """:func:`reconstruct_sequence`'s results. One run per output folder: a second one
     is refused, and stale temporaries are only removed while this run holds the lock."""
+    frame_list, plan_args = request.frames, request.plan_args
     with output_lock(_output_folders(frame_list, (plan_args["vdb"], plan_args["mesh"])), "sequence"):
-        yield from _planned(frame_list, voxel_size, plan_args, executor_args, on_start)
+        yield from _planned(request)
         # again at the end: a killed run's workers can outlive it by a moment, and their
         # temporaries count as live while they do
         patterns = [p for p in (plan_args["vdb"], plan_args["mesh"]) if p is not None]
         remove_stale_temp_files([output_path(p, f) for f in frame_list for p in patterns])
 
 
-def _planned(
-    frame_list: list[Frame],
-    voxel_size: float | None,
-    plan_args: dict[str, Any],
-    executor_args: dict[str, Any],
-    on_start: Callable[[SequenceStart], None] | None,
-) -> Generator[FrameResult, None, None]:
+def _planned(request: _Request) -> Generator[FrameResult, None, None]:
+    frame_list, voxel_size, plan_args = request.frames, request.voxel_size, request.plan_args
+    executor_args, on_start = request.executor_args, request.on_start
     params: ReconstructionParams = plan_args["params"]
     plan = _plan(frame_list, voxel_size, **plan_args)
     start = SequenceStart(tuple(frame_list), plan.todo, plan.removed_temps)
@@ -366,7 +405,7 @@ def _planned(
         except BaseException:
             executor.close(cancel=True)
             raise
-    yield from _run(plan, executor, own=True)
+    yield from _run(plan, executor, own=True, pipelined=request.pipelined)
 
 
 def _check_attributes(attributes: Sequence[str]) -> tuple[str, ...]:
