@@ -461,17 +461,42 @@ def test_signals_at_20_moments_of_a_1m_reconstruct(tmp_path: Path, sig: int) -> 
         _check_after_signal(d, r, sig, args)
 
 
-@pytest.mark.slow
-@pytest.mark.parametrize("sig", [signal.SIGTERM, signal.SIGINT, signal.SIGKILL], ids=["TERM", "INT", "KILL"])
-def test_signals_at_20_moments_of_a_sequence(tmp_path: Path, sig: int) -> None:
-    rng = random.Random(2000 + sig)
-    for k in range(20):
+def _signals_during_a_sequence(tmp_path: Path, sig: int, moments: list[float], where: list[str], end: int) -> None:
+    """``sig`` at each of ``moments`` (s after the start) of a sequence of frames 1–``end``,
+    then a rerun: it resumes (the killed run's complete frames skipped), and then every
+    output is there, complete and valid, and no temporary is left."""
+    expected = sorted([f"s_{k}.vdb" for k in range(1, end + 1)] + [f"m_{k}.ply" for k in range(1, end + 1)])
+    for k, moment in enumerate(moments):
         out = tmp_path / f"run{k}"
         args = ["sequence", str(SEQ / "fluid_{}.bgeo"), "-o", str(out / "s_{}.vdb"), "--mesh", str(out / "m_{}.ply"),
-                "--voxel-size", "0.05", "--no-progress", "--jobs", "2"]  # fmt: skip
-        r = _interrupt_at(args, sig, rng.uniform(0.5, 20.0))
+                "-e", str(end), "--voxel-size", "0.05", "--no-progress", *where]  # fmt: skip
+        r = _interrupt_at(args, sig, moment)
         out.mkdir(exist_ok=True)
         _check_after_signal(out, r, sig, args)
+        rerun = _cli(args, timeout=300)
+        assert rerun.returncode == 0, rerun.stderr
+        assert sorted(os.listdir(out)) == expected, (moment, os.listdir(out))
+        assert all(_complete(out / n) for n in expected)
+
+
+#: ``--jobs 2`` (worker processes, each frame whole) and the default in-process pipeline.
+EXECUTORS = [pytest.param(["--jobs", "2"], id="jobs2"), pytest.param([], id="pipelined")]
+
+
+@pytest.mark.parametrize("sig", [signal.SIGTERM, signal.SIGKILL], ids=["TERM", "KILL"])
+def test_signals_at_a_few_moments_of_a_pipelined_sequence(tmp_path: Path, sig: int) -> None:
+    """The default run's variant of the 20 moments below: two moments of a pipelined
+    sequence of 6 frames (start-up ~3 s, then ~1 s a frame here)."""
+    rng = random.Random(3000 + sig)
+    _signals_during_a_sequence(tmp_path, sig, [rng.uniform(2.0, 9.0) for _ in range(2)], ["--threads", "1"], 6)
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("where", EXECUTORS)
+@pytest.mark.parametrize("sig", [signal.SIGTERM, signal.SIGINT, signal.SIGKILL], ids=["TERM", "INT", "KILL"])
+def test_signals_at_20_moments_of_a_sequence(tmp_path: Path, sig: int, where: list[str]) -> None:
+    rng = random.Random(2000 + sig)
+    _signals_during_a_sequence(tmp_path, sig, [rng.uniform(0.5, 20.0) for _ in range(20)], where, 26)
 
 
 @pytest.mark.parametrize(

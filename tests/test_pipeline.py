@@ -274,3 +274,34 @@ def test_arrays_through_the_pipeline(random_model):
         np.testing.assert_array_equal(r.surface.to_dense()[0], s.surface.to_dense()[0])
     with pytest.raises(InputTypeError, match="pipelined"):
         reconstruct_sequence([a], 0.06, pipelined="yes")  # type: ignore[arg-type]
+
+
+def test_a_signal_inside_an_import_interrupts_the_run_not_the_frame(monkeypatch):
+    """SIGTERM while the first frame's write imports open3d came out of pybind11 as
+    ``ImportError: initialization failed`` (its cause our Interrupted): every frame then
+    "failed" and the run exited 1. Both paths now end the run as interrupted."""
+    import signal
+
+    from o3d_fluidsurf.errors import Interrupted
+    from o3d_fluidsurf.sequence import executors
+
+    def write(task, data, surface):
+        try:
+            raise Interrupted(signal.SIGTERM)
+        except Interrupted as inner:
+            raise ImportError("initialization failed") from inner
+
+    rec = _Recorder()
+    _patch(monkeypatch, rec)
+    monkeypatch.setattr(pipeline_mod, "write_stage", write)
+    with pytest.raises(Interrupted) as got:
+        list(pipeline_mod.pipelined_results(_tasks(3), lambda t: 1))
+    assert got.value.signum == signal.SIGTERM
+    monkeypatch.setattr(executors, "read_stage", rec.read)
+    monkeypatch.setattr(executors, "reconstruct_stage", rec.reconstruct)
+    monkeypatch.setattr(executors, "write_stage", write)
+    with pytest.raises(Interrupted):
+        executors.process_frame(_tasks(1)[0])
+    # an ImportError of its own is a failed frame
+    monkeypatch.setattr(executors, "write_stage", lambda *a: (_ for _ in ()).throw(ImportError("no module x")))
+    assert executors.process_frame(_tasks(1)[0]).status == "failed"

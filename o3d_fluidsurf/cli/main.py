@@ -22,6 +22,7 @@ import argparse
 import dataclasses
 import os
 import signal
+import sys
 import time
 import warnings
 from collections.abc import Sequence
@@ -151,8 +152,18 @@ def main(argv: Sequence[str] | None = None, *, exiting: bool = False) -> int:
 
 
 def run() -> None:
-    """The ``o3d-fluidsurf`` console script and ``python -m o3d_fluidsurf``: exit with :func:`main`'s status."""
-    raise SystemExit(main(exiting=True))
+    """The ``o3d-fluidsurf`` console script and ``python -m o3d_fluidsurf``: exit with :func:`main`'s status.
+
+    After SIGINT/SIGTERM (the staged files already removed) the process ends at once,
+    without the interpreter's shutdown: a sequence's pipeline may still be reconstructing
+    a frame in a thread, and waiting for it (or tearing torch down under it) is not wanted.
+    """
+    status = main(exiting=True)
+    if status in (128 + signal.SIGINT, 128 + signal.SIGTERM):
+        sys.stdout.flush()
+        sys.stderr.flush()
+        os._exit(status)
+    raise SystemExit(status)
 
 
 def _run(argv: Sequence[str] | None) -> int:

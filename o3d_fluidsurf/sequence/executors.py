@@ -21,6 +21,7 @@ from o3d_fluidsurf.sequence.stages import (
     ModelRef,
     done_result,
     failed_result,
+    interrupt_in,
     portable,
     read_frame,
     read_stage,
@@ -116,7 +117,12 @@ def process_frame(task: FrameTask) -> FrameResult:
             os._exit(128 + exc.signum)
         raise
     except Exception as exc:
-        return failed_result(task, exc, n, time.perf_counter() - t0)
+        signalled = interrupt_in(exc)
+        if signalled is None:
+            return failed_result(task, exc, n, time.perf_counter() - t0)
+        if _IN_WORKER[0]:
+            os._exit(128 + signalled.signum)
+        raise Interrupted(signalled.signum) from exc
     finally:
         _IN_FRAME[0] = False
     return done_result(task, data, surface, written, time.perf_counter() - t0)

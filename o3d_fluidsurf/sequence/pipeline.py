@@ -13,9 +13,10 @@ The writes stay in the calling thread on purpose: signals run their Python handl
 the main thread, so SIGINT/SIGTERM (as :class:`~o3d_fluidsurf.errors.Interrupted`)
 unwind the writes' ``with`` blocks and remove the staged files exactly as in the
 sequential path. The helper threads hold no staged file, block SIGINT/SIGTERM (the
-kernel then hands the signals to the main thread, which wakes from any wait), are
-daemons (a signal does not wait for the frame being reconstructed) and start no stage
-after the run ended.
+kernel then hands the signals to the main thread, which wakes from any wait), start no
+stage after the run ended, and are daemons: an interrupt does not wait for the frame
+being reconstructed (the command line then ends with ``os._exit``; another program's
+interpreter waits for that frame at exit, see ``_LIVE``).
 
 The stages overlap safely: torch, numba's ``nogil`` kernels, numpy's I/O, gzip and
 OpenVDB's ``write`` release the GIL (OpenVDB's: measured, docs/performance.md); numba's
@@ -28,6 +29,7 @@ not safe across threads).
 
 from __future__ import annotations
 
+import atexit
 import concurrent.futures
 import contextlib
 import queue
@@ -35,16 +37,18 @@ import signal
 import threading
 import time
 import warnings
+import weakref
 from collections.abc import Callable, Generator, Iterable, Iterator
 from typing import Any
 
-from o3d_fluidsurf.errors import InputWarning
+from o3d_fluidsurf.errors import InputWarning, Interrupted
 from o3d_fluidsurf.sequence.frames import FrameResult
 from o3d_fluidsurf.sequence.stages import (
     FrameData,
     FrameTask,
     done_result,
     failed_result,
+    interrupt_in,
     read_stage,
     reconstruct_stage,
     write_stage,
@@ -53,6 +57,20 @@ from o3d_fluidsurf.sequence.stages import (
 __all__ = ["StageThread", "pipelined_results"]
 
 _SIGNALS = {signal.SIGINT, signal.SIGTERM}
+
+#: Stage threads not yet ended. An interpreter that exits while one still runs torch or
+#: numba code aborts in C++'s static destructors ("terminate called without an active
+#: exception", seen after SIGTERM mid-frame): :func:`_join_at_exit` waits for them (at
+#: most the frame being reconstructed). The command line exits with ``os._exit`` after
+#: an interrupt instead, so it does not wait.
+_LIVE: weakref.WeakSet[StageThread] = weakref.WeakSet()
+
+
+@atexit.register
+def _join_at_exit() -> None:
+    for stage in list(_LIVE):
+        stage.stop()
+        stage.join()
 
 
 class StageThread:
@@ -70,6 +88,7 @@ class StageThread:
         self._stopped = threading.Event()
         self.thread = threading.Thread(target=self._loop, name=f"o3d_fluidsurf-{name}", daemon=True)
         self.thread.start()
+        _LIVE.add(self)
 
     def _loop(self) -> None:
         with contextlib.suppress(
@@ -79,6 +98,7 @@ class StageThread:
         while True:
             call = self._calls.get()
             if call is None:
+                _LIVE.discard(self)
                 return
             fut, fn, args = call
             if self._stopped.is_set() or not fut.set_running_or_notify_cancel():
@@ -164,6 +184,9 @@ def _write(frame: _Reconstructing) -> FrameResult:
     try:
         written = write_stage(task, data, surface)
     except Exception as exc:
+        signalled = interrupt_in(exc)  # a signal inside an import or a compiled call
+        if signalled is not None:
+            raise Interrupted(signalled.signum) from exc
         return failed_result(task, exc, data.count, data.seconds + compute_s + time.perf_counter() - t0)
     return done_result(task, data, surface, written, data.seconds + compute_s + time.perf_counter() - t0)
 

@@ -24,7 +24,7 @@ from typing import TYPE_CHECKING, Any
 import numpy as np
 
 from o3d_fluidsurf._types import Device
-from o3d_fluidsurf.errors import InputWarning
+from o3d_fluidsurf.errors import InputWarning, Interrupted
 from o3d_fluidsurf.formats.particle_files import read_particle_data, read_particles
 from o3d_fluidsurf.ops.mesh_options import MeshOptions
 from o3d_fluidsurf.params import ReconstructionParams
@@ -235,6 +235,25 @@ def done_result(
         particles_dropped=dropped + int(getattr(data.particles, "dropped", 0)),
         mesh=surface.stats.get("mesh") if task.mesh is not None and task.mesh_options is not None else None,
     )
+
+
+def interrupt_in(exc: BaseException) -> Interrupted | None:
+    """The :class:`~o3d_fluidsurf.errors.Interrupted` behind ``exc``, if a signal caused it.
+
+    A signal whose handler raises inside an extension's code does not come out as
+    itself: pybind11's module initialisation turns it into ``ImportError: initialization
+    failed`` (seen when SIGTERM hit the first frame's ``import open3d``), numba's
+    dispatcher into a SystemError; both keep it as their cause. Such a frame was not a
+    failed frame: the run is being interrupted.
+    """
+    seen = 0
+    e: BaseException | None = exc
+    while e is not None and seen < 8:
+        if isinstance(e, Interrupted):
+            return e
+        e = e.__cause__ or e.__context__
+        seen += 1
+    return None
 
 
 def failed_result(task: FrameTask, exc: BaseException, particles: int | None, seconds: float) -> FrameResult:
