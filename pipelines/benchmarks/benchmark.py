@@ -6,6 +6,9 @@
     python -m pipelines.benchmarks.benchmark --network [--threads 2]   # the dense form alone, per precision
     python -m pipelines.benchmarks.benchmark --cli --particles 1000000 [--repeat 3] [--json cli.json]
         # the command lines' whole wall time: o3d-fluidsurf reconstruct against pysplashsurf reconstruct
+    python -m pipelines.benchmarks.benchmark --sequence 10 --particles 1000000 [--precision float32]
+        # N frames through o3d-fluidsurf sequence and pysplashsurf reconstruct "frame_{}.xyz"
+        # against the library's reconstruct + mesh per frame (pipelines/benchmarks/bench_sequence.py)
 
 Each measurement runs in a fresh subprocess (``--worker ours|splashsurf|matmul|network``) that
 loads the particles from a ``.npy`` the parent wrote, warms up on a small scene (numba
@@ -1421,6 +1424,26 @@ def _cli_main(a: argparse.Namespace, argv: Sequence[str]) -> int:
     return write_result(result, a.json)
 
 
+def _sequence_main(a: argparse.Namespace, argv: Sequence[str]) -> int:
+    from pipelines.benchmarks.bench_sequence import format_sequence, run_sequence_benchmark
+
+    result: dict[str, Any] = {
+        "command": _COMMAND + " " + " ".join(argv),
+        "mode": "sequence",
+        "machine": machine_info(a.threads),
+        "repeat": a.repeat,
+    }
+    with tempfile.TemporaryDirectory(prefix="o3dfs-bench-seq-") as d:
+        entry = run_sequence_benchmark(a, Path(d))
+    result["sequence"] = entry
+    print("\n" + format_sequence(entry) + "\n")
+    try:
+        result["load_average_1min_at_end"] = os.getloadavg()[0]
+    except OSError:
+        result["load_average_1min_at_end"] = None
+    return write_result(result, a.json)
+
+
 def write_result(result: Mapping[str, Any], path: Path | None) -> int:
     """Write a run's ``result`` as JSON to ``path`` (atomically, its folder made) unless None; exit status 0."""
     if path is not None:
@@ -1481,6 +1504,16 @@ def _parser() -> argparse.ArgumentParser:
         help="only the command lines' whole wall time: o3d-fluidsurf reconstruct (VDB and mesh written) against "
         "pysplashsurf reconstruct (mesh written), ABBA, on the dam break written as a binary float32 .xyz",
     )
+    ap.add_argument(
+        "--sequence",
+        type=_positive_int,
+        default=None,
+        metavar="N",
+        help="only a sequence of N frames of --particles (its first size) through both CLIs' sequence commands, "
+        "ABBA, against the library's reconstruct + mesh per frame (pipelines/benchmarks/bench_sequence.py)",
+    )
+    ap.add_argument("--with-sequential", action="store_true", help="with --sequence: also ours with --no-pipeline")
+    ap.add_argument("--jobs-too", action="store_true", help="with --sequence: also ours with --jobs 2")
     ap.add_argument("--json", type=Path, default=None, help="write the results here")
     ap.add_argument(
         "--write-doc",
@@ -1562,6 +1595,8 @@ def main(argv: Sequence[str] | None = None) -> int:
         a.particles = [] if a.frames else [1_000_000]
     if min(a.particles, default=100) < 100:
         ap.error("--particles must be at least 100")
+    if a.sequence is not None:
+        return _sequence_main(a, argv)
     if a.cli:
         if a.frames or a.no_splashsurf:
             ap.error("--cli compares both command lines on the synthetic scene: not with --frames or --no-splashsurf")
