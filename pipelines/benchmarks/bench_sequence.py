@@ -17,7 +17,8 @@ runs, each as a whole process timed from its start to its exit:
   work, with no file written — after one untimed warm-up frame;
 * optionally ``ours --no-pipeline`` (the sequential path) and ``ours --jobs 2``.
 
-One untimed run of each command comes first (numba's cache, the page cache), then the
+One untimed run of each command on frame 1 comes first (numba's cache, the page cache;
+the library's worker warms up on frame 1 itself), then the
 participants alternate in ABBA order ``--repeat`` times. Reported: per-frame wall time
 (whole wall / N), the library's reconstruct+mesh time per frame from the same run, the
 ratios ours / library and ours / splashsurf, and the peak RSS of our sequence against a
@@ -212,8 +213,13 @@ def run_sequence_benchmark(a: argparse.Namespace, workdir: Path, log: Any = prin
             return _run_library(frames, dx, a.threads, workdir, env)
         return run_cli(cmds[name], a.threads, _outputs(name, out_dir, n_frames))
 
-    for name in [*who, "single"]:  # untimed warm-up of each
-        r = run(name)
+    for name in [n for n in who if n != "library"] + ["single"]:  # untimed warm-up, on frame 1 only
+        if name == "single":
+            r = run(name)
+        elif name == "splashsurf":
+            r = run_cli(cmds[name][:-1] + ["1"], a.threads, _outputs(name, out_dir, 1))
+        else:
+            r = run_cli([*cmds[name], "-e", "1"], a.threads, _outputs(name, out_dir, 1))
         log(f"  warm-up {name}: {r.get('wall_s', float('nan')):.1f} s" + (f" — {r['error']}" if "error" in r else ""))
     for k in range(a.repeat):
         for name in who if k % 2 == 0 else who[::-1]:
