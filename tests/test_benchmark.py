@@ -615,3 +615,45 @@ def test_bench_vdb_splits_the_write_into_its_parts(tmp_path, capsys):
         bench_vdb.time_write(surface, tmp_path / "b.vdb", repeat=0)
     assert bench_vdb.main(["--particles", "2000", "--repeat", "1"]) == 0
     assert "_verify_and_fix" in capsys.readouterr().out
+
+
+# --------------------------------------------------------------------------- --sequence
+def test_sequence_commands_and_summary(tmp_path):
+    """The sequence comparison's command lines use both CLIs' frame patterns and range; the
+    summary's ratios are per frame, against the library's own reconstruct + mesh mean."""
+    from pipelines.benchmarks import bench_sequence as S
+
+    if B.cli_executable("o3d-fluidsurf") is None or B.cli_executable("pysplashsurf") is None:
+        pytest.skip("needs both command lines")
+    kw = {"particle_radius": 0.005, "smoothing_length": 2.0, "cube_size": 1.26}
+    cmds = S.sequence_commands(tmp_path / "f", tmp_path / "o", 4, 0.0126, kw, 2)
+    assert (
+        cmds["ours"][1:3] == ["sequence", str(tmp_path / "f" / "frame_{}.xyz")] and "--no-pipeline" not in cmds["ours"]
+    )
+    assert cmds["ours_sequential"][-1] == "--no-pipeline" and cmds["ours_jobs2"][-2:] == ["--jobs", "2"]
+    assert (
+        cmds["splashsurf"][-4:] == ["-s", "1", "-e", "4"]
+        and str(tmp_path / "o" / "splashsurf_{}.ply") in cmds["splashsurf"]
+    )
+    entry = {
+        "frames": 4,
+        "particles_per_frame": 1000,
+        "voxel_size": 0.0126,
+        "threads": 2,
+        "precision": "float32",
+        "commands": {k: " ".join(v) for k, v in cmds.items()},
+        "runs": {
+            "ours": [{"wall_s": 8.0, "rss_peak_bytes": 300}, {"wall_s": 10.0, "rss_peak_bytes": 310}],
+            "splashsurf": [{"wall_s": 2.0, "rss_peak_bytes": 100}, {"error": "boom"}],
+            "library": [{"wall_s": 9.0, "per_frame_s": [1.5, 2.5, 2.0, 2.0], "rss_peak_bytes": 250}],
+            "single": [{"wall_s": 3.0, "rss_peak_bytes": 200}],
+        },
+    }
+    s = S.summarise_sequence(entry)
+    assert s["ours_per_frame_s"] == pytest.approx(9.0 / 4) and s["splashsurf_per_frame_s"] == pytest.approx(0.5)
+    assert s["library_reconstruct_mesh_mean_s"] == pytest.approx(2.0) and s["single_per_frame_s"] == 3.0
+    assert s["ratio_ours_library"] == pytest.approx(2.25 / 2.0) and s["ratio_ours_splashsurf"] == pytest.approx(4.5)
+    assert s["rss_sequence_over_single"] == pytest.approx(310 / 200) and s["splashsurf_errors"] == ["boom"]
+    entry["summary"] = s
+    text = S.format_sequence(entry)
+    assert "1.12×" in text and "error: boom" in text and "4.50×" in text
