@@ -656,4 +656,5 @@ def test_sequence_commands_and_summary(tmp_path):
     assert s["rss_sequence_over_single"] == pytest.approx(310 / 200) and s["splashsurf_errors"] == ["boom"]
     entry["summary"] = s
     text = S.format_sequence(entry)
+    assert s["ratio_ours_library_per_repeat"] == [pytest.approx(2.0 / 2.0)]
     assert "1.12×" in text and "error: boom" in text and "4.50×" in text

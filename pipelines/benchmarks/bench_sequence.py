@@ -262,6 +262,11 @@ def summarise_sequence(entry: Mapping[str, Any]) -> dict[str, Any]:
     )
     s["ratio_ours_library"] = ours / library if ours and library else None
     s["ratio_ours_splashsurf"] = ours / theirs if ours and theirs else None
+    # repeat k's runs are adjacent in time (ABBA): their ratio sees the same load
+    pairs = zip(entry["runs"].get("ours", []), entry["runs"].get("library", []), strict=False)
+    s["ratio_ours_library_per_repeat"] = [
+        None if "error" in o or "error" in b else o["wall_s"] / n / statistics.fmean(b["per_frame_s"]) for o, b in pairs
+    ]
     seq_rss, one_rss = s.get("ours_rss_peak_bytes"), s.get("single_rss_peak_bytes")
     s["rss_sequence_over_single"] = seq_rss / one_rss if seq_rss and one_rss else None
     if s.get("ours_sequential_per_frame_s") and ours:
@@ -296,6 +301,7 @@ def format_sequence(entry: Mapping[str, Any]) -> str:
         f"library reconstruct + mesh per frame (same run): median {f(s['library_reconstruct_mesh_per_frame_s'])}, "
         f"mean {f(s['library_reconstruct_mesh_mean_s'])}",
         f"ratio ours sequence per frame / library reconstruct+mesh (mean): {f(s['ratio_ours_library'], '×')}",
+        "  of each ABBA repeat: " + ", ".join(f(v, "×") for v in s.get("ratio_ours_library_per_repeat", [])),
         f"ratio ours / splashsurf, per frame: {f(s['ratio_ours_splashsurf'], '×')}",
         f"peak RSS, our sequence / one frame (reconstruct): {f(s['rss_sequence_over_single'], '×')}",
     ]
@@ -305,9 +311,16 @@ def format_sequence(entry: Mapping[str, Any]) -> str:
 
 
 def main(argv: Sequence[str] | None = None) -> int:
+    """``--library-worker SPEC OUT`` (what the benchmark starts), or ``--report RESULTS_JSON``:
+    the table of a stored run, summarised again."""
     argv = list(sys.argv[1:] if argv is None else argv)
     if len(argv) == 3 and argv[0] == "--library-worker":
         return _library_worker(argv[1], argv[2])
+    if len(argv) == 2 and argv[0] == "--report":
+        entry = json.loads(Path(argv[1]).read_text())["sequence"]
+        entry["summary"] = summarise_sequence(entry)
+        print(format_sequence(entry))
+        return 0
     raise SystemExit("run it through: python -m pipelines.benchmarks.benchmark --sequence N ...")
 
 
