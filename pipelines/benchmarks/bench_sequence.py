@@ -51,59 +51,27 @@ def sequence_commands(
 ) -> dict[str, list[str]]:
     """The command lines of the comparison: ``ours``, ``ours_sequential``, ``ours_jobs2``,
     ``splashsurf`` and ``single`` (our one-frame ``reconstruct``, for the RSS reference)."""
-    from pipelines.benchmarks.benchmark import BenchmarkError, cli_executable
+    from pipelines.benchmarks.benchmark import cli_commands
 
-    ours, theirs = cli_executable("o3d-fluidsurf"), cli_executable("pysplashsurf")
-    if ours is None or theirs is None:
-        raise BenchmarkError("not installed: o3d-fluidsurf or pysplashsurf (pip install -e '.[bench]')")
     n = str(int(threads))
     pattern = str(frames_dir / "frame_{}.xyz")
-    seq = [ours, "sequence", pattern, "-o", str(out_dir / "ours_{}.vdb"), "--mesh", str(out_dir / "ours_{}.ply"),
-           "--voxel-size", repr(float(voxel_size)), "--no-progress", "--force"]  # fmt: skip
+    one = cli_commands(frames_dir / "frame_1.xyz", out_dir, voxel_size, splashsurf, threads)  # raises if missing
+    splash = [pattern if c == str(frames_dir / "frame_1.xyz") else c for c in one["splashsurf"]]
+    splash[splash.index("-o") + 1] = str(out_dir / "splashsurf_{}.ply")
+    seq = [one["ours"][0], "sequence", pattern, "-o", str(out_dir / "ours_{}.vdb"), "--mesh",
+           str(out_dir / "ours_{}.ply"), "--voxel-size", repr(float(voxel_size)), "--no-progress", "--force"]  # fmt: skip
     return {
         "ours": [*seq, "--threads", n],
         "ours_sequential": [*seq, "--threads", n, "--no-pipeline"],
         "ours_jobs2": [*seq, "--jobs", "2"],
-        "splashsurf": [
-            theirs,
-            "reconstruct",
-            pattern,
-            "-o",
-            str(out_dir / "splashsurf_{}.ply"),
-            "-r",
-            repr(float(splashsurf["particle_radius"])),
-            "-l",
-            repr(float(splashsurf["smoothing_length"])),
-            "-c",
-            repr(float(splashsurf["cube_size"])),
-            "-n",
-            n,
-            "-q",
-            "-s",
-            "1",
-            "-e",
-            str(int(n_frames)),
-        ],  # fmt: skip
-        "single": [
-            ours,
-            "reconstruct",
-            str(frames_dir / "frame_1.xyz"),
-            "-o",
-            str(out_dir / "single.vdb"),
-            "--mesh",
-            str(out_dir / "single.ply"),
-            "--voxel-size",
-            repr(float(voxel_size)),
-            "--threads",
-            n,
-            "--no-progress",
-        ],  # fmt: skip
+        "splashsurf": [*splash, "-s", "1", "-e", str(int(n_frames))],
+        "single": one["ours"],  # o3d-fluidsurf reconstruct frame_1.xyz -o ours.vdb --mesh ours.ply ...
     }
 
 
 def _outputs(who: str, out_dir: Path, n_frames: int) -> list[Path]:
     if who == "single":
-        return [out_dir / "single.vdb", out_dir / "single.ply"]
+        return [out_dir / "ours.vdb", out_dir / "ours.ply"]
     if who == "splashsurf":
         return [out_dir / f"splashsurf_{k}.ply" for k in range(1, n_frames + 1)]
     return [out_dir / f"ours_{k}.{ext}" for k in range(1, n_frames + 1) for ext in ("vdb", "ply")]

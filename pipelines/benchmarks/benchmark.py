@@ -1402,46 +1402,43 @@ def format_cli_scene(entry: Mapping[str, Any]) -> str:
     return "\n".join(line.rstrip() for line in lines)
 
 
-def _cli_main(a: argparse.Namespace, argv: Sequence[str]) -> int:
-    result: dict[str, Any] = {
+def _run_header(a: argparse.Namespace, argv: Sequence[str], mode: str) -> dict[str, Any]:
+    return {
         "command": _COMMAND + " " + " ".join(argv),
-        "mode": "cli",
+        "mode": mode,
         "machine": machine_info(a.threads),
         "threads": a.threads,
         "repeat": a.repeat,
-        "warmup_particles": a.warmup,
-        "cli_scenes": [],
     }
+
+
+def _write_with_load(result: dict[str, Any], path: Path | None) -> int:
+    """:func:`write_result` with the 1-minute load average at the end added."""
+    try:
+        result["load_average_1min_at_end"] = os.getloadavg()[0]
+    except OSError:
+        result["load_average_1min_at_end"] = None
+    return write_result(result, path)
+
+
+def _cli_main(a: argparse.Namespace, argv: Sequence[str]) -> int:
+    result = {**_run_header(a, argv, "cli"), "warmup_particles": a.warmup, "cli_scenes": []}
     with tempfile.TemporaryDirectory(prefix="o3dfs-bench-cli-") as d:
         for n in a.particles:
             entry = run_cli_scene(n, a, Path(d))
             result["cli_scenes"].append(entry)
             print("\n" + format_cli_scene(entry) + "\n")
-    try:
-        result["load_average_1min_at_end"] = os.getloadavg()[0]
-    except OSError:
-        result["load_average_1min_at_end"] = None
-    return write_result(result, a.json)
+    return _write_with_load(result, a.json)
 
 
 def _sequence_main(a: argparse.Namespace, argv: Sequence[str]) -> int:
     from pipelines.benchmarks.bench_sequence import format_sequence, run_sequence_benchmark
 
-    result: dict[str, Any] = {
-        "command": _COMMAND + " " + " ".join(argv),
-        "mode": "sequence",
-        "machine": machine_info(a.threads),
-        "repeat": a.repeat,
-    }
+    result = _run_header(a, argv, "sequence")
     with tempfile.TemporaryDirectory(prefix="o3dfs-bench-seq-") as d:
-        entry = run_sequence_benchmark(a, Path(d))
-    result["sequence"] = entry
-    print("\n" + format_sequence(entry) + "\n")
-    try:
-        result["load_average_1min_at_end"] = os.getloadavg()[0]
-    except OSError:
-        result["load_average_1min_at_end"] = None
-    return write_result(result, a.json)
+        result["sequence"] = run_sequence_benchmark(a, Path(d))
+    print("\n" + format_sequence(result["sequence"]) + "\n")
+    return _write_with_load(result, a.json)
 
 
 def write_result(result: Mapping[str, Any], path: Path | None) -> int:
