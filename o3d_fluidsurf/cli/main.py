@@ -154,12 +154,16 @@ def main(argv: Sequence[str] | None = None, *, exiting: bool = False) -> int:
 def run() -> None:
     """The ``o3d-fluidsurf`` console script and ``python -m o3d_fluidsurf``: exit with :func:`main`'s status.
 
-    After SIGINT/SIGTERM (the staged files already removed) the process ends at once,
-    without the interpreter's shutdown: a sequence's pipeline may still be reconstructing
-    a frame in a thread, and waiting for it (or tearing torch down under it) is not wanted.
+    After SIGINT/SIGTERM (the staged files already removed) while a sequence's pipeline
+    still reconstructs a frame in a thread, the process ends at once, without the
+    interpreter's shutdown: waiting for the frame, or tearing torch down under it (an
+    abort, exit -6), is not wanted. Otherwise it shuts down as usual (``--jobs``' pool
+    releases its semaphores).
     """
     status = main(exiting=True)
-    if status in (128 + signal.SIGINT, 128 + signal.SIGTERM):
+    pipeline = sys.modules.get("o3d_fluidsurf.sequence.pipeline")
+    interrupted = status in (128 + signal.SIGINT, 128 + signal.SIGTERM)
+    if interrupted and pipeline is not None and pipeline.stages_running():
         sys.stdout.flush()
         sys.stderr.flush()
         os._exit(status)

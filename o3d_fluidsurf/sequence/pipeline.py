@@ -54,7 +54,7 @@ from o3d_fluidsurf.sequence.stages import (
     write_stage,
 )
 
-__all__ = ["StageThread", "pipelined_results"]
+__all__ = ["StageThread", "pipelined_results", "stages_running"]
 
 _SIGNALS = {signal.SIGINT, signal.SIGTERM}
 
@@ -64,6 +64,11 @@ _SIGNALS = {signal.SIGINT, signal.SIGTERM}
 #: most the frame being reconstructed). The command line exits with ``os._exit`` after
 #: an interrupt instead, so it does not wait.
 _LIVE: weakref.WeakSet[StageThread] = weakref.WeakSet()
+
+
+def stages_running() -> bool:
+    """Whether a stage thread of a pipeline is still alive (e.g. finishing a frame after an interrupt)."""
+    return any(stage.thread.is_alive() for stage in list(_LIVE))
 
 
 @atexit.register
