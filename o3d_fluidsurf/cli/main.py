@@ -22,6 +22,7 @@ import argparse
 import dataclasses
 import os
 import signal
+import sys
 import time
 import warnings
 from collections.abc import Sequence
@@ -152,9 +153,20 @@ def main(argv: Sequence[str] | None = None, *, exiting: bool = False) -> int:
 
 
 def run() -> None:
-    """The ``o3d-fluidsurf`` console script and ``python -m o3d_fluidsurf``: exit with :func:`main`'s status
-    (through :func:`~o3d_fluidsurf.cli.safety.exit_now`: without the interpreter's ~1–2 s teardown)."""
-    exit_now(main(exiting=True))
+    """The ``o3d-fluidsurf`` console script and ``python -m o3d_fluidsurf``: exit with :func:`main`'s status,
+    through :func:`~o3d_fluidsurf.cli.safety.exit_now` (without the interpreter's ~1–2 s teardown
+    where that is safe).
+
+    After SIGINT/SIGTERM (the staged files already removed) while a sequence's pipeline
+    still reconstructs a frame in a thread, the process ends at once: waiting for the
+    frame, or tearing torch down under it (an abort, exit -6), is not wanted. Otherwise
+    ``exit_now`` keeps the normal shutdown where something needs it (``--jobs``' pool
+    releases its semaphores).
+    """
+    status = main(exiting=True)
+    pipeline = sys.modules.get("o3d_fluidsurf.sequence.pipeline")
+    interrupted = status in (128 + signal.SIGINT, 128 + signal.SIGTERM)
+    exit_now(status, force=interrupted and pipeline is not None and pipeline.stages_running())
 
 
 def _run(argv: Sequence[str] | None) -> int:
