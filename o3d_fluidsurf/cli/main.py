@@ -41,9 +41,8 @@ from o3d_fluidsurf.cli.options import (
     UsageError,
     VersionAction,
     add_domain_and_mesh_options,
+    add_run_options,
     check_normals_format,
-    model_arg,
-    model_help,
     parse_options,
     positive_float,
     positive_int,
@@ -99,9 +98,7 @@ def build_parser() -> argparse.ArgumentParser:
         help="feature cell size Δx in world units (default: about 2 particles per cell); the output spacing is Δx/2",
     )
     rec.add_argument("--threads", metavar="N", type=positive_int, help="CPU threads for the network")
-    rec.add_argument("--model", metavar="NAME|PATH", type=model_arg, help=model_help())
-    rec.add_argument("--device", choices=("auto", "cpu", "cuda"), default="auto", help="where the network runs")
-    rec.add_argument("--no-progress", action="store_true", help="no progress bar on stderr")
+    add_run_options(rec)
     rec.add_argument(
         "--attributes",
         metavar="NAME[,NAME]",

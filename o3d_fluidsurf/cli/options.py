@@ -108,6 +108,13 @@ def smooth_method(text: str) -> str:
     return text
 
 
+def add_run_options(parser: argparse.ArgumentParser) -> None:
+    """``--model``, ``--device`` and ``--no-progress``: the same for ``reconstruct`` and ``sequence``."""
+    parser.add_argument("--model", metavar="NAME|PATH", type=model_arg, help=model_help())
+    parser.add_argument("--device", choices=("auto", "cpu", "cuda"), default="auto", help="where the network runs")
+    parser.add_argument("--no-progress", action="store_true", help="no progress bar on stderr")
+
+
 def add_domain_and_mesh_options(parser: argparse.ArgumentParser, what: str) -> None:
     """The particle domain and the mesh options, shared by ``reconstruct`` and ``sequence``."""
     xyz = ("X", "Y", "Z")

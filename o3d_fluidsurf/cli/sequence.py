@@ -10,20 +10,7 @@ import time
 from pathlib import Path
 from typing import Any
 
-from o3d_fluidsurf.cli.options import (
-    EXIT_CODES,
-    EXIT_IO,
-    EXIT_MESH_CHECK,
-    PROG,
-    add_domain_and_mesh_options,
-    check_normals_format,
-    model_arg,
-    model_help,
-    parse_options,
-    positive_float,
-    positive_int,
-    print_error,
-)
+from o3d_fluidsurf.cli import options
 from o3d_fluidsurf.cli.safety import cli_words, is_io_error
 
 __all__ = ["add_sequence_parser", "cmd_sequence", "bar_postfix"]
@@ -40,7 +27,7 @@ def add_sequence_parser(sub: Any) -> None:
         ),
         epilog=(
             "Example: o3d-fluidsurf sequence 'frames/fluid_{}.bgeo' -o 'out/surface_{}.vdb' --mesh 'out/mesh_{}.ply' "
-            "--jobs 2. " + EXIT_CODES + " A failed frame counts before a failed mesh check."
+            "--jobs 2. " + options.EXIT_CODES + " A failed frame counts before a failed mesh check."
         ),
     )
     seq.add_argument("input", metavar="INPUT_PATTERN", help="particle files with {} for the frame number")
@@ -52,7 +39,7 @@ def add_sequence_parser(sub: Any) -> None:
     seq.add_argument(
         "--voxel-size",
         metavar="DX",
-        type=positive_float,
+        type=options.positive_float,
         help="feature cell size Δx for every frame (default: suggested from the first frame, ~2 particles per cell)",
     )
     seq.add_argument(
@@ -63,24 +50,24 @@ def add_sequence_parser(sub: Any) -> None:
         help="comma-separated per-particle attributes to carry onto the outputs (e.g. vel)",
     )
     where = seq.add_mutually_exclusive_group()
-    where.add_argument("--jobs", metavar="N", type=positive_int, default=1, help="worker processes on this machine")
+    where.add_argument(
+        "--jobs", metavar="N", type=options.positive_int, default=1, help="worker processes on this machine"
+    )
     where.add_argument("--scheduler", metavar="tcp://HOST:PORT", help="run the frames on this Dask scheduler")
     where.add_argument(
-        "--dask-local", metavar="N", type=positive_int, help="run them on a local Dask cluster of N workers"
+        "--dask-local", metavar="N", type=options.positive_int, help="run them on a local Dask cluster of N workers"
     )
     seq.add_argument(
-        "--threads", metavar="N", type=positive_int, help="torch threads per frame (default: cores / workers)"
+        "--threads", metavar="N", type=options.positive_int, help="torch threads per frame (default: cores / workers)"
     )
-    seq.add_argument("--model", metavar="NAME|PATH", type=model_arg, help=model_help())
-    seq.add_argument("--device", choices=("auto", "cpu", "cuda"), default="auto", help="where the network runs")
-    seq.add_argument("--no-progress", action="store_true", help="no progress bar on stderr")
+    options.add_run_options(seq)
     seq.add_argument(
         "--no-pipeline",
         action="store_true",
         help="in this process (no --jobs): read, reconstruct and write each frame one after the other, instead of "
         "reading frame i+1 and writing frame i-1 while frame i reconstructs (the same files; slower)",
     )
-    add_domain_and_mesh_options(seq, " (the same box for every frame)")
+    options.add_domain_and_mesh_options(seq, " (the same box for every frame)")
     seq.set_defaults(func=cmd_sequence)
 
 
@@ -91,7 +78,7 @@ def cmd_sequence(args: argparse.Namespace) -> int:
     from o3d_fluidsurf.sequence.run import reconstruct_sequence
 
     t0 = time.perf_counter()
-    params, mesh_options = parse_options(args, args.mesh is not None)
+    params, mesh_options = options.parse_options(args, args.mesh is not None)
     if not args.output.lower().endswith(".vdb"):
         raise InputError(f"output pattern {args.output} must end in .vdb (use --mesh for meshes)")
     if args.mesh is not None and Path(args.mesh).suffix.lower() not in MESH_EXTENSIONS:
@@ -100,7 +87,7 @@ def cmd_sequence(args: argparse.Namespace) -> int:
             f"supported: {', '.join(MESH_EXTENSIONS)}"
         )
     if args.mesh is not None:
-        check_normals_format(args.mesh, mesh_options)
+        options.check_normals_format(args.mesh, mesh_options)
     frames = expand_pattern(args.input, args.start, args.end)
     report = _Report(frames, args, boxed=params.particle_aabb is not None)
     results = reconstruct_sequence(
@@ -128,10 +115,10 @@ def cmd_sequence(args: argparse.Namespace) -> int:
             report.frame(r)
     report.summary(time.perf_counter() - t0, mesh_options is not None and mesh_options.check)
     if report.io_failed:
-        return EXIT_IO  # a rerun redoes the frames whose outputs could not be written
+        return options.EXIT_IO  # a rerun redoes the frames whose outputs could not be written
     if report.counts["failed"]:
         return 1
-    return EXIT_MESH_CHECK if report.checks_failed else 0
+    return options.EXIT_MESH_CHECK if report.checks_failed else 0
 
 
 class _Report:
@@ -180,7 +167,7 @@ class _Report:
         if run.executor is not None:
             self.log(f"running {run.executor}")
         for warning in run.warnings:
-            sys.stderr.write(f"{PROG}: warning: {warning}\n")
+            sys.stderr.write(f"{options.PROG}: warning: {warning}\n")
         self.bar.set_postfix_str(bar_postfix(self.counts, 0.0), refresh=False)
 
     def frame(self, r: Any) -> None:
@@ -206,7 +193,7 @@ class _Report:
             self.log(f"frame {r.label}: FAILED ({r.source}; skipped, reason on stderr)")
             self.bar.clear()
             self.io_failed += r.error is not None and is_io_error(r.error)
-            print_error(f"frame {r.label}: {cli_words(r.message)}")
+            options.print_error(f"frame {r.label}: {cli_words(r.message)}")
         self.bar.set_postfix_str(bar_postfix(self.counts, time.perf_counter() - self.started_at), refresh=False)
         self.bar.update(1)
 
@@ -240,6 +227,6 @@ def _warn_voxel_size(result: Any, dx: float | None) -> None:
             old = vdb_feature_voxel_size(out)
             if old is not None and not math.isclose(old, dx, rel_tol=1e-9):
                 sys.stderr.write(
-                    f"{PROG}: warning: frame {result.label}: {out} has voxel size {old:.6g}, this run uses {dx:.6g} "
+                    f"{options.PROG}: warning: frame {result.label}: {out} has voxel size {old:.6g}, this run uses {dx:.6g} "
                     "(--force redoes it)\n"
                 )
