@@ -201,12 +201,7 @@ def _run(
             else:
                 assert isinstance(item, FrameTask)
                 try:
-                    result = fut.result()
-                    result = dataclasses.replace(
-                        result,
-                        source=item.given_source or result.source,
-                        outputs=item.given_outputs if result.outputs else (),
-                    )
+                    result = item.as_given(fut.result())
                 except Exception as exc:  # the worker died (BrokenProcessPool, KilledWorker, ...)
                     f = item.frame
                     result = FrameResult(
@@ -237,10 +232,7 @@ def _run_pipelined(plan: _Plan, executor: FrameExecutor) -> Generator[FrameResul
             if isinstance(item, FrameResult):
                 yield item
                 continue
-            result = next(results)
-            yield dataclasses.replace(
-                result, source=item.given_source or result.source, outputs=item.given_outputs if result.outputs else ()
-            )
+            yield item.as_given(next(results))
 
 
 def reconstruct_sequence(

@@ -107,6 +107,11 @@ class FrameTask:
     given_outputs: tuple[Path, ...] = ()
     mesh_options: MeshOptions | None = None
 
+    def as_given(self, result: FrameResult) -> FrameResult:
+        """``result`` with the source and outputs named as the caller wrote them."""
+        outputs = self.given_outputs if result.outputs else ()
+        return dataclasses.replace(result, source=self.given_source or result.source, outputs=outputs)
+
 
 # Per process: the loaded models, so each is read once per worker (or per sequence here).
 _MODELS: dict[str, FluidSDFNet | OnePassSDFNet] = {}
