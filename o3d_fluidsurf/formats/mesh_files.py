@@ -19,7 +19,7 @@ from o3d_fluidsurf.errors import InputError, InputTypeError, MeshError
 from o3d_fluidsurf.formats.atomic import write_atomic
 from o3d_fluidsurf.formats.checks import check_written_mesh
 from o3d_fluidsurf.formats.extensions import ATTRIBUTE_MESH_EXTENSIONS, MESH_EXTENSIONS
-from o3d_fluidsurf.structures.mesh import ArrayMesh
+from o3d_fluidsurf.structures.mesh import ArrayMesh, triangle_normals
 
 __all__ = ["ATTRIBUTE_MESH_EXTENSIONS", "MESH_EXTENSIONS", "write_mesh"]
 
@@ -209,10 +209,7 @@ def _write_stl(tmp: str, mesh: Any) -> None:
     if mesh.has_triangle_normals():
         n = np.asarray(mesh.triangle_normals, dtype=np.float64)
     else:
-        n = np.cross(v[f[:, 1]] - v[f[:, 0]], v[f[:, 2]] - v[f[:, 0]])
-        length = np.sqrt((n * n).sum(axis=1))
-        nonzero = length > 0
-        n[nonzero] /= length[nonzero, None]
+        n = triangle_normals(v, f)
     rec = np.zeros(len(f), dtype=np.dtype([("n", "<f4", (3,)), ("v", "<f4", (3, 3)), ("attr", "<u2")]))
     rec["n"] = n
     rec["v"] = v[f]

@@ -18,7 +18,7 @@ import numpy as np
 if TYPE_CHECKING:  # pragma: no cover
     import open3d as o3d
 
-__all__ = ["ArrayMesh", "vertex_normals"]
+__all__ = ["ArrayMesh", "triangle_normals", "vertex_normals"]
 
 
 def vertex_normals(vertices: np.ndarray, triangles: np.ndarray) -> np.ndarray:
@@ -42,10 +42,28 @@ def vertex_normals(vertices: np.ndarray, triangles: np.ndarray) -> np.ndarray:
     n = np.zeros((v.shape[0], 3), dtype=np.float64)
     if f.shape[0] == 0:
         return n
-    face = np.cross(v[f[:, 1]] - v[f[:, 0]], v[f[:, 2]] - v[f[:, 0]])
+    face = _cross(v, f)
     corners = f.reshape(-1)  # t0c0, t0c1, t0c2, t1c0, ...: the order Open3D adds them in
     for c in range(3):
         n[:, c] = np.bincount(corners, weights=np.repeat(face[:, c], 3), minlength=v.shape[0])
+    return _normalised(n)
+
+
+def triangle_normals(vertices: np.ndarray, triangles: np.ndarray) -> np.ndarray:
+    """Unit triangle normals, as Open3D's ``compute_triangle_normals``: the normalised
+    ``(v1 − v0) × (v2 − v0)`` (a degenerate triangle's stays zero).
+
+    vertices : (V, 3) float64; triangles : (T, 3) integer. Returns (T, 3) float64.
+    """
+    return _normalised(_cross(np.asarray(vertices, dtype=np.float64), np.asarray(triangles, dtype=np.int64)))
+
+
+def _cross(v: np.ndarray, f: np.ndarray) -> np.ndarray:
+    return np.cross(v[f[:, 1]] - v[f[:, 0]], v[f[:, 2]] - v[f[:, 0]])
+
+
+def _normalised(n: np.ndarray) -> np.ndarray:
+    """Rows of ``n`` divided by their length in place (Eigen's ``normalize``: zero stays zero)."""
     length = np.sqrt((n * n).sum(axis=1))
     nonzero = length > 0
     n[nonzero] /= length[nonzero, None]
